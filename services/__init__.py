@@ -1,0 +1,1 @@
+"""The pvonav services; each sub-package is one process (``python -m services.<name>``)."""

@@ -1,0 +1,1 @@
+"""Contracts shared by every pvonav service: geometry, units, scenarios, messages."""
