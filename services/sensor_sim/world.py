@@ -1,0 +1,560 @@
+"""The simulated world: a holonomic disc robot among static and moving obstacles.
+
+Pure: numpy only, no clock, no bus, no logging. :class:`World` is a small
+mutable simulator (the state of one run) whose every change is explicit:
+``apply_command`` sets the robot's velocity for the coming step,
+``advance`` moves time on by one step ``tau``. Time is ``step_index * tau``,
+never a sum of floats. Given the scenario and the seed, a run is exactly
+repeatable: all randomness (start jitter, range noise) comes from one
+``np.random.default_rng(seed)``.
+
+Conventions and choices:
+
+* World frame: x right, y up; the robot does not turn (yaw 0), it is
+  holonomic.
+* The laser sits on the robot's centre and sees every obstacle (not the
+  robot itself, nor the world bounds). Beam ``i`` points at
+  ``angle_min_rad + i * angle_increment_rad`` from world +x. A full circle
+  (``fov_rad = 2π``) has ``beams`` beams ``2π / beams`` apart, starting at
+  ``π/2 - π``; a narrower field of view is centred on +y (the robot's forward
+  direction in the shipped scenarios): ``angle_min_rad = π/2 - fov/2`` and
+  the last beam at ``π/2 + fov/2`` (a single beam points along +y).
+* A beam returns the distance to the first obstacle boundary it crosses (a
+  sensor inside an obstacle sees that obstacle's far side: that is a
+  collision anyway). A true distance beyond ``range_m`` gives ``+inf`` (no
+  return); a return gets Gaussian noise of ``range_noise_std_m`` and is
+  clipped into ``[0, range_m]`` so that it stays a return.
+* Moving obstacles follow their motion regardless of anything else (they
+  may overlap each other or walls). Before ``start_time_s`` an obstacle
+  waits, velocity zero; a path obstacle stops at its last waypoint.
+* The start jitter ``U(-j, j)`` shifts an obstacle along its motion, as if it
+  had started that far ahead (or behind) on its path: a constant-velocity
+  obstacle's start moves along its velocity; a path obstacle starts that far
+  along its path (or before its start, on the first segment's line), and the
+  rest of its path is unchanged. One draw per moving obstacle, in file
+  order, even where ``j = 0``, so one obstacle's jitter does not change
+  another's.
+* ``clearance_m`` is the signed distance from the robot's disc to the
+  nearest obstacle (negative when they overlap); ``collision`` is
+  ``clearance_m() <= 0``, touching included.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Final, Literal, TypeAlias
+
+import numpy as np
+import numpy.typing as npt
+
+from shared.scenario import (
+    BoxObstacle,
+    MovingObstacle,
+    PolygonObstacle,
+    Scenario,
+    SensorSpec,
+    StaticObstacle,
+)
+
+__all__ = [
+    "ObstacleShape",
+    "ObstacleState",
+    "Scan",
+    "World",
+    "beam_angles",
+    "point_in_polygon",
+    "polygon_boundary_distance_m",
+    "ray_disc_distances_m",
+    "ray_segment_distances_m",
+]
+
+FloatArray: TypeAlias = npt.NDArray[np.float64]
+ObstacleShape: TypeAlias = Literal["disc", "box", "polygon"]
+
+_TWO_PI: Final = 2.0 * math.pi
+# Denominators below this are parallel rays and edges; the edges next to a
+# parallel one catch the beam instead.
+_PARALLEL_EPS: Final = 1e-12
+# A command exactly at the acceleration limit must not be shaved by the float
+# rounding of ``accel * tau`` (2.5 m/s^2 * 0.2 s is not exactly 0.5 m/s).
+_ACCEL_SLACK: Final = 1e-9
+# Time is step_index * tau, which misses a start time on paper by rounding
+# (3 * 0.2 = 0.6000000000000001): a start within this is on time.
+_TIME_EPS_S: Final = 1e-9
+
+
+# eq=False: the fields hold arrays, whose ``==`` is element-wise; identity is
+# the only equality that does not raise.
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class Scan:
+    """One laser scan, in ROS ``LaserScan`` terms.
+
+    Attributes:
+        angle_min_rad: angle of beam 0 from world +x (the robot's yaw is 0).
+        angle_increment_rad: angle between consecutive beams.
+        range_min_m: smallest range reported (0: no blind zone).
+        range_max_m: the sensor's range; returns lie in ``[range_min_m, range_max_m]``.
+        ranges_m: ``(ndarray[B], float32)`` range per beam, ``+inf`` for no return.
+        x_m, y_m, yaw_rad: the sensor's pose in the world when the scan was taken.
+    """
+
+    angle_min_rad: float
+    angle_increment_rad: float
+    range_min_m: float
+    range_max_m: float
+    ranges_m: npt.NDArray[np.float32]
+    x_m: float
+    y_m: float
+    yaw_rad: float
+
+    def angles_rad(self) -> FloatArray:
+        """``(ndarray[B], float64)`` world-frame angle of every beam."""
+        return (
+            self.yaw_rad
+            + self.angle_min_rad
+            + self.angle_increment_rad * np.arange(self.ranges_m.shape[0], dtype=np.float64)
+        )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class ObstacleState:
+    """An obstacle at one instant, in the world frame.
+
+    Attributes:
+        name: from the scenario (``static_<i>`` for unnamed static obstacles).
+        moving: whether it comes from ``moving_obstacles``.
+        shape: ``"disc"`` (``radius_m`` set), ``"box"`` (``size_m`` and
+            ``yaw_rad`` set) or ``"polygon"``.
+        position_m: ``(ndarray[2], float64)`` centre (a polygon's centroid).
+        velocity_mps: ``(ndarray[2], float64)`` current velocity (zero while
+            waiting, after the last waypoint, and for static obstacles).
+        radius_m: disc radius, else ``None``.
+        size_m: box ``(width, height)`` before rotation, else ``None``.
+        yaw_rad: box rotation (moving boxes are axis-aligned: 0).
+        vertices_m: ``(ndarray[V, 2], float64)`` counter-clockwise outline of a
+            box or polygon, ``None`` for a disc.
+    """
+
+    name: str
+    moving: bool
+    shape: ObstacleShape
+    position_m: FloatArray
+    velocity_mps: FloatArray
+    radius_m: float | None = None
+    size_m: tuple[float, float] | None = None
+    yaw_rad: float = 0.0
+    vertices_m: FloatArray | None = None
+
+
+# --- geometry kernels (vectorised, shared with the oracle) -------------------
+
+
+def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def ray_segment_distances_m(
+    origin_m: FloatArray, directions: FloatArray, *, segments_m: FloatArray
+) -> FloatArray:
+    """Distance along each ray to each segment.
+
+    Args:
+        origin_m: ``[2]`` common origin of the rays.
+        directions: ``[B, 2]`` unit directions.
+        segments_m: ``[S, 2, 2]`` segments ``(start, end)``.
+
+    Returns:
+        ``[B, S]`` float64: ``t >= 0`` with ``origin + t * direction`` on the
+        segment, ``+inf`` where the ray misses it (or runs parallel to it).
+    """
+    start = segments_m[:, 0, :]  # [S, 2]
+    edge = segments_m[:, 1, :] - start  # [S, 2]
+    w = start - origin_m  # [S, 2]
+    d = directions[:, None, :]  # [B, 1, 2]
+    denom = _cross(d, edge[None, :, :])  # [B, S]
+    parallel = np.abs(denom) < _PARALLEL_EPS
+    safe = np.where(parallel, 1.0, denom)
+    t = _cross(w, edge)[None, :] / safe  # [B, S]
+    u = _cross(w[None, :, :], d) / safe  # [B, S]
+    hit = ~parallel & (t >= 0.0) & (u >= 0.0) & (u <= 1.0)
+    return np.where(hit, t, np.inf)
+
+
+def ray_disc_distances_m(
+    origin_m: FloatArray, directions: FloatArray, *, centers_m: FloatArray, radii_m: FloatArray
+) -> FloatArray:
+    """Distance along each ray to the first crossing of each circle.
+
+    Args:
+        origin_m: ``[2]`` common origin of the rays.
+        directions: ``[B, 2]`` unit directions.
+        centers_m: ``[D, 2]`` disc centres.
+        radii_m: ``[D]`` disc radii.
+
+    Returns:
+        ``[B, D]`` float64, ``+inf`` where the ray misses (a tangent ray hits).
+    """
+    f = origin_m[None, :] - centers_m  # [D, 2]
+    b = directions @ f.T  # [B, D]
+    c = np.sum(f * f, axis=1) - radii_m * radii_m  # [D]
+    disc = b * b - c[None, :]
+    root = np.sqrt(np.maximum(disc, 0.0))
+    near, far = -b - root, -b + root
+    t = np.where(near >= 0.0, near, far)
+    return np.where((disc >= 0.0) & (t >= 0.0), t, np.inf)
+
+
+def point_in_polygon(points_m: FloatArray, vertices_m: FloatArray) -> npt.NDArray[np.bool_]:
+    """Crossing-number test, ``[M, 2]`` points against a ``[V, 2]`` polygon -> ``[M]`` bool."""
+    a = vertices_m  # [V, 2]
+    b = np.roll(vertices_m, -1, axis=0)
+    px, py = points_m[:, 0:1], points_m[:, 1:2]  # [M, 1]
+    straddles = (a[None, :, 1] > py) != (b[None, :, 1] > py)  # [M, V]
+    dy = b[:, 1] - a[:, 1]
+    safe_dy = np.where(dy == 0.0, 1.0, dy)  # masked by `straddles` where 0
+    x_cross = a[None, :, 0] + (py - a[None, :, 1]) * (b[:, 0] - a[:, 0])[None, :] / safe_dy
+    crossings = np.count_nonzero(straddles & (px < x_cross), axis=1)
+    return (crossings % 2) == 1  # type: ignore[no-any-return]
+
+
+def polygon_boundary_distance_m(points_m: FloatArray, vertices_m: FloatArray) -> FloatArray:
+    """Distance from ``[M, 2]`` points to the outline of a ``[V, 2]`` polygon -> ``[M]``."""
+    a = vertices_m[None, :, :]  # [1, V, 2]
+    e = np.roll(vertices_m, -1, axis=0)[None, :, :] - a
+    w = points_m[:, None, :] - a  # [M, V, 2]
+    s = np.clip(np.sum(w * e, axis=2) / np.sum(e * e, axis=2), 0.0, 1.0)  # [M, V]
+    gap = w - s[:, :, None] * e
+    return np.sqrt(np.min(np.sum(gap * gap, axis=2), axis=1))  # type: ignore[no-any-return]
+
+
+def beam_angles(sensor: SensorSpec) -> tuple[float, float]:
+    """``(angle_min_rad, angle_increment_rad)`` of the scan (see the module doc)."""
+    if sensor.fov_rad >= _TWO_PI - 1e-12:
+        return math.pi / 2.0 - math.pi, _TWO_PI / sensor.beams
+    if sensor.beams == 1:
+        return math.pi / 2.0, 0.0
+    return math.pi / 2.0 - sensor.fov_rad / 2.0, sensor.fov_rad / (sensor.beams - 1)
+
+
+def _edges(vertices_m: FloatArray) -> FloatArray:
+    """``[V, 2]`` closed outline -> ``[V, 2, 2]`` segments."""
+    return np.stack([vertices_m, np.roll(vertices_m, -1, axis=0)], axis=1)
+
+
+def _centroid(vertices_m: FloatArray) -> FloatArray:
+    x, y = vertices_m[:, 0], vertices_m[:, 1]
+    xn, yn = np.roll(x, -1), np.roll(y, -1)
+    w = x * yn - xn * y
+    area = 0.5 * np.sum(w)
+    return np.array([np.sum((x + xn) * w), np.sum((y + yn) * w)]) / (6.0 * area)
+
+
+def _box_vertices(center_m: FloatArray, size_m: tuple[float, float]) -> FloatArray:
+    hw, hh = size_m[0] / 2.0, size_m[1] / 2.0
+    corners: FloatArray = center_m + np.array([[-hw, -hh], [hw, -hh], [hw, hh], [-hw, hh]])
+    return corners
+
+
+def _frozen(a: FloatArray) -> FloatArray:
+    a.setflags(write=False)
+    return a
+
+
+# --- moving obstacles ----------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class _Motion:
+    """A moving obstacle's motion, jitter applied.
+
+    Constant velocity: ``points_m`` is ``[1, 2]`` (the jittered start) and
+    ``velocity_mps`` is set. Path: ``points_m`` ``[P, 2]`` with arrival times
+    ``times_s`` ``[P]`` measured on the path's own clock, and the obstacle
+    is at path time ``path_start_s`` when it starts moving.
+    """
+
+    spec: MovingObstacle
+    points_m: FloatArray
+    times_s: FloatArray
+    path_start_s: float
+    velocity_mps: FloatArray | None
+
+    @staticmethod
+    def build(spec: MovingObstacle, *, offset_m: float) -> _Motion:
+        start = np.array(spec.start_m, dtype=np.float64)
+        if spec.velocity_mps is not None:
+            v = np.array(spec.velocity_mps, dtype=np.float64)
+            speed = float(np.hypot(v[0], v[1]))
+            shift = v / speed * offset_m if speed > 0.0 else np.zeros(2)
+            return _Motion(
+                spec=spec,
+                points_m=(start + shift)[None, :],
+                times_s=np.zeros(1),
+                path_start_s=0.0,
+                velocity_mps=v,
+            )
+        points = np.array([spec.start_m, *spec.waypoints_m], dtype=np.float64)  # [P, 2]
+        speeds = np.array(spec.speeds_mps, dtype=np.float64)  # [P-1]
+        if offset_m < 0.0:
+            # Extend the path backwards along its first segment.
+            first = points[1] - points[0]
+            points = np.concatenate([points[:1] + first / np.hypot(*first) * offset_m, points])
+            speeds = np.concatenate([speeds[:1], speeds])
+        lengths = np.hypot(*np.diff(points, axis=0).T)  # [P-1]
+        times = np.concatenate([[0.0], np.cumsum(lengths / speeds)])
+        arc = np.concatenate([[0.0], np.cumsum(lengths)])
+        start_arc = max(offset_m, 0.0)
+        return _Motion(
+            spec=spec,
+            points_m=points,
+            times_s=times,
+            path_start_s=float(np.interp(start_arc, arc, times)),
+            velocity_mps=None,
+        )
+
+    def at(self, time_s: float) -> tuple[FloatArray, FloatArray]:
+        """Position and velocity ``([2], [2])`` at ``time_s``."""
+        elapsed_s = time_s - self.spec.start_time_s
+        moving = elapsed_s >= -_TIME_EPS_S
+        if self.velocity_mps is not None:
+            position = self.points_m[0] + self.velocity_mps * max(elapsed_s, 0.0)
+            return position, self.velocity_mps.copy() if moving else np.zeros(2)
+        t = min(self.path_start_s + max(elapsed_s, 0.0), float(self.times_s[-1]))
+        position = np.array(
+            [
+                np.interp(t, self.times_s, self.points_m[:, 0]),
+                np.interp(t, self.times_s, self.points_m[:, 1]),
+            ]
+        )
+        if not moving or t >= self.times_s[-1]:
+            return position, np.zeros(2)
+        k = int(np.searchsorted(self.times_s, t, side="right")) - 1
+        velocity = (self.points_m[k + 1] - self.points_m[k]) / (
+            self.times_s[k + 1] - self.times_s[k]
+        )
+        return position, velocity
+
+
+# --- the world -----------------------------------------------------------------
+
+
+class World:
+    """One simulated run of a scenario (see the module doc).
+
+    Attributes:
+        scenario: the scenario simulated.
+        step_index: steps advanced since the start.
+        start_offsets_m: the drawn start jitter of each moving obstacle (file order).
+    """
+
+    def __init__(self, scenario: Scenario, *, seed: int) -> None:
+        self.scenario = scenario
+        self.step_index = 0
+        self._step_s = scenario.planner.step_s
+        self._rng = np.random.default_rng(seed)
+        jitter = self._rng.uniform(-1.0, 1.0, size=len(scenario.moving_obstacles))
+        self.start_offsets_m: tuple[float, ...] = tuple(
+            float(u) * m.start_jitter_m
+            for u, m in zip(jitter, scenario.moving_obstacles, strict=True)
+        )
+        self._motions = tuple(
+            _Motion.build(m, offset_m=o)
+            for m, o in zip(scenario.moving_obstacles, self.start_offsets_m, strict=True)
+        )
+        self._statics = tuple(_static_state(o) for o in scenario.static_obstacles)
+        static_outlines = [s.vertices_m for s in self._statics if s.vertices_m is not None]
+        self._static_segments_m = (
+            np.concatenate([_edges(v) for v in static_outlines])
+            if static_outlines
+            else np.zeros((0, 2, 2))
+        )  # [S, 2, 2]
+        angle_min, increment = beam_angles(scenario.sensor)
+        self._angle_min_rad = angle_min
+        self._angle_increment_rad = increment
+        angles = angle_min + increment * np.arange(scenario.sensor.beams)
+        self._directions = np.stack([np.cos(angles), np.sin(angles)], axis=1)  # [B, 2]
+        r = scenario.robot
+        self._position_m = np.array(r.start_m, dtype=np.float64)
+        self._velocity_mps = np.array(r.start_velocity_mps, dtype=np.float64)
+        self._step_start_velocity_mps = self._velocity_mps.copy()
+        self._velocity_min_mps = np.array(r.velocity_min_mps, dtype=np.float64)
+        self._velocity_max_mps = np.array(r.velocity_max_mps, dtype=np.float64)
+        self._dv_max_mps = (
+            np.array(r.accel_max_mps2, dtype=np.float64) * self._step_s * (1.0 + _ACCEL_SLACK)
+        )
+
+    # --- state ---------------------------------------------------------------
+
+    @property
+    def step_s(self) -> float:
+        return self._step_s
+
+    @property
+    def time_s(self) -> float:
+        return self.step_index * self._step_s
+
+    @property
+    def robot_position_m(self) -> FloatArray:
+        """``(ndarray[2], float64)`` a copy of the robot's centre."""
+        return self._position_m.copy()
+
+    @property
+    def robot_velocity_mps(self) -> FloatArray:
+        """``(ndarray[2], float64)`` a copy of the velocity applied over the current step."""
+        return self._velocity_mps.copy()
+
+    # --- dynamics ------------------------------------------------------------
+
+    def apply_command(self, velocity_mps: tuple[float, float] | Sequence[float]) -> None:
+        """Set the velocity for the current step, clamped per axis to the velocity
+        bounds and to ``accel_max * tau`` away from the velocity the step began with
+        (so several commands in one step cannot add up past the acceleration)."""
+        command = np.asarray(velocity_mps, dtype=np.float64)
+        if command.shape != (2,) or not np.all(np.isfinite(command)):
+            raise ValueError(f"velocity_mps must be 2 finite numbers, got {velocity_mps!r}")
+        v0 = self._step_start_velocity_mps
+        reachable = np.clip(command, v0 - self._dv_max_mps, v0 + self._dv_max_mps)
+        self._velocity_mps = np.clip(reachable, self._velocity_min_mps, self._velocity_max_mps)
+
+    def advance(self) -> None:
+        """One step ``tau``: the robot moves at its velocity, obstacles follow their motion."""
+        self._position_m = self._position_m + self._velocity_mps * self._step_s
+        self.step_index += 1
+        self._step_start_velocity_mps = self._velocity_mps.copy()
+
+    # --- obstacles -----------------------------------------------------------
+
+    def obstacle_states(self, *, time_s: float | None = None) -> list[ObstacleState]:
+        """Every obstacle, static ones first (file order), then the moving ones.
+
+        Args:
+            time_s: when; default now (``time_s``).
+        """
+        t = self.time_s if time_s is None else time_s
+        return [*self._statics, *(_moving_state(m, time_s=t) for m in self._motions)]
+
+    # --- sensing -------------------------------------------------------------
+
+    def scan(self) -> Scan:
+        """A laser scan from the robot's centre now (draws the range noise)."""
+        sensor = self.scenario.sensor
+        origin = self._position_m
+        ranges = np.full(sensor.beams, np.inf)
+        states = [_moving_state(m, time_s=self.time_s) for m in self._motions]
+        segments = [self._static_segments_m]
+        segments += [_edges(s.vertices_m) for s in states if s.vertices_m is not None]
+        all_segments = np.concatenate(segments)
+        if all_segments.shape[0]:
+            ranges = np.minimum(
+                ranges,
+                ray_segment_distances_m(origin, self._directions, segments_m=all_segments).min(
+                    axis=1
+                ),
+            )
+        discs = [s for s in states if s.radius_m is not None]
+        if discs:
+            centers = np.stack([s.position_m for s in discs])
+            radii = np.array([s.radius_m for s in discs], dtype=np.float64)
+            ranges = np.minimum(
+                ranges,
+                ray_disc_distances_m(
+                    origin, self._directions, centers_m=centers, radii_m=radii
+                ).min(axis=1),
+            )
+        # Always draw the noise, so the random stream does not depend on what is hit.
+        noise = self._rng.normal(0.0, sensor.range_noise_std_m, size=sensor.beams)
+        hit = ranges <= sensor.range_m
+        noisy = np.clip(np.where(hit, ranges, 0.0) + noise, 0.0, sensor.range_m)
+        return Scan(
+            angle_min_rad=self._angle_min_rad,
+            angle_increment_rad=self._angle_increment_rad,
+            range_min_m=0.0,
+            range_max_m=sensor.range_m,
+            ranges_m=np.where(hit, noisy, np.inf).astype(np.float32),
+            x_m=float(origin[0]),
+            y_m=float(origin[1]),
+            yaw_rad=0.0,
+        )
+
+    # --- outcome -------------------------------------------------------------
+
+    def clearance_m(self) -> float:
+        """Signed gap between the robot's disc and the nearest obstacle (``inf`` if none)."""
+        point = self._position_m[None, :]
+        gap = math.inf
+        for s in self.obstacle_states():
+            if s.radius_m is not None:
+                d = float(np.hypot(*(self._position_m - s.position_m))) - s.radius_m
+            else:
+                assert s.vertices_m is not None
+                d = float(polygon_boundary_distance_m(point, s.vertices_m)[0])
+                if bool(point_in_polygon(point, s.vertices_m)[0]):
+                    d = -d
+            gap = min(gap, d - self.scenario.robot.radius_m)
+        return gap
+
+    def collision(self) -> bool:
+        """Whether the robot's disc overlaps or touches any obstacle."""
+        return self.clearance_m() <= 0.0
+
+    def reached_goal(self) -> bool:
+        goal = self.scenario.goal
+        dx = self._position_m[0] - goal.position_m[0]
+        dy = self._position_m[1] - goal.position_m[1]
+        return math.hypot(dx, dy) <= goal.tolerance_m
+
+    def robot_in_bounds(self) -> bool:
+        """Whether the robot's centre lies inside ``world.bounds_m``."""
+        return self.scenario.world.contains(
+            (float(self._position_m[0]), float(self._position_m[1]))
+        )
+
+
+def _static_state(obstacle: StaticObstacle) -> ObstacleState:
+    if isinstance(obstacle, BoxObstacle):
+        return ObstacleState(
+            name=obstacle.name,
+            moving=False,
+            shape="box",
+            position_m=_frozen(np.array(obstacle.center_m, dtype=np.float64)),
+            velocity_mps=_frozen(np.zeros(2)),
+            size_m=obstacle.size_m,
+            yaw_rad=obstacle.yaw_rad,
+            vertices_m=_frozen(np.array(obstacle.vertices_m(), dtype=np.float64)),
+        )
+    assert isinstance(obstacle, PolygonObstacle)
+    vertices = np.array(obstacle.vertices_m, dtype=np.float64)
+    return ObstacleState(
+        name=obstacle.name,
+        moving=False,
+        shape="polygon",
+        position_m=_frozen(_centroid(vertices)),
+        velocity_mps=_frozen(np.zeros(2)),
+        vertices_m=_frozen(vertices),
+    )
+
+
+def _moving_state(motion: _Motion, *, time_s: float) -> ObstacleState:
+    position, velocity = motion.at(time_s)
+    spec = motion.spec
+    if spec.shape == "disc":
+        return ObstacleState(
+            name=spec.name,
+            moving=True,
+            shape="disc",
+            position_m=_frozen(position),
+            velocity_mps=_frozen(velocity),
+            radius_m=spec.radius_m,
+        )
+    assert spec.size_m is not None
+    return ObstacleState(
+        name=spec.name,
+        moving=True,
+        shape="box",
+        position_m=_frozen(position),
+        velocity_mps=_frozen(velocity),
+        size_m=spec.size_m,
+        vertices_m=_frozen(_box_vertices(position, spec.size_m)),
+    )

@@ -1,0 +1,1246 @@
+"""Scenarios: one TOML file describes a whole experiment, in SI units.
+
+A scenario holds the world (bounds, static and moving obstacles), the robot
+(footprint, start, velocity and acceleration limits), the goal, the range
+sensor, the grid, the planner's parameters and the default input mode. The
+shipped files live in ``deploy/scenarios/<name>.toml``; see
+``deploy/scenarios/crossroad.toml`` for the full schema with comments.
+
+Loading is all-or-nothing: :func:`parse_scenario` checks every field (type,
+range, array length, enum value, unknown keys at every level, and the
+relations between fields such as "the start lies inside the bounds") and
+raises one :class:`ScenarioError` listing *all* the problems, one per line,
+each naming the file, the dotted field, the value given and what is allowed::
+
+    crossroad.toml: robot.radius_m = -1.0: must be > 0
+
+Choices the schema leaves open, made here:
+
+* ``start_time_s``, ``description``, the ``static_obstacles`` and
+  ``moving_obstacles`` arrays, a static obstacle's ``name`` and ``yaw_rad``,
+  a moving obstacle's ``start_jitter_m`` and the planner's
+  ``footprint_margin_m`` are optional; every other field is required.
+* A path obstacle moves from ``start_m`` through every point of
+  ``waypoints_m`` in turn; ``speeds_mps[i]`` is the speed on the segment that
+  ends at ``waypoints_m[i]``, so both arrays have the same length.
+* Moving obstacles' start points and waypoints, the robot's start and the goal
+  must lie inside ``world.bounds_m``; static obstacles may reach past them.
+* Polygons are stored counter-clockwise whatever order the file gives.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Final, Literal, TypeAlias, cast
+
+from shared.geometry import GridGeometry
+
+__all__ = [
+    "INPUT_MODES",
+    "SCENARIO_DIR",
+    "SCHEMA_VERSION",
+    "BoxObstacle",
+    "GoalSpec",
+    "GridSpec",
+    "InputMode",
+    "InputSpec",
+    "MovingObstacle",
+    "PlannerSpec",
+    "PolygonObstacle",
+    "RobotLimitsCells",
+    "RobotSpec",
+    "Scenario",
+    "ScenarioError",
+    "SensorSpec",
+    "StaticObstacle",
+    "WorldSpec",
+    "load_scenario",
+    "parse_scenario",
+    "scenario_to_dict",
+    "with_overrides",
+]
+
+SCHEMA_VERSION: Final = 1
+SCENARIO_DIR: Final = Path(__file__).resolve().parents[1] / "deploy" / "scenarios"
+
+InputMode: TypeAlias = Literal["perfect", "gaussian", "sensor"]
+INPUT_MODES: Final[tuple[InputMode, ...]] = ("perfect", "gaussian", "sensor")
+
+Vec2: TypeAlias = tuple[float, float]
+
+# Limits from the project's brief: they keep kernels' memory and loops bounded.
+_MAX_HORIZON_STEPS: Final = 20
+_MAX_BEAMS: Final = 8192
+_GRID_CELLS_RANGE: Final = (16, 1024)
+_TWO_PI: Final = 2.0 * math.pi
+# Unit conversions (m/s -> cells/step) are inexact in binary floating point:
+# 2.5 m/s * 0.2 s / 0.1 m is 5.000000000000001 or 4.999999999999999. Snapping
+# within this tolerance keeps a bound that is an integer on paper an integer.
+_CELLS_TOLERANCE: Final = 1e-9
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be used; the message lists every problem, one per line.
+
+    Attributes:
+        problems: one line per problem, each ``"<file>: <field> = <value>: <what is allowed>"``.
+    """
+
+    def __init__(self, problems: Sequence[str]) -> None:
+        self.problems: tuple[str, ...] = tuple(problems)
+        super().__init__("\n".join(self.problems))
+
+
+# --- the scenario's tables ---------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class WorldSpec:
+    """``[world]``: ``bounds_m = (xmin, ymin, xmax, ymax)``."""
+
+    bounds_m: tuple[float, float, float, float]
+
+    def contains(self, point_m: Vec2) -> bool:
+        """Whether a point lies inside the bounds (edges included)."""
+        xmin, ymin, xmax, ymax = self.bounds_m
+        return xmin <= point_m[0] <= xmax and ymin <= point_m[1] <= ymax
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class BoxObstacle:
+    """A static rectangle of ``size_m = (width along its x, height along its y)``,
+    rotated by ``yaw_rad`` about ``center_m``."""
+
+    name: str
+    center_m: Vec2
+    size_m: Vec2
+    yaw_rad: float = 0.0
+
+    def vertices_m(self) -> tuple[Vec2, ...]:
+        """The four corners, counter-clockwise, in the world frame."""
+        c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+        hw, hh = self.size_m[0] / 2.0, self.size_m[1] / 2.0
+        corners = ((-hw, -hh), (hw, -hh), (hw, hh), (-hw, hh))
+        return tuple(
+            (self.center_m[0] + c * x - s * y, self.center_m[1] + s * x + c * y) for x, y in corners
+        )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PolygonObstacle:
+    """A static simple polygon; ``vertices_m`` counter-clockwise (normalised on load)."""
+
+    name: str
+    vertices_m: tuple[Vec2, ...]
+
+
+StaticObstacle: TypeAlias = BoxObstacle | PolygonObstacle
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class MovingObstacle:
+    """A disc or an axis-aligned box moving at constant velocity or along a path.
+
+    Exactly one of the two motions is set: ``velocity_mps`` (constant velocity
+    forever), or ``waypoints_m`` with ``speeds_mps`` (``start_m`` then each
+    waypoint in turn, ``speeds_mps[i]`` on the segment ending at
+    ``waypoints_m[i]``; the obstacle stops at the last waypoint). Before
+    ``start_time_s`` the obstacle waits at its start, still an obstacle.
+    ``start_jitter_m`` is the half-width of a seeded uniform shift of the start
+    along the direction of motion (the world draws it).
+    """
+
+    name: str
+    shape: Literal["disc", "box"]
+    radius_m: float | None
+    size_m: Vec2 | None
+    start_time_s: float
+    start_m: Vec2
+    velocity_mps: Vec2 | None
+    waypoints_m: tuple[Vec2, ...] = ()
+    speeds_mps: tuple[float, ...] = ()
+    start_jitter_m: float = 0.0
+
+    @property
+    def follows_path(self) -> bool:
+        return self.velocity_mps is None
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RobotSpec:
+    """``[robot]``: a holonomic disc with per-axis velocity and acceleration limits."""
+
+    radius_m: float
+    start_m: Vec2
+    start_velocity_mps: Vec2
+    velocity_min_mps: Vec2
+    velocity_max_mps: Vec2
+    accel_max_mps2: Vec2
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class GoalSpec:
+    """``[goal]``: reached when the robot's centre is within ``tolerance_m``."""
+
+    position_m: Vec2
+    tolerance_m: float
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SensorSpec:
+    """``[sensor]``: a laser range finder on the robot's centre."""
+
+    range_m: float
+    fov_rad: float
+    beams: int
+    range_noise_std_m: float
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class GridSpec:
+    """``[grid]``: the robot-centric grid (the time step comes from ``[planner]``)."""
+
+    size_cells: tuple[int, int]
+    cell_size_m: float
+    max_velocity_cells_per_step: int
+
+    def geometry(self, *, step_s: float) -> GridGeometry:
+        return GridGeometry(
+            size_cells=self.size_cells,
+            cell_size_m=self.cell_size_m,
+            step_s=step_s,
+            max_velocity_cells_per_step=self.max_velocity_cells_per_step,
+        )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PlannerSpec:
+    """``[planner]``: ``step_s`` is tau, ``horizon_steps`` T_pred (PAPER.md section 4)."""
+
+    step_s: float
+    horizon_steps: int
+    p_safe: float
+    footprint_margin_m: float
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class InputSpec:
+    """``[inputs]``: parameters of the oracle inputs."""
+
+    gaussian_sigma_cells_per_step: float
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RobotLimitsCells:
+    """The robot's limits on the integer grid, per axis ``(x, y)``.
+
+    Attributes:
+        min_cells_per_step: smallest integer velocity inside the bounds.
+        max_cells_per_step: largest integer velocity inside the bounds.
+        accel_cells_per_step2: largest integer velocity change per step, at least 1.
+    """
+
+    min_cells_per_step: tuple[int, int]
+    max_cells_per_step: tuple[int, int]
+    accel_cells_per_step2: tuple[int, int]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Scenario:
+    """A whole validated experiment. Build it with :func:`load_scenario` or
+    :func:`parse_scenario`; ``source`` names where it came from (for messages)."""
+
+    source: str
+    schema_version: int
+    name: str
+    description: str
+    input: InputMode
+    seed: int
+    max_steps: int
+    world: WorldSpec
+    static_obstacles: tuple[StaticObstacle, ...]
+    moving_obstacles: tuple[MovingObstacle, ...]
+    robot: RobotSpec
+    goal: GoalSpec
+    sensor: SensorSpec
+    grid: GridSpec
+    planner: PlannerSpec
+    inputs: InputSpec
+
+    @property
+    def geometry(self) -> GridGeometry:
+        """The grid geometry, with ``step_s`` from the planner."""
+        return self.grid.geometry(step_s=self.planner.step_s)
+
+    def velocity_limits_cells_per_step(self) -> RobotLimitsCells:
+        """The robot's velocity window and acceleration in cells/step.
+
+        The bounds become the extreme integers inside them (for bounds around
+        zero: ``floor(|v|)`` towards zero), so a grid velocity never breaks a
+        limit given in m/s; the acceleration is ``floor(a * tau**2 / q)``, at
+        least 1 so that the robot can always change its velocity.
+        """
+        g = self.geometry
+        r = self.robot
+        lo = tuple(_ceil_cells(g.mps_to_cells_per_step(v)) for v in r.velocity_min_mps)
+        hi = tuple(_floor_cells(g.mps_to_cells_per_step(v)) for v in r.velocity_max_mps)
+        acc = tuple(max(1, _floor_cells(g.mps2_to_cells_per_step2(a))) for a in r.accel_max_mps2)
+        return RobotLimitsCells(
+            min_cells_per_step=(lo[0], lo[1]),
+            max_cells_per_step=(hi[0], hi[1]),
+            accel_cells_per_step2=(acc[0], acc[1]),
+        )
+
+
+def _floor_cells(value: float) -> int:
+    return math.floor(value + _CELLS_TOLERANCE)
+
+
+def _ceil_cells(value: float) -> int:
+    return math.ceil(value - _CELLS_TOLERANCE)
+
+
+# --- reading fields, collecting problems -------------------------------------
+
+
+class _Unset:
+    """Marks a field that is absent, or required (no default)."""
+
+
+_UNSET: Final = _Unset()
+
+
+def _fmt(value: object) -> str:
+    """A value as TOML would write it, for messages."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, Mapping):
+        return "{" + ", ".join(f"{k} = {_fmt(v)}" for k, v in value.items()) + "}"
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_fmt(v) for v in value) + "]"
+    return repr(value)
+
+
+def _type_name(value: object) -> str:
+    if isinstance(value, bool):
+        return "a boolean"
+    if isinstance(value, int):
+        return "an integer"
+    if isinstance(value, float):
+        return "a float"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, Mapping):
+        return "a table"
+    if isinstance(value, list | tuple):
+        return "an array"
+    return type(value).__name__
+
+
+def _bound(value: float) -> str:
+    """A range bound as people write it: ``0`` rather than ``0.0``."""
+    if isinstance(value, float) and value.is_integer() and abs(value) < 1e15:
+        return str(int(value))
+    return repr(value)
+
+
+def _range_text(
+    *,
+    gt: float | None = None,
+    ge: float | None = None,
+    lt: float | None = None,
+    le: float | None = None,
+) -> str:
+    """What a range allows: ``"> 0"``, ``"in (0, 1)"``, ``"1"`` ..."""
+    lo = gt if gt is not None else ge
+    hi = lt if lt is not None else le
+    if lo is not None and hi is not None:
+        if lo == hi:
+            return _bound(lo)
+        left = "(" if gt is not None else "["
+        right = ")" if lt is not None else "]"
+        return f"in {left}{_bound(lo)}, {_bound(hi)}{right}"
+    if gt is not None:
+        return f"> {_bound(gt)}"
+    if ge is not None:
+        return f">= {_bound(ge)}"
+    if lt is not None:
+        return f"< {_bound(lt)}"
+    if le is not None:
+        return f"<= {_bound(le)}"
+    return "finite"
+
+
+def _in_range(
+    value: float,
+    *,
+    gt: float | None = None,
+    ge: float | None = None,
+    lt: float | None = None,
+    le: float | None = None,
+) -> bool:
+    return (
+        (gt is None or value > gt)
+        and (ge is None or value >= ge)
+        and (lt is None or value < lt)
+        and (le is None or value <= le)
+    )
+
+
+class _Problems:
+    def __init__(self, source: str) -> None:
+        self.source = source
+        self.lines: list[str] = []
+
+    def add(self, field: str, message: str, value: object = _UNSET) -> None:
+        if isinstance(value, _Unset):
+            self.lines.append(f"{self.source}: {field}: {message}")
+        else:
+            self.lines.append(f"{self.source}: {field} = {_fmt(value)}: {message}")
+
+
+class _Table:
+    """One TOML table being read: remembers the keys read, so the rest are unknown."""
+
+    def __init__(self, data: Mapping[str, object], *, path: str, problems: _Problems) -> None:
+        self._data = data
+        self._path = path
+        self.problems = problems
+        self._read: set[str] = set()
+
+    def field(self, key: str) -> str:
+        return f"{self._path}.{key}" if self._path else key
+
+    def has(self, key: str) -> bool:
+        return key in self._data
+
+    def raw(self, key: str) -> object:
+        return self._data.get(key)
+
+    def skip(self, *keys: str) -> None:
+        """Mark keys as known without reading them (another problem makes them moot)."""
+        self._read.update(keys)
+
+    def only_with(self, shape: str | None, owners: Mapping[str, str]) -> None:
+        """Refuse keys that belong to another shape than ``shape`` (``owners``: key -> shape)."""
+        for key, owner in owners.items():
+            if not self.has(key):
+                continue
+            self.skip(key)
+            if shape is not None and shape != owner:
+                self.problems.add(
+                    self.field(key), f'only allowed with shape = "{owner}"', self.raw(key)
+                )
+
+    def _get(self, key: str, *, required: bool, expected: str) -> object:
+        self._read.add(key)
+        if key in self._data:
+            return self._data[key]
+        if required:
+            self.problems.add(self.field(key), f"missing; expected {expected}")
+        return _UNSET
+
+    def _number(
+        self,
+        value: object,
+        field: str,
+        *,
+        gt: float | None = None,
+        ge: float | None = None,
+        lt: float | None = None,
+        le: float | None = None,
+    ) -> float | None:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            self.problems.add(field, f"must be a number, got {_type_name(value)}", value)
+            return None
+        number = float(value)
+        if not math.isfinite(number):
+            self.problems.add(field, "must be finite", value)
+            return None
+        if not _in_range(number, gt=gt, ge=ge, lt=lt, le=le):
+            self.problems.add(field, "must be " + _range_text(gt=gt, ge=ge, lt=lt, le=le), value)
+            return None
+        return number
+
+    def number(
+        self,
+        key: str,
+        *,
+        default: float | _Unset = _UNSET,
+        gt: float | None = None,
+        ge: float | None = None,
+        lt: float | None = None,
+        le: float | None = None,
+    ) -> float | None:
+        """A float (integers accepted, booleans not); ``None`` when invalid or missing."""
+        expected = "a number" + (
+            "" if (gt, ge, lt, le) == (None,) * 4 else " " + _range_text(gt=gt, ge=ge, lt=lt, le=le)
+        )
+        value = self._get(key, required=isinstance(default, _Unset), expected=expected)
+        if isinstance(value, _Unset):
+            return None if isinstance(default, _Unset) else default
+        return self._number(value, self.field(key), gt=gt, ge=ge, lt=lt, le=le)
+
+    def integer(self, key: str, *, ge: int | None = None, le: int | None = None) -> int | None:
+        expected = "an integer" + (
+            "" if ge is None and le is None else " " + _range_text(ge=ge, le=le)
+        )
+        value = self._get(key, required=True, expected=expected)
+        if isinstance(value, _Unset):
+            return None
+        return self._integer(value, self.field(key), ge=ge, le=le)
+
+    def _integer(
+        self, value: object, field: str, *, ge: int | None = None, le: int | None = None
+    ) -> int | None:
+        if isinstance(value, bool) or not isinstance(value, int):
+            self.problems.add(field, f"must be an integer, got {_type_name(value)}", value)
+            return None
+        if not _in_range(value, ge=ge, le=le):
+            self.problems.add(field, "must be " + _range_text(ge=ge, le=le), value)
+            return None
+        return value
+
+    def string(
+        self, key: str, *, default: str | _Unset = _UNSET, nonempty: bool = True
+    ) -> str | None:
+        value = self._get(key, required=isinstance(default, _Unset), expected="a string")
+        if isinstance(value, _Unset):
+            return None if isinstance(default, _Unset) else default
+        if not isinstance(value, str):
+            self.problems.add(self.field(key), f"must be a string, got {_type_name(value)}", value)
+            return None
+        if nonempty and not value.strip():
+            self.problems.add(self.field(key), "must be a non-empty string", value)
+            return None
+        return value
+
+    def choice(self, key: str, choices: Sequence[str]) -> str | None:
+        allowed = "one of " + ", ".join(_fmt(c) for c in choices)
+        value = self._get(key, required=True, expected=allowed)
+        if isinstance(value, _Unset):
+            return None
+        if not isinstance(value, str) or value not in choices:
+            self.problems.add(self.field(key), f"must be {allowed}", value)
+            return None
+        return value
+
+    def _array(
+        self, value: object, field: str, *, length: int | None, what: str
+    ) -> list[object] | None:
+        if not isinstance(value, list | tuple):
+            sized = what if length is None else f"{length} {what}"
+            self.problems.add(field, f"must be an array of {sized}, got {_type_name(value)}", value)
+            return None
+        if length is not None and len(value) != length:
+            self.problems.add(
+                field, f"must be an array of {length} {what}, got {len(value)}", value
+            )
+            return None
+        return list(value)
+
+    def numbers(
+        self,
+        key: str,
+        *,
+        length: int | None,
+        default: tuple[float, ...] | _Unset = _UNSET,
+        gt: float | None = None,
+        ge: float | None = None,
+    ) -> tuple[float, ...] | None:
+        """An array of numbers (of ``length`` when given), each checked against the range."""
+        what = "numbers" if length is None else f"{length} numbers"
+        value = self._get(key, required=isinstance(default, _Unset), expected=f"an array of {what}")
+        if isinstance(value, _Unset):
+            return None if isinstance(default, _Unset) else default
+        return self._numbers(value, self.field(key), length=length, gt=gt, ge=ge)
+
+    def _numbers(
+        self,
+        value: object,
+        field: str,
+        *,
+        length: int | None,
+        gt: float | None = None,
+        ge: float | None = None,
+    ) -> tuple[float, ...] | None:
+        items = self._array(value, field, length=length, what="numbers")
+        if items is None:
+            return None
+        out = [self._number(v, f"{field}[{i}]", gt=gt, ge=ge) for i, v in enumerate(items)]
+        if any(v is None for v in out):
+            return None
+        return tuple(cast(list[float], out))
+
+    def vec2(
+        self,
+        key: str,
+        *,
+        default: Vec2 | _Unset = _UNSET,
+        gt: float | None = None,
+        ge: float | None = None,
+    ) -> Vec2 | None:
+        values = self.numbers(key, length=2, default=default, gt=gt, ge=ge)
+        return None if values is None else (values[0], values[1])
+
+    def int_pair(self, key: str, *, ge: int, le: int) -> tuple[int, int] | None:
+        value = self._get(key, required=True, expected="an array of 2 integers")
+        if isinstance(value, _Unset):
+            return None
+        field = self.field(key)
+        items = self._array(value, field, length=2, what="integers")
+        if items is None:
+            return None
+        out = [self._integer(v, f"{field}[{i}]", ge=ge, le=le) for i, v in enumerate(items)]
+        if out[0] is None or out[1] is None:
+            return None
+        return out[0], out[1]
+
+    def points(self, key: str, *, min_count: int) -> tuple[Vec2, ...] | None:
+        """An array of ``[x, y]`` points, at least ``min_count`` of them."""
+        value = self._get(key, required=True, expected="an array of [x, y] points")
+        if isinstance(value, _Unset):
+            return None
+        field = self.field(key)
+        items = self._array(value, field, length=None, what="[x, y] points")
+        if items is None:
+            return None
+        if len(items) < min_count:
+            self.problems.add(field, f"must hold at least {min_count} [x, y] points", value)
+            return None
+        points = [self._numbers(v, f"{field}[{i}]", length=2) for i, v in enumerate(items)]
+        if any(p is None for p in points):
+            return None
+        return tuple((p[0], p[1]) for p in cast(list[tuple[float, ...]], points))
+
+    def table(self, key: str) -> _Table | None:
+        value = self._get(key, required=True, expected=f"a [{self.field(key)}] table")
+        if isinstance(value, _Unset):
+            return None
+        if not isinstance(value, Mapping):
+            self.problems.add(self.field(key), f"must be a table, got {_type_name(value)}", value)
+            return None
+        return _Table(
+            cast(Mapping[str, object], value), path=self.field(key), problems=self.problems
+        )
+
+    def tables(self, key: str) -> list[_Table]:
+        """An optional array of tables (``[[key]]``); absent means empty."""
+        value = self._get(key, required=False, expected="")
+        if isinstance(value, _Unset):
+            return []
+        field = self.field(key)
+        if not isinstance(value, list | tuple):
+            self.problems.add(field, f"must be an array of tables, got {_type_name(value)}", value)
+            return []
+        out = []
+        for i, item in enumerate(value):
+            if isinstance(item, Mapping):
+                out.append(
+                    _Table(
+                        cast(Mapping[str, object], item),
+                        path=f"{field}[{i}]",
+                        problems=self.problems,
+                    )
+                )
+            else:
+                self.problems.add(f"{field}[{i}]", f"must be a table, got {_type_name(item)}", item)
+        return out
+
+    def finish(self, *, known: Sequence[str] = ()) -> None:
+        """Report every key that no reader asked for.
+
+        ``known`` adds keys to the list shown as allowed (keys of another shape
+        or motion that this table did not read).
+        """
+        allowed = ", ".join(sorted(self._read.union(known)))
+        for key in self._data:
+            if key not in self._read:
+                self.problems.add(
+                    self.field(key), f"unknown key; allowed keys here: {allowed}", self._data[key]
+                )
+
+
+# --- sections -----------------------------------------------------------------
+
+
+def _parse_world(t: _Table | None) -> WorldSpec | None:
+    if t is None:
+        return None
+    bounds = t.numbers("bounds_m", length=4)
+    t.finish()
+    if bounds is None:
+        return None
+    xmin, ymin, xmax, ymax = bounds
+    if not (xmin < xmax and ymin < ymax):
+        t.problems.add(
+            t.field("bounds_m"),
+            "must be [xmin, ymin, xmax, ymax] with xmin < xmax and ymin < ymax",
+            list(bounds),
+        )
+        return None
+    return WorldSpec(bounds_m=(xmin, ymin, xmax, ymax))
+
+
+def _orientation(a: Vec2, b: Vec2, c: Vec2) -> float:
+    return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+
+
+def _segments_touch(first: tuple[Vec2, Vec2], second: tuple[Vec2, Vec2]) -> bool:
+    """Whether two closed segments share a point."""
+    (a, b), (c, d) = first, second
+
+    def on_segment(p: Vec2, q: Vec2, r: Vec2) -> bool:
+        return min(p[0], q[0]) <= r[0] <= max(p[0], q[0]) and min(p[1], q[1]) <= r[1] <= max(
+            p[1], q[1]
+        )
+
+    o1, o2 = _orientation(a, b, c), _orientation(a, b, d)
+    o3, o4 = _orientation(c, d, a), _orientation(c, d, b)
+    if ((o1 > 0 > o2) or (o1 < 0 < o2)) and ((o3 > 0 > o4) or (o3 < 0 < o4)):
+        return True
+    return (
+        (o1 == 0 and on_segment(a, b, c))
+        or (o2 == 0 and on_segment(a, b, d))
+        or (o3 == 0 and on_segment(c, d, a))
+        or (o4 == 0 and on_segment(c, d, b))
+    )
+
+
+def _polygon_problem(vertices: Sequence[Vec2]) -> str | None:
+    """Why a vertex list is not a simple polygon of positive area, or ``None``."""
+    n = len(vertices)
+    for i in range(n):
+        if vertices[i] == vertices[(i + 1) % n]:
+            return f"must not repeat a vertex (vertices {i} and {(i + 1) % n})"
+    for i in range(n):
+        for j in range(i + 1, n):
+            if j == i + 1 or (i == 0 and j == n - 1):
+                continue  # adjacent edges share a vertex by construction
+            a, b = vertices[i], vertices[(i + 1) % n]
+            c, d = vertices[j], vertices[(j + 1) % n]
+            if _segments_touch((a, b), (c, d)):
+                return f"must be a simple polygon (edges {i} and {j} cross)"
+    if abs(_signed_area(vertices)) <= 0.0:
+        return "must enclose a positive area"
+    return None
+
+
+def _signed_area(vertices: Sequence[Vec2]) -> float:
+    n = len(vertices)
+    return 0.5 * sum(
+        vertices[i][0] * vertices[(i + 1) % n][1] - vertices[(i + 1) % n][0] * vertices[i][1]
+        for i in range(n)
+    )
+
+
+def _parse_static(t: _Table, index: int) -> StaticObstacle | None:
+    name = t.string("name", default=f"static_{index}")
+    shape = t.choice("shape", ("box", "polygon"))
+    result: StaticObstacle | None = None
+    if shape == "box":
+        center = t.vec2("center_m")
+        size = t.vec2("size_m", gt=0.0)
+        yaw = t.number("yaw_rad", default=0.0)
+        if name is not None and center is not None and size is not None and yaw is not None:
+            result = BoxObstacle(name=name, center_m=center, size_m=size, yaw_rad=yaw)
+    elif shape == "polygon":
+        vertices = t.points("vertices_m", min_count=3)
+        if vertices is not None:
+            problem = _polygon_problem(vertices)
+            if problem is not None:
+                t.problems.add(t.field("vertices_m"), problem, [list(v) for v in vertices])
+                vertices = None
+            elif _signed_area(vertices) < 0.0:
+                vertices = vertices[::-1]
+        if name is not None and vertices is not None:
+            result = PolygonObstacle(name=name, vertices_m=vertices)
+    t.only_with(
+        shape,
+        {"center_m": "box", "size_m": "box", "yaw_rad": "box", "vertices_m": "polygon"},
+    )
+    t.finish(known=("center_m", "size_m", "yaw_rad", "vertices_m"))
+    return result
+
+
+def _parse_moving(t: _Table) -> MovingObstacle | None:
+    name = t.string("name")
+    shape = t.choice("shape", ("disc", "box"))
+    radius: float | None = None
+    size: Vec2 | None = None
+    shape_ok = False
+    if shape == "disc":
+        radius = t.number("radius_m", gt=0.0)
+        shape_ok = radius is not None
+    elif shape == "box":
+        size = t.vec2("size_m", gt=0.0)
+        shape_ok = size is not None
+    t.only_with(shape, {"radius_m": "disc", "size_m": "box"})
+    start_time = t.number("start_time_s", default=0.0, ge=0.0)
+    start = t.vec2("start_m")
+    jitter = t.number("start_jitter_m", default=0.0, ge=0.0)
+    velocity: Vec2 | None = None
+    waypoints: tuple[Vec2, ...] | None = ()
+    speeds: tuple[float, ...] | None = ()
+    motion_ok = True
+    has_velocity = t.has("velocity_mps")
+    has_path = t.has("waypoints_m") or t.has("speeds_mps")
+    if has_velocity and has_path:
+        t.problems.add(
+            t.field("velocity_mps"),
+            "give either velocity_mps or waypoints_m with speeds_mps, not both",
+            t.raw("velocity_mps"),
+        )
+        t.skip("velocity_mps", "waypoints_m", "speeds_mps")
+        motion_ok = False
+    elif has_path:
+        waypoints = t.points("waypoints_m", min_count=1)
+        speeds = t.numbers("speeds_mps", length=None, gt=0.0)
+        if waypoints is not None and speeds is not None:
+            if len(speeds) != len(waypoints):
+                t.problems.add(
+                    t.field("speeds_mps"),
+                    f"must hold one speed per segment ({len(waypoints)}, as waypoints_m)",
+                    list(speeds),
+                )
+                motion_ok = False
+            elif start is not None:
+                path = (start, *waypoints)
+                for i in range(len(waypoints)):
+                    if path[i] == path[i + 1]:
+                        t.problems.add(
+                            t.field(f"waypoints_m[{i}]"),
+                            "must differ from the point before it (zero-length segment)",
+                            list(waypoints[i]),
+                        )
+                        motion_ok = False
+        motion_ok = motion_ok and waypoints is not None and speeds is not None
+    else:
+        velocity = t.vec2("velocity_mps")
+        motion_ok = velocity is not None
+    t.finish(known=("radius_m", "size_m", "velocity_mps", "waypoints_m", "speeds_mps"))
+    if (
+        name is None
+        or shape is None
+        or not shape_ok
+        or start_time is None
+        or start is None
+        or jitter is None
+        or not motion_ok
+        or waypoints is None
+        or speeds is None
+    ):
+        return None
+    return MovingObstacle(
+        name=name,
+        shape=cast(Literal["disc", "box"], shape),
+        radius_m=radius,
+        size_m=size,
+        start_time_s=start_time,
+        start_m=start,
+        velocity_mps=velocity,
+        waypoints_m=waypoints,
+        speeds_mps=speeds,
+        start_jitter_m=jitter,
+    )
+
+
+def _parse_robot(t: _Table | None) -> RobotSpec | None:
+    if t is None:
+        return None
+    radius = t.number("radius_m", gt=0.0)
+    start = t.vec2("start_m")
+    start_velocity = t.vec2("start_velocity_mps")
+    vmin = t.vec2("velocity_min_mps")
+    vmax = t.vec2("velocity_max_mps")
+    accel = t.vec2("accel_max_mps2", gt=0.0)
+    t.finish()
+    ok = True
+    if vmin is not None and vmax is not None:
+        for axis in (0, 1):
+            if vmin[axis] > vmax[axis]:
+                t.problems.add(
+                    t.field(f"velocity_min_mps[{axis}]"),
+                    f"must be <= velocity_max_mps[{axis}] = {_fmt(vmax[axis])}",
+                    vmin[axis],
+                )
+                ok = False
+        if ok and start_velocity is not None:
+            for axis in (0, 1):
+                if not vmin[axis] <= start_velocity[axis] <= vmax[axis]:
+                    t.problems.add(
+                        t.field(f"start_velocity_mps[{axis}]"),
+                        f"must be in [velocity_min_mps[{axis}], velocity_max_mps[{axis}]]"
+                        f" = [{_fmt(vmin[axis])}, {_fmt(vmax[axis])}]",
+                        start_velocity[axis],
+                    )
+                    ok = False
+    if (
+        not ok
+        or radius is None
+        or start is None
+        or start_velocity is None
+        or vmin is None
+        or vmax is None
+        or accel is None
+    ):
+        return None
+    return RobotSpec(
+        radius_m=radius,
+        start_m=start,
+        start_velocity_mps=start_velocity,
+        velocity_min_mps=vmin,
+        velocity_max_mps=vmax,
+        accel_max_mps2=accel,
+    )
+
+
+def _parse_goal(t: _Table | None) -> GoalSpec | None:
+    if t is None:
+        return None
+    position = t.vec2("position_m")
+    tolerance = t.number("tolerance_m", gt=0.0)
+    t.finish()
+    if position is None or tolerance is None:
+        return None
+    return GoalSpec(position_m=position, tolerance_m=tolerance)
+
+
+def _parse_sensor(t: _Table | None) -> SensorSpec | None:
+    if t is None:
+        return None
+    range_m = t.number("range_m", gt=0.0)
+    fov = t.number("fov_rad", gt=0.0, le=_TWO_PI)
+    beams = t.integer("beams", ge=1, le=_MAX_BEAMS)
+    noise = t.number("range_noise_std_m", ge=0.0)
+    t.finish()
+    if range_m is None or fov is None or beams is None or noise is None:
+        return None
+    return SensorSpec(range_m=range_m, fov_rad=fov, beams=beams, range_noise_std_m=noise)
+
+
+def _parse_grid(t: _Table | None) -> GridSpec | None:
+    if t is None:
+        return None
+    size = t.int_pair("size_cells", ge=_GRID_CELLS_RANGE[0], le=_GRID_CELLS_RANGE[1])
+    cell = t.number("cell_size_m", gt=0.0)
+    v = t.integer("max_velocity_cells_per_step", ge=1)
+    t.finish()
+    if size is None or cell is None or v is None:
+        return None
+    v_max = (min(size) - 1) // 2
+    if v > v_max:
+        t.problems.add(
+            t.field("max_velocity_cells_per_step"),
+            f"must be in [1, {v_max}] (2V + 1 <= the smaller of size_cells = {_fmt(list(size))})",
+            v,
+        )
+        return None
+    return GridSpec(size_cells=size, cell_size_m=cell, max_velocity_cells_per_step=v)
+
+
+def _parse_planner(t: _Table | None, *, cell_size_m: float | None) -> PlannerSpec | None:
+    if t is None:
+        return None
+    step = t.number("step_s", gt=0.0)
+    horizon = t.integer("horizon_steps", ge=1, le=_MAX_HORIZON_STEPS)
+    p_safe = t.number("p_safe", gt=0.0, lt=1.0)
+    # The default half cell covers the rasterisation error of a footprint drawn
+    # on cell centres.
+    default_margin: float | _Unset = _UNSET if cell_size_m is None else 0.5 * cell_size_m
+    if cell_size_m is None and not t.has("footprint_margin_m"):
+        margin: float | None = 0.0  # grid invalid: its own problem is reported already
+        t.skip("footprint_margin_m")
+    else:
+        margin = t.number("footprint_margin_m", default=default_margin, ge=0.0)
+    t.finish()
+    if step is None or horizon is None or p_safe is None or margin is None:
+        return None
+    return PlannerSpec(step_s=step, horizon_steps=horizon, p_safe=p_safe, footprint_margin_m=margin)
+
+
+def _parse_inputs(t: _Table | None) -> InputSpec | None:
+    if t is None:
+        return None
+    sigma = t.number("gaussian_sigma_cells_per_step", gt=0.0)
+    t.finish()
+    if sigma is None:
+        return None
+    return InputSpec(gaussian_sigma_cells_per_step=sigma)
+
+
+def _check_inside(problems: _Problems, world: WorldSpec, *, field: str, point_m: Vec2) -> None:
+    if not world.contains(point_m):
+        problems.add(
+            field, f"must lie inside world.bounds_m = {_fmt(list(world.bounds_m))}", list(point_m)
+        )
+
+
+# --- entry points -------------------------------------------------------------
+
+
+def parse_scenario(data: Mapping[str, object], *, source: str) -> Scenario:
+    """Validate a scenario table (as ``tomllib`` returns it).
+
+    Args:
+        data: the parsed TOML document.
+        source: where it came from (a file path), the first word of every message.
+
+    Raises:
+        ScenarioError: listing every problem found, one per line.
+    """
+    problems = _Problems(source)
+    root = _Table(data, path="", problems=problems)
+    schema_version = root.integer("schema_version", ge=SCHEMA_VERSION, le=SCHEMA_VERSION)
+    name = root.string("name")
+    description = root.string("description", default="", nonempty=False)
+    input_mode = root.choice("input", INPUT_MODES)
+    seed = root.integer("seed", ge=0)
+    max_steps = root.integer("max_steps", ge=1)
+    world = _parse_world(root.table("world"))
+    statics = [_parse_static(t, i) for i, t in enumerate(root.tables("static_obstacles"))]
+    movers = [_parse_moving(t) for t in root.tables("moving_obstacles")]
+    robot = _parse_robot(root.table("robot"))
+    goal = _parse_goal(root.table("goal"))
+    sensor = _parse_sensor(root.table("sensor"))
+    grid = _parse_grid(root.table("grid"))
+    planner = _parse_planner(
+        root.table("planner"), cell_size_m=None if grid is None else grid.cell_size_m
+    )
+    inputs = _parse_inputs(root.table("inputs"))
+    root.finish()
+
+    # Relations between tables, checked where both sides are valid.
+    names: dict[str, int] = {}
+    for i, mover in enumerate(movers):
+        if mover is None:
+            continue
+        if mover.name in names:
+            problems.add(
+                f"moving_obstacles[{i}].name",
+                f"must be unique (moving_obstacles[{names[mover.name]}] has it)",
+                mover.name,
+            )
+        names.setdefault(mover.name, i)
+    if world is not None:
+        if robot is not None:
+            _check_inside(problems, world, field="robot.start_m", point_m=robot.start_m)
+        if goal is not None:
+            _check_inside(problems, world, field="goal.position_m", point_m=goal.position_m)
+        for i, mover in enumerate(movers):
+            if mover is None:
+                continue
+            _check_inside(
+                problems, world, field=f"moving_obstacles[{i}].start_m", point_m=mover.start_m
+            )
+            for j, point in enumerate(mover.waypoints_m):
+                _check_inside(
+                    problems, world, field=f"moving_obstacles[{i}].waypoints_m[{j}]", point_m=point
+                )
+    if robot is not None and grid is not None and planner is not None:
+        # The planner works on integer velocities: each axis needs one inside the bounds.
+        geometry = grid.geometry(step_s=planner.step_s)
+        for axis in (0, 1):
+            lo = _ceil_cells(geometry.mps_to_cells_per_step(robot.velocity_min_mps[axis]))
+            hi = _floor_cells(geometry.mps_to_cells_per_step(robot.velocity_max_mps[axis]))
+            if lo > hi:
+                problems.add(
+                    f"robot.velocity_max_mps[{axis}]",
+                    f"the range [{_fmt(robot.velocity_min_mps[axis])}, "
+                    f"{_fmt(robot.velocity_max_mps[axis])}] m/s must hold a whole number of "
+                    f"cells per step ({_fmt(geometry.cells_per_step_to_mps(1.0))} m/s)",
+                    robot.velocity_max_mps[axis],
+                )
+
+    if problems.lines:
+        raise ScenarioError(problems.lines)
+    if (
+        schema_version is None
+        or name is None
+        or description is None
+        or input_mode is None
+        or seed is None
+        or max_steps is None
+        or world is None
+        or robot is None
+        or goal is None
+        or sensor is None
+        or grid is None
+        or planner is None
+        or inputs is None
+    ):
+        raise AssertionError("a section failed without reporting a problem")
+    static_obstacles = tuple(o for o in statics if o is not None)
+    moving_obstacles = tuple(o for o in movers if o is not None)
+    if len(static_obstacles) != len(statics) or len(moving_obstacles) != len(movers):
+        raise AssertionError("an obstacle failed without reporting a problem")
+    return Scenario(
+        source=source,
+        schema_version=schema_version,
+        name=name,
+        description=description,
+        input=cast(InputMode, input_mode),
+        seed=seed,
+        max_steps=max_steps,
+        world=world,
+        static_obstacles=static_obstacles,
+        moving_obstacles=moving_obstacles,
+        robot=robot,
+        goal=goal,
+        sensor=sensor,
+        grid=grid,
+        planner=planner,
+        inputs=inputs,
+    )
+
+
+def load_scenario(path_or_name: str | Path) -> Scenario:
+    """Load a scenario from a TOML file, or by name from ``deploy/scenarios/``.
+
+    A plain name (no ``/``, no ``.toml``) such as ``"crossroad"`` resolves to
+    ``deploy/scenarios/crossroad.toml``; anything else is a path.
+
+    Raises:
+        ScenarioError: the file is missing, is not valid TOML, or fails validation.
+    """
+    text = str(path_or_name)
+    if isinstance(path_or_name, Path) or "/" in text or "\\" in text or text.endswith(".toml"):
+        path = Path(path_or_name)
+    else:
+        path = SCENARIO_DIR / f"{text}.toml"
+    source = str(path)
+    try:
+        with path.open("rb") as f:
+            data = tomllib.load(f)
+    except FileNotFoundError:
+        known = sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+        raise ScenarioError(
+            [f"{source}: no such scenario file (shipped scenarios: {', '.join(known)})"]
+        ) from None
+    except OSError as e:
+        raise ScenarioError([f"{source}: cannot be read: {e.strerror or e}"]) from e
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError([f"{source}: not valid TOML: {e}"]) from e
+    return parse_scenario(data, source=source)
+
+
+def _vec(v: Sequence[float]) -> list[float]:
+    return [float(x) for x in v]
+
+
+def scenario_to_dict(scenario: Scenario) -> dict[str, object]:
+    """The scenario as a TOML-shaped table; ``parse_scenario`` of it gives it back.
+
+    Defaults are written out (e.g. the resolved ``footprint_margin_m``).
+    """
+    statics: list[dict[str, object]] = []
+    for o in scenario.static_obstacles:
+        if isinstance(o, BoxObstacle):
+            statics.append(
+                {
+                    "name": o.name,
+                    "shape": "box",
+                    "center_m": _vec(o.center_m),
+                    "size_m": _vec(o.size_m),
+                    "yaw_rad": o.yaw_rad,
+                }
+            )
+        else:
+            statics.append(
+                {"name": o.name, "shape": "polygon", "vertices_m": [_vec(v) for v in o.vertices_m]}
+            )
+    movers: list[dict[str, object]] = []
+    for m in scenario.moving_obstacles:
+        d: dict[str, object] = {"name": m.name, "shape": m.shape}
+        if m.radius_m is not None:
+            d["radius_m"] = m.radius_m
+        if m.size_m is not None:
+            d["size_m"] = _vec(m.size_m)
+        d["start_time_s"] = m.start_time_s
+        d["start_m"] = _vec(m.start_m)
+        if m.velocity_mps is not None:
+            d["velocity_mps"] = _vec(m.velocity_mps)
+        else:
+            d["waypoints_m"] = [_vec(p) for p in m.waypoints_m]
+            d["speeds_mps"] = list(m.speeds_mps)
+        d["start_jitter_m"] = m.start_jitter_m
+        movers.append(d)
+    r = scenario.robot
+    return {
+        "schema_version": scenario.schema_version,
+        "name": scenario.name,
+        "description": scenario.description,
+        "input": scenario.input,
+        "seed": scenario.seed,
+        "max_steps": scenario.max_steps,
+        "world": {"bounds_m": _vec(scenario.world.bounds_m)},
+        "static_obstacles": statics,
+        "moving_obstacles": movers,
+        "robot": {
+            "radius_m": r.radius_m,
+            "start_m": _vec(r.start_m),
+            "start_velocity_mps": _vec(r.start_velocity_mps),
+            "velocity_min_mps": _vec(r.velocity_min_mps),
+            "velocity_max_mps": _vec(r.velocity_max_mps),
+            "accel_max_mps2": _vec(r.accel_max_mps2),
+        },
+        "goal": {
+            "position_m": _vec(scenario.goal.position_m),
+            "tolerance_m": scenario.goal.tolerance_m,
+        },
+        "sensor": {
+            "range_m": scenario.sensor.range_m,
+            "fov_rad": scenario.sensor.fov_rad,
+            "beams": scenario.sensor.beams,
+            "range_noise_std_m": scenario.sensor.range_noise_std_m,
+        },
+        "grid": {
+            "size_cells": list(scenario.grid.size_cells),
+            "cell_size_m": scenario.grid.cell_size_m,
+            "max_velocity_cells_per_step": scenario.grid.max_velocity_cells_per_step,
+        },
+        "planner": {
+            "step_s": scenario.planner.step_s,
+            "horizon_steps": scenario.planner.horizon_steps,
+            "p_safe": scenario.planner.p_safe,
+            "footprint_margin_m": scenario.planner.footprint_margin_m,
+        },
+        "inputs": {
+            "gaussian_sigma_cells_per_step": scenario.inputs.gaussian_sigma_cells_per_step,
+        },
+    }
+
+
+def with_overrides(
+    scenario: Scenario,
+    *,
+    input: str | None = None,
+    sensor_range_m: float | None = None,
+    seed: int | None = None,
+) -> Scenario:
+    """A copy with command-line overrides applied, validated like a file.
+
+    ``None`` leaves a field as it is. Problems name the source with
+    ``" (overrides)"`` appended.
+
+    Raises:
+        ScenarioError: an override is out of range or of the wrong type.
+    """
+    data = scenario_to_dict(scenario)
+    if input is not None:
+        data["input"] = input
+    if seed is not None:
+        data["seed"] = seed
+    if sensor_range_m is not None:
+        sensor = dict(cast(Mapping[str, object], data["sensor"]))
+        sensor["range_m"] = sensor_range_m
+        data["sensor"] = sensor
+    result = parse_scenario(data, source=f"{scenario.source} (overrides)")
+    # Keep the original source: the overrides are validated, the file is the origin.
+    return replace(result, source=scenario.source)
