@@ -1,0 +1,838 @@
+"""Message contracts of the distributed stack, and their msgpack codec.
+
+Every message is a frozen dataclass with ``seq`` (>= 0, per publisher, +1 per
+message, so gaps are counted) and ``stamp_ns`` (>= 0, when the data it
+carries was true, in the publisher's clock). Fields mirror ROS 2 so that a
+ROS bridge later is a codec, not a redesign; units are in the names.
+
+Frames: the stack's world frame is the odometry frame (``"odom"``). The grid
+is world-aligned (see :mod:`shared.geometry`), so velocities the planner and
+supervisor exchange (:class:`Proposal`, :class:`Twist` on ``cmd_vel``) are in
+the odometry frame too: the robot is holonomic. :class:`Twist` says its frame
+in ``frame_id`` (as a ROS ``TwistStamped``), so a bridge to a ROS base that
+wants ``base_link`` rotates by the odometry yaw. :class:`Odometry` keeps ROS's
+meaning: pose in ``frame_id``, twist in ``child_frame_id`` (the body).
+
+Wire format (see :mod:`shared.codec`): one msgpack map,
+``{"type": <type tag>, "schema_version": <int>, <field>: <value>, ...}`` with
+exactly the dataclass's fields; arrays as ``{"dtype", "shape", "data"}`` raw
+bytes. :func:`decode` is strict and raises :class:`CodecError` only, for any
+input bytes; its message names the type and field at fault.
+
+The velocity histograms of a :class:`GridMsg` travel as one byte per bin,
+log-quantised per cell (see :func:`quantise_velocity_pdf`): at 128 x 128
+cells x 81 bins a grid message weighs about 1.36 MiB (vs 5.2 MiB as float32,
+2.6 MiB as float16), and every bin comes back within
+:func:`velocity_pdf_error_bound` (4.5 % relative + 1e-4 absolute at 81 bins).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from types import MappingProxyType
+from typing import TYPE_CHECKING, Any, ClassVar, Literal, TypeVar, overload
+
+import numpy as np
+import numpy.typing as npt
+
+from shared.codec import (
+    ArrayField,
+    BoolField,
+    CodecError,
+    Field,
+    FloatField,
+    FloatTupleField,
+    GeometryField,
+    IntField,
+    IntTupleField,
+    OptionalArrayField,
+    StrField,
+    pack_map,
+    unpack_map,
+)
+from shared.geometry import GridGeometry
+
+if TYPE_CHECKING:
+    from shared.grid import DynamicGrid
+
+__all__ = [
+    "MAX_PAYLOAD_BYTES",
+    "MESSAGE_TYPES",
+    "SUPERVISOR_STATES",
+    "CodecError",
+    "EStop",
+    "GridMsg",
+    "GroundTruth",
+    "LaserScan",
+    "Message",
+    "MessageBase",
+    "Odometry",
+    "Proposal",
+    "SupervisorState",
+    "SupervisorStateName",
+    "Twist",
+    "decode",
+    "decode_any",
+    "dequantise_velocity_pdf",
+    "encode",
+    "quantise_velocity_pdf",
+    "quaternion_from_yaw",
+    "velocity_pdf_error_bound",
+    "yaw_from_quaternion",
+]
+
+_MIB = 1 << 20
+_DEFAULT_LIMIT_BYTES = 1 * _MIB
+MAX_SCAN_BEAMS = 8192
+MAX_OBSTACLES = 4096
+# Labels travel as int16, so the robot's label K + 1 must fit.
+MAX_GRID_OBJECTS = 2**15 - 2
+# Beam count and angles must agree to this many beams (float32 angles from a
+# ROS driver are off by ~1e-4 beams over a full turn; float64 by far less).
+_BEAM_COUNT_TOLERANCE = 0.01
+_ANGLE_LIMIT_RAD = 2.0 * math.pi
+_QUATERNION_NORM_TOLERANCE = 1e-3
+
+_HEADER: dict[str, Field] = {"seq": IntField(lo=0), "stamp_ns": IntField(lo=0)}
+
+
+def _spec(**body: Field) -> Mapping[str, Field]:
+    return MappingProxyType({**_HEADER, **body})
+
+
+# eq=False: the generated __eq__ compares arrays with `==`, which is ambiguous
+# for numpy; MessageBase.__eq__ compares them element-wise instead.
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class MessageBase:
+    """Fields and checks every message shares.
+
+    Class constants of each message type: ``type_tag`` (the wire's ``"type"``),
+    ``schema_version`` (bumped on any wire change; decode refuses others) and
+    ``max_payload_bytes`` (checked before unpacking).
+    """
+
+    type_tag: ClassVar[str] = ""
+    schema_version: ClassVar[int] = 1
+    max_payload_bytes: ClassVar[int] = _DEFAULT_LIMIT_BYTES
+    wire_fields: ClassVar[Mapping[str, Field]] = MappingProxyType(_HEADER)
+
+    seq: int
+    stamp_ns: int
+
+    def __post_init__(self) -> None:
+        cls = type(self)
+        for name, spec in cls.wire_fields.items():
+            value = getattr(self, name)
+            checked = spec.check(value, name=f"{cls.type_tag}.{name}")
+            if checked is not value:
+                object.__setattr__(self, name, checked)
+        self._check_consistency()
+
+    def _check_consistency(self) -> None:
+        """Rules across fields; every field is already valid on its own."""
+
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        for f in fields(self):
+            a, b = getattr(self, f.name), getattr(other, f.name)
+            if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+                if not (
+                    isinstance(a, np.ndarray)
+                    and isinstance(b, np.ndarray)
+                    and a.dtype == b.dtype
+                    and np.array_equal(a, b)
+                ):
+                    return False
+            elif a != b:
+                return False
+        return True
+
+    __hash__ = None  # type: ignore[assignment]  # messages hold arrays: not hashable
+
+
+# --- sensors -----------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class LaserScan(MessageBase):
+    """One planar laser scan (``sensor_msgs/LaserScan``), in the sensor frame.
+
+    Beam ``i`` points at ``angle_min_rad + i * angle_increment_rad``; there are
+    ``B = round((angle_max_rad - angle_min_rad) / angle_increment_rad) + 1``
+    beams, ``1 <= B <= 8192``.
+
+    Attributes:
+        ranges_m: ``(ndarray[B], float32)``; ``+inf`` means no return within
+            range; NaN and negative values are refused. As in ROS, values
+            outside ``[range_min_m, range_max_m]`` are to be discarded by the
+            reader.
+        intensities: ``(ndarray[B] or ndarray[0], float32)``, finite.
+    """
+
+    type_tag: ClassVar[str] = "LaserScan"
+    wire_fields: ClassVar[Mapping[str, Field]] = _spec(
+        frame_id=StrField(),
+        angle_min_rad=FloatField(lo=-_ANGLE_LIMIT_RAD, hi=_ANGLE_LIMIT_RAD),
+        angle_max_rad=FloatField(lo=-_ANGLE_LIMIT_RAD, hi=_ANGLE_LIMIT_RAD),
+        angle_increment_rad=FloatField(lo=-_ANGLE_LIMIT_RAD, hi=_ANGLE_LIMIT_RAD),
+        time_increment_s=FloatField(lo=0.0),
+        scan_time_s=FloatField(lo=0.0),
+        range_min_m=FloatField(lo=0.0),
+        range_max_m=FloatField(lo=0.0),
+        ranges_m=ArrayField(dtype="<f4", ndim=1, allow_pos_inf=True, lo=0.0),
+        intensities=ArrayField(dtype="<f4", ndim=1),
+    )
+
+    frame_id: str
+    angle_min_rad: float
+    angle_max_rad: float
+    angle_increment_rad: float
+    time_increment_s: float
+    scan_time_s: float
+    range_min_m: float
+    range_max_m: float
+    ranges_m: npt.NDArray[np.float32]
+    intensities: npt.NDArray[np.float32]
+
+    def _check_consistency(self) -> None:
+        beams = self.ranges_m.shape[0]
+        if not 1 <= beams <= MAX_SCAN_BEAMS:
+            raise ValueError(f"LaserScan.ranges_m: {beams} beams, expected 1..{MAX_SCAN_BEAMS}")
+        if self.intensities.shape[0] not in {0, beams}:
+            raise ValueError(
+                f"LaserScan.intensities: {self.intensities.shape[0]} values for {beams} beams "
+                "(expected 0 or one per beam)"
+            )
+        if self.range_max_m <= self.range_min_m:
+            raise ValueError(
+                f"LaserScan.range_max_m: {self.range_max_m} not above range_min_m "
+                f"{self.range_min_m}"
+            )
+        span = self.angle_max_rad - self.angle_min_rad
+        if beams == 1:
+            if span != 0.0:
+                raise ValueError("LaserScan.angle_max_rad: one beam needs angle_max == angle_min")
+            return
+        if self.angle_increment_rad == 0.0:
+            raise ValueError("LaserScan.angle_increment_rad: zero with more than one beam")
+        implied = span / self.angle_increment_rad
+        if abs(implied - (beams - 1)) > _BEAM_COUNT_TOLERANCE:
+            raise ValueError(
+                f"LaserScan.ranges_m: {beams} beams but the angles imply {implied + 1:.3f}"
+            )
+
+    def beam_angles_rad(self) -> npt.NDArray[np.float64]:
+        """Angle of every beam in the sensor frame, ``[B]`` float64."""
+        beams = self.ranges_m.shape[0]
+        return self.angle_min_rad + self.angle_increment_rad * np.arange(beams, dtype=np.float64)
+
+
+def quaternion_from_yaw(yaw_rad: float) -> tuple[float, float, float, float]:
+    """Unit quaternion ``(x, y, z, w)`` of a rotation by ``yaw_rad`` about z."""
+    half = 0.5 * yaw_rad
+    return (0.0, 0.0, math.sin(half), math.cos(half))
+
+
+def yaw_from_quaternion(q_xyzw: tuple[float, float, float, float]) -> float:
+    """Rotation about z (radians, in ``(-pi, pi]``) of a unit quaternion ``(x, y, z, w)``."""
+    x, y, z, w = q_xyzw
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+_COVARIANCE = OptionalArrayField(inner=ArrayField(dtype="<f8", ndim=1))
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class Odometry(MessageBase):
+    """Robot pose and velocity estimate (``nav_msgs/Odometry``).
+
+    Attributes:
+        frame_id: frame of the pose (``"odom"``).
+        child_frame_id: frame of the twist (the body, ``"base_link"``).
+        position_m: ``(x, y, z)`` in ``frame_id``.
+        orientation_xyzw: unit quaternion (norm within 1e-3 of 1).
+        linear_mps: ``(x, y, z)`` in ``child_frame_id``, as in ROS.
+        angular_radps: ``(x, y, z)`` in ``child_frame_id``.
+        pose_covariance: ``(ndarray[36], float64)`` row-major 6 x 6 over
+            (x, y, z, rot x, rot y, rot z), or None if not estimated.
+        twist_covariance: the same for the twist, or None.
+    """
+
+    type_tag: ClassVar[str] = "Odometry"
+    wire_fields: ClassVar[Mapping[str, Field]] = _spec(
+        frame_id=StrField(),
+        child_frame_id=StrField(),
+        position_m=FloatTupleField(length=3),
+        orientation_xyzw=FloatTupleField(length=4),
+        linear_mps=FloatTupleField(length=3),
+        angular_radps=FloatTupleField(length=3),
+        pose_covariance=_COVARIANCE,
+        twist_covariance=_COVARIANCE,
+    )
+
+    frame_id: str
+    child_frame_id: str
+    position_m: tuple[float, float, float]
+    orientation_xyzw: tuple[float, float, float, float]
+    linear_mps: tuple[float, float, float]
+    angular_radps: tuple[float, float, float]
+    pose_covariance: npt.NDArray[np.float64] | None = None
+    twist_covariance: npt.NDArray[np.float64] | None = None
+
+    def _check_consistency(self) -> None:
+        norm = math.sqrt(sum(c * c for c in self.orientation_xyzw))
+        if abs(norm - 1.0) > _QUATERNION_NORM_TOLERANCE:
+            raise ValueError(
+                f"Odometry.orientation_xyzw: norm {norm:.6f}, expected a unit quaternion"
+            )
+        for name in ("pose_covariance", "twist_covariance"):
+            cov = getattr(self, name)
+            if cov is not None and cov.shape != (36,):
+                raise ValueError(f"Odometry.{name}: shape {cov.shape}, expected (36,)")
+
+    @property
+    def yaw_rad(self) -> float:
+        """Heading about z in ``frame_id``."""
+        return yaw_from_quaternion(self.orientation_xyzw)
+
+    def planar_velocity_world_mps(self) -> tuple[float, float]:
+        """``(vx, vy)`` of the body in ``frame_id`` (the twist rotated by the yaw)."""
+        c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+        vx, vy = self.linear_mps[0], self.linear_mps[1]
+        return (c * vx - s * vy, s * vx + c * vy)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class GroundTruth(MessageBase):
+    """What the simulated world really is (simulator only; scoring and oracles).
+
+    Obstacles are discs.
+
+    Attributes:
+        robot_position_m, robot_velocity_mps: ``(x, y)`` in the odometry frame.
+        obstacle_positions_m: ``(ndarray[M, 2], float64)`` disc centres.
+        obstacle_velocities_mps: ``(ndarray[M, 2], float64)``.
+        obstacle_radii_m: ``(ndarray[M], float64)``, >= 0.
+        collision: the robot overlaps an obstacle now.
+        clearance_m: signed distance from the robot's boundary to the nearest
+            obstacle's (negative when overlapping; ``+inf`` with no obstacle).
+    """
+
+    type_tag: ClassVar[str] = "GroundTruth"
+    wire_fields: ClassVar[Mapping[str, Field]] = _spec(
+        robot_position_m=FloatTupleField(length=2),
+        robot_velocity_mps=FloatTupleField(length=2),
+        obstacle_positions_m=ArrayField(dtype="<f8", ndim=2),
+        obstacle_velocities_mps=ArrayField(dtype="<f8", ndim=2),
+        obstacle_radii_m=ArrayField(dtype="<f8", ndim=1, lo=0.0),
+        collision=BoolField(),
+        clearance_m=FloatField(allow_pos_inf=True),
+    )
+
+    robot_position_m: tuple[float, float]
+    robot_velocity_mps: tuple[float, float]
+    obstacle_positions_m: npt.NDArray[np.float64]
+    obstacle_velocities_mps: npt.NDArray[np.float64]
+    obstacle_radii_m: npt.NDArray[np.float64]
+    collision: bool
+    clearance_m: float
+
+    def _check_consistency(self) -> None:
+        m = self.obstacle_radii_m.shape[0]
+        if m > MAX_OBSTACLES:
+            raise ValueError(
+                f"GroundTruth.obstacle_radii_m: {m} obstacles, at most {MAX_OBSTACLES}"
+            )
+        for name in ("obstacle_positions_m", "obstacle_velocities_mps"):
+            shape = getattr(self, name).shape
+            if shape != (m, 2):
+                raise ValueError(f"GroundTruth.{name}: shape {shape}, expected ({m}, 2)")
+
+
+# --- perception: the dynamic grid ---------------------------------------------------
+
+# Velocity histograms, one byte per bin, per cell:
+#   code 255 is the cell's peak bin; code c in 1..255 stands for
+#   peak * exp((c - 255) * _PDF_LOG_STEP), spanning peak * [1e-4, 1];
+#   code 0 stands for "below 1e-4 of the peak" (sent as zero).
+# A log scale keeps the *relative* error of every bin bounded, which the PVO's
+# sums and products need: uniform (unknown) cells come back exact, and a floor
+# of small probabilities under a peak is not rounded away as it would be on a
+# linear byte scale.
+PDF_CODE_PEAK = 255
+PDF_MIN_RATIO = 1e-4
+_PDF_LOG_STEP = -math.log(PDF_MIN_RATIO) / (PDF_CODE_PEAK - 1)
+_PDF_LUT: npt.NDArray[np.float32] = np.concatenate(
+    [
+        np.zeros(1, dtype=np.float64),
+        np.exp((np.arange(1, PDF_CODE_PEAK + 1, dtype=np.float64) - PDF_CODE_PEAK) * _PDF_LOG_STEP),
+    ]
+).astype(np.float32)
+_PDF_LUT.flags.writeable = False
+
+
+def velocity_pdf_error_bound(num_bins: int) -> tuple[float, float]:
+    """``(rtol, atol)`` such that every dequantised bin ``p'`` of a pdf ``p`` has
+    ``|p' - p| <= atol + rtol * p``.
+
+    Derivation: a kept bin is off by at most ``step / 2`` in log before
+    renormalisation; renormalising over kept bins moves it by at most another
+    ``step / 2`` plus the mass of the dropped bins, at most
+    ``(num_bins - 1) * PDF_MIN_RATIO``. A dropped bin was below
+    ``PDF_MIN_RATIO`` (times a peak <= 1). 81 bins: about ``(0.0452, 1e-4)``.
+    """
+    dropped = (num_bins - 1) * PDF_MIN_RATIO
+    rtol = math.exp(_PDF_LOG_STEP) / (1.0 - dropped) - 1.0
+    return rtol, PDF_MIN_RATIO
+
+
+def quantise_velocity_pdf(velocity_pdf: npt.NDArray[np.floating[Any]]) -> npt.NDArray[np.uint8]:
+    """Log-quantise velocity histograms to one byte per bin (see module notes).
+
+    Args:
+        velocity_pdf: ``(ndarray[N, X, Y], float32)``, finite, >= 0, each cell
+            with a positive bin (any positive scale: only ratios are kept).
+
+    Returns:
+        ``(ndarray[N, X, Y], uint8)``, every cell's peak at code 255.
+    """
+    pdf = np.asarray(velocity_pdf, dtype=np.float32)
+    if pdf.ndim != 3:
+        raise ValueError(f"velocity_pdf: expected [N, X, Y], got shape {pdf.shape}")
+    # min() propagates NaN, so one pass refuses NaN and negatives; +inf would
+    # be a cell's peak, checked on the small [X, Y] array.
+    if pdf.size == 0 or not pdf.min() >= 0.0:
+        raise ValueError("velocity_pdf: values must be >= 0 and not NaN")
+    peak = pdf.max(axis=0)  # [X, Y]
+    if not (np.isfinite(peak) & (peak > 0.0)).all():
+        raise ValueError("velocity_pdf: every cell needs a finite, positive peak bin")
+    with np.errstate(divide="ignore"):
+        level = np.log(pdf)  # [N, X, Y]; -inf for empty bins
+    level -= np.log(peak)
+    level *= np.float32(1.0 / _PDF_LOG_STEP)
+    # Truncating x + 255.5 rounds to the nearest code; anything below code 1
+    # (including -inf) becomes 0.
+    level += np.float32(PDF_CODE_PEAK + 0.5)
+    np.maximum(level, 0.0, out=level)
+    return level.astype(np.uint8)
+
+
+def dequantise_velocity_pdf(code: npt.NDArray[np.uint8]) -> npt.NDArray[np.float32]:
+    """Histograms from :func:`quantise_velocity_pdf` codes, summing to 1 per cell.
+
+    Args:
+        code: ``(ndarray[N, X, Y], uint8)`` with a code 255 in every cell.
+
+    Returns:
+        ``(ndarray[N, X, Y], float32)``.
+    """
+    pdf = np.take(_PDF_LUT, code)  # [N, X, Y]
+    pdf /= pdf.sum(axis=0, keepdims=True)
+    return pdf
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class GridMsg(MessageBase):
+    """The dynamic grid (see :mod:`shared.grid`) with the robot state it was built at.
+
+    Attributes:
+        geometry: size ``(X, Y)``, cell size, step and velocity range ``V``.
+        origin_cell: world cell of the grid's centre cell.
+        robot_position_m: ``(x, y)`` in the odometry frame.
+        robot_yaw_rad: heading in the odometry frame.
+        robot_velocity_mps: ``(vx, vy)`` in the odometry frame.
+        scan_seq: ``seq`` of the :class:`LaserScan` the grid was last updated
+            with; ``-1`` for an oracle grid drawn from the simulator.
+        scan_stamp_ns: ``stamp_ns`` of that scan (for an oracle grid, the
+            simulation time it was drawn at); the planner copies it into its
+            :class:`Proposal` to measure end-to-end latency.
+        num_objects: ``K``; labels are ``-1`` free, ``0`` unknown, ``1..K``
+            objects, ``K + 1`` the robot.
+        occupancy: ``(ndarray[X, Y], float32)`` ``P(Occ)`` in ``[0, 1]``.
+        velocity_pdf_code: ``(ndarray[N, X, Y], uint8)`` log-quantised
+            velocity histograms (:func:`quantise_velocity_pdf`); read them
+            with :meth:`velocity_pdf` or :meth:`to_grid`.
+        labels: ``(ndarray[X, Y], int16)`` in ``[-1, K + 1]``.
+    """
+
+    type_tag: ClassVar[str] = "GridMsg"
+    # 128 x 128 x 81 weighs ~1.36 MiB; the limit leaves room for 256 x 256 grids.
+    max_payload_bytes: ClassVar[int] = 16 * _MIB
+    wire_fields: ClassVar[Mapping[str, Field]] = _spec(
+        geometry=GeometryField(),
+        origin_cell=IntTupleField(length=2, lo=-(2**53), hi=2**53),
+        robot_position_m=FloatTupleField(length=2),
+        robot_yaw_rad=FloatField(),
+        robot_velocity_mps=FloatTupleField(length=2),
+        scan_seq=IntField(lo=-1),
+        scan_stamp_ns=IntField(lo=0),
+        num_objects=IntField(lo=0, hi=MAX_GRID_OBJECTS),
+        occupancy=ArrayField(dtype="<f4", ndim=2, lo=0.0, hi=1.0),
+        velocity_pdf_code=ArrayField(dtype="|u1", ndim=3),
+        labels=ArrayField(dtype="<i2", ndim=2),
+    )
+
+    geometry: GridGeometry
+    origin_cell: tuple[int, int]
+    robot_position_m: tuple[float, float]
+    robot_yaw_rad: float
+    robot_velocity_mps: tuple[float, float]
+    scan_seq: int
+    scan_stamp_ns: int
+    num_objects: int
+    occupancy: npt.NDArray[np.float32]
+    velocity_pdf_code: npt.NDArray[np.uint8]
+    labels: npt.NDArray[np.int16]
+
+    def _check_consistency(self) -> None:
+        x, y = self.geometry.size_cells
+        n = self.geometry.num_velocity_bins
+        for name, want in (
+            ("occupancy", (x, y)),
+            ("velocity_pdf_code", (n, x, y)),
+            ("labels", (x, y)),
+        ):
+            shape = getattr(self, name).shape
+            if shape != want:
+                raise ValueError(f"GridMsg.{name}: shape {shape} does not match geometry {want}")
+        lo, hi = int(self.labels.min()), int(self.labels.max())
+        if lo < -1 or hi > self.num_objects + 1:
+            raise ValueError(
+                f"GridMsg.labels: values in [{lo}, {hi}], expected within "
+                f"[-1, {self.num_objects + 1}] for num_objects={self.num_objects}"
+            )
+        not_peaked = self.velocity_pdf_code.max(axis=0) != PDF_CODE_PEAK  # [X, Y]
+        if not_peaked.any():
+            ix, iy = (int(i[0]) for i in np.nonzero(not_peaked))
+            raise ValueError(
+                f"GridMsg.velocity_pdf_code: cell ({ix}, {iy}) has no bin at code "
+                f"{PDF_CODE_PEAK} (not a quantised histogram)"
+            )
+
+    def velocity_pdf(self) -> npt.NDArray[np.float32]:
+        """Dequantised histograms, ``(ndarray[N, X, Y], float32)``, summing to 1 per cell."""
+        return dequantise_velocity_pdf(self.velocity_pdf_code)
+
+    @classmethod
+    def from_grid(
+        cls,
+        grid: DynamicGrid,
+        *,
+        seq: int,
+        stamp_ns: int,
+        robot_position_m: tuple[float, float],
+        robot_yaw_rad: float,
+        robot_velocity_mps: tuple[float, float],
+        scan_seq: int,
+        scan_stamp_ns: int,
+    ) -> GridMsg:
+        """Message of a :class:`shared.grid.DynamicGrid` (velocity pdf quantised)."""
+        occupancy = grid.occupancy.detach().to("cpu").numpy().astype(np.float32, copy=True)
+        pdf = grid.velocity_pdf.detach().to("cpu").numpy()
+        code = quantise_velocity_pdf(pdf)
+        code.flags.writeable = False  # fresh array: the message may keep it as is
+        labels_i64 = grid.labels.detach().to("cpu").numpy()
+        if labels_i64.size and (labels_i64.min() < -1 or labels_i64.max() > MAX_GRID_OBJECTS + 1):
+            raise ValueError("labels: values outside the int16 range the message carries")
+        return cls(
+            seq=seq,
+            stamp_ns=stamp_ns,
+            geometry=grid.geometry,
+            origin_cell=grid.origin_cell,
+            robot_position_m=robot_position_m,
+            robot_yaw_rad=robot_yaw_rad,
+            robot_velocity_mps=robot_velocity_mps,
+            scan_seq=scan_seq,
+            scan_stamp_ns=scan_stamp_ns,
+            num_objects=grid.num_objects,
+            occupancy=occupancy,
+            velocity_pdf_code=code,
+            labels=labels_i64.astype(np.int16),
+        )
+
+    def to_grid(self) -> DynamicGrid:
+        """The grid as torch tensors (float32; labels int64), pdf renormalised per cell."""
+        # torch takes ~2 s to import; only the services that build or read grids
+        # should pay for it, not every process that imports the contracts.
+        import torch  # noqa: PLC0415
+
+        from shared.grid import DynamicGrid  # noqa: PLC0415
+
+        return DynamicGrid(
+            geometry=self.geometry,
+            origin_cell=self.origin_cell,
+            occupancy=torch.from_numpy(self.occupancy.copy()),
+            velocity_pdf=torch.from_numpy(self.velocity_pdf()),
+            labels=torch.from_numpy(self.labels.astype(np.int64)),
+            num_objects=self.num_objects,
+        )
+
+
+# --- planning and control -----------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class Proposal(MessageBase):
+    """The planner's velocity for the next step, with why.
+
+    Attributes:
+        velocity_mps: ``(vx, vy)`` in the odometry frame; when ``braking``, the
+            emergency-braking velocity (current speed reduced by the maximum
+            deceleration).
+        braking: no candidate velocity was safe (PAPER.md section 4).
+        t_coll_s: ``T_coll`` of the chosen velocity (eq. 11), in seconds.
+        p_collision: ``P_{0:T}`` of the chosen velocity, in ``[0, 1]``.
+        num_safe: candidates found safe; ``num_candidates``: candidates studied.
+        compute_ms: planning time for this grid.
+        grid_seq: ``seq`` of the :class:`GridMsg` this answers.
+        scan_stamp_ns: that grid's ``scan_stamp_ns`` (end-to-end latency).
+    """
+
+    type_tag: ClassVar[str] = "Proposal"
+    wire_fields: ClassVar[Mapping[str, Field]] = _spec(
+        velocity_mps=FloatTupleField(length=2),
+        braking=BoolField(),
+        t_coll_s=FloatField(lo=0.0),
+        p_collision=FloatField(lo=0.0, hi=1.0),
+        num_safe=IntField(lo=0),
+        num_candidates=IntField(lo=0),
+        compute_ms=FloatField(lo=0.0),
+        grid_seq=IntField(lo=0),
+        scan_stamp_ns=IntField(lo=0),
+    )
+
+    velocity_mps: tuple[float, float]
+    braking: bool
+    t_coll_s: float
+    p_collision: float
+    num_safe: int
+    num_candidates: int
+    compute_ms: float
+    grid_seq: int
+    scan_stamp_ns: int
+
+    def _check_consistency(self) -> None:
+        if self.num_safe > self.num_candidates:
+            raise ValueError(
+                f"Proposal.num_safe: {self.num_safe} above num_candidates {self.num_candidates}"
+            )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class Twist(MessageBase):
+    """Velocity command to the robot (``geometry_msgs/TwistStamped``), supervisor only.
+
+    Attributes:
+        frame_id: frame of the velocities; the stack sends ``"odom"`` (see
+            the module notes on frames).
+        linear_mps: ``(x, y, z)``.
+        angular_radps: ``(x, y, z)``.
+        source_seq: ``seq`` of the :class:`Proposal` forwarded; ``-1`` when the
+            supervisor commands on its own (braking with no proposal, e-stop).
+        braking: this command brakes (a fault, e-stop or the planner's brake).
+        reason: why, for the log; empty when forwarding a proposal as is.
+    """
+
+    type_tag: ClassVar[str] = "Twist"
+    wire_fields: ClassVar[Mapping[str, Field]] = _spec(
+        frame_id=StrField(),
+        linear_mps=FloatTupleField(length=3),
+        angular_radps=FloatTupleField(length=3),
+        source_seq=IntField(lo=-1),
+        braking=BoolField(),
+        reason=StrField(),
+    )
+
+    frame_id: str
+    linear_mps: tuple[float, float, float]
+    angular_radps: tuple[float, float, float]
+    source_seq: int
+    braking: bool
+    reason: str
+
+
+SupervisorStateName = Literal["waiting", "running", "braking", "stopped", "estop"]
+SUPERVISOR_STATES: tuple[SupervisorStateName, ...] = (
+    "waiting",
+    "running",
+    "braking",
+    "stopped",
+    "estop",
+)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class SupervisorState(MessageBase):
+    """The supervisor's state machine, published on every change and periodically.
+
+    Attributes:
+        state: ``"waiting"`` (no valid proposal yet), ``"running"``
+            (forwarding proposals), ``"braking"`` (a fault: stale or missing
+            proposal, dead service, planner brake), ``"stopped"`` (at rest
+            after braking), ``"estop"`` (e-stop engaged; zero commands).
+        reason: why it is in that state.
+        since_ns: when it entered it (supervisor clock).
+        num_commands: ``cmd_vel`` messages sent.
+        num_proposals: proposals accepted.
+        num_rejected: messages refused (undecodable, out of order).
+        num_stale: proposals missing their deadline.
+        num_brakes: entries into ``"braking"``.
+    """
+
+    type_tag: ClassVar[str] = "SupervisorState"
+    wire_fields: ClassVar[Mapping[str, Field]] = _spec(
+        state=StrField(choices=SUPERVISOR_STATES),
+        reason=StrField(),
+        since_ns=IntField(lo=0),
+        num_commands=IntField(lo=0),
+        num_proposals=IntField(lo=0),
+        num_rejected=IntField(lo=0),
+        num_stale=IntField(lo=0),
+        num_brakes=IntField(lo=0),
+    )
+
+    state: SupervisorStateName
+    reason: str
+    since_ns: int
+    num_commands: int
+    num_proposals: int
+    num_rejected: int
+    num_stale: int
+    num_brakes: int
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class EStop(MessageBase):
+    """Emergency stop: ``engaged`` latches the supervisor into zero commands."""
+
+    type_tag: ClassVar[str] = "EStop"
+    wire_fields: ClassVar[Mapping[str, Field]] = _spec(engaged=BoolField(), source=StrField())
+
+    engaged: bool
+    source: str
+
+
+# --- codec --------------------------------------------------------------------------
+
+Message = LaserScan | Odometry | GroundTruth | GridMsg | Proposal | Twist | SupervisorState | EStop
+_M = TypeVar("_M", bound=MessageBase)
+
+MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
+    {
+        cls.type_tag: cls
+        for cls in (
+            LaserScan,
+            Odometry,
+            GroundTruth,
+            GridMsg,
+            Proposal,
+            Twist,
+            SupervisorState,
+            EStop,
+        )
+    }
+)
+MAX_PAYLOAD_BYTES = max(cls.max_payload_bytes for cls in MESSAGE_TYPES.values())
+
+for _cls in MESSAGE_TYPES.values():
+    # A field missing from the wire spec would silently not travel.
+    assert set(_cls.wire_fields) == {f.name for f in fields(_cls)}, _cls
+
+
+def encode(msg: MessageBase) -> bytes:
+    """msgpack bytes of a message.
+
+    Raises:
+        CodecError: the payload would exceed the type's ``max_payload_bytes``
+            (the receiver would refuse it).
+    """
+    cls = type(msg)
+    if cls.type_tag not in MESSAGE_TYPES:
+        raise CodecError(f"{cls.__name__} is not a message type")
+    body: dict[str, object] = {"type": cls.type_tag, "schema_version": cls.schema_version}
+    for name, spec in cls.wire_fields.items():
+        body[name] = spec.pack(getattr(msg, name))
+    payload = pack_map(body)
+    if len(payload) > cls.max_payload_bytes:
+        raise CodecError(
+            f"{cls.type_tag}: payload of {len(payload)} bytes over the "
+            f"{cls.max_payload_bytes}-byte limit"
+        )
+    return payload
+
+
+def _build(cls: type[_M], body: dict[str, object]) -> _M:
+    tag = cls.type_tag
+    version = body.get("schema_version")
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise CodecError(f"{tag}.schema_version: missing or not an int")
+    if version != cls.schema_version:
+        raise CodecError(f"{tag}.schema_version: {version}, this build reads {cls.schema_version}")
+    names = set(body) - {"type", "schema_version"}
+    expected = set(cls.wire_fields)
+    if missing := sorted(expected - names):
+        raise CodecError(f"{tag}: missing field(s) {missing}")
+    if extra := sorted(names - expected):
+        raise CodecError(f"{tag}: unknown field(s) {extra}")
+    values: dict[str, Any] = {
+        name: spec.unpack(body[name], name=f"{tag}.{name}")
+        for name, spec in cls.wire_fields.items()
+    }
+    try:
+        return cls(**values)
+    except (TypeError, ValueError) as exc:
+        # The constructor names the field; the type is the same contract.
+        raise CodecError(str(exc)) from None
+
+
+def _tag_of(body: dict[str, object]) -> str:
+    tag = body.get("type")
+    if not isinstance(tag, str):
+        raise CodecError("type: missing or not a str")
+    return tag
+
+
+@overload
+def decode(message_type: type[_M], payload: bytes | bytearray | memoryview) -> _M: ...
+@overload
+def decode(message_type: str, payload: bytes | bytearray | memoryview) -> Message: ...
+def decode(message_type: type[MessageBase] | str, payload: bytes | bytearray | memoryview) -> Any:
+    """Decode a payload that must be of ``message_type`` (a class or its type tag).
+
+    Raises:
+        CodecError: for anything but a valid message of that type (and for
+            nothing else, whatever the bytes).
+    """
+    cls: type[MessageBase]
+    if isinstance(message_type, str):
+        found = MESSAGE_TYPES.get(message_type)
+        if found is None:
+            raise CodecError(f"type: unknown message type tag {message_type!r}")
+        cls = found
+    else:
+        cls = message_type
+        if MESSAGE_TYPES.get(getattr(cls, "type_tag", "")) is not cls:
+            raise CodecError(f"{getattr(cls, '__name__', cls)!r} is not a message type")
+    body = unpack_map(payload, max_bytes=cls.max_payload_bytes, what=cls.type_tag)
+    tag = _tag_of(body)
+    if tag != cls.type_tag:
+        raise CodecError(f"type: {tag!r}, expected {cls.type_tag!r}")
+    return _build(cls, body)
+
+
+def decode_any(payload: bytes | bytearray | memoryview) -> Message:
+    """Decode a payload of any message type, by the type tag it carries."""
+    body = unpack_map(payload, max_bytes=MAX_PAYLOAD_BYTES, what="message")
+    tag = _tag_of(body)
+    cls = MESSAGE_TYPES.get(tag)
+    if cls is None:
+        raise CodecError(f"type: unknown message type tag {tag!r}")
+    size = memoryview(payload).nbytes
+    if size > cls.max_payload_bytes:
+        raise CodecError(
+            f"{tag}: payload of {size} bytes over the {cls.max_payload_bytes}-byte limit"
+        )
+    return _build(cls, body)

@@ -1,0 +1,167 @@
+"""Zenoh session configuration: a JSON5 file from ``deploy/zenoh/`` plus CLI overrides.
+
+Topology of the local stack (multicast scouting is off, so nothing is found
+by broadcast):
+
+* The launcher starts one **router** first: ``--mode router --listen
+  tcp/127.0.0.1:7447`` (``router.json5`` itself listens on
+  ``tcp/0.0.0.0:7447`` for a robot reachable from other machines).
+* Every service is a **peer** (``peer.json5``): it connects to the router at
+  ``tcp/127.0.0.1:7447`` and listens on ``tcp/127.0.0.1:0`` (a free loopback
+  port). The router's gossip tells peers of each other, so they then talk
+  over direct links; the router is only the rendezvous. A peer started
+  before the router keeps retrying in the background (it does not fail).
+* Tools (``pvonav echo``) are **clients** (``client.json5``): they connect to
+  the router and fail at once if it is not there.
+
+The lease is shortened from Zenoh's 10 s to 3 s in all three files, so that
+a killed process's liveliness tokens vanish within about 3 s.
+
+``--connect`` / ``--listen`` replace the file's endpoints (repeat the flag
+for several); ``--mode`` replaces its mode. Multicast scouting is forced off
+unless ``--multicast-scouting`` is given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+__all__ = [
+    "ZENOH_CONFIG_DIR",
+    "ZENOH_MODES",
+    "ZenohOptions",
+    "add_zenoh_arguments",
+    "build_zenoh_config",
+    "zenoh_options_from_args",
+]
+
+ZENOH_MODES: tuple[str, ...] = ("peer", "client", "router")
+# The repository's deploy/zenoh (this package is used from a checkout or an
+# editable install); other layouts pass --zenoh-config.
+ZENOH_CONFIG_DIR = Path(__file__).resolve().parent.parent / "deploy" / "zenoh"
+# <protocol>/<address>[#<config>]; Zenoh parses the rest when the session opens.
+_ENDPOINT = re.compile(r"^[a-z][a-z0-9-]*/[^\s/][^\s]*$")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ZenohOptions:
+    """What selects and overrides a Zenoh configuration.
+
+    Attributes:
+        mode: ``"peer"``, ``"client"`` or ``"router"``; None keeps the file's
+            (and picks ``peer.json5`` when no file is given).
+        config_file: JSON5 file; None means ``deploy/zenoh/<mode>.json5``.
+        connect: endpoints that replace the file's ``connect/endpoints``;
+            None keeps the file's, ``()`` connects nowhere.
+        listen: the same for ``listen/endpoints``.
+        multicast_scouting: turn multicast scouting on (off otherwise,
+            whatever the file says).
+    """
+
+    mode: str | None = None
+    config_file: Path | None = None
+    connect: tuple[str, ...] | None = None
+    listen: tuple[str, ...] | None = None
+    multicast_scouting: bool = False
+
+    def __post_init__(self) -> None:
+        if self.mode is not None and self.mode not in ZENOH_MODES:
+            raise ValueError(f"zenoh mode must be one of {ZENOH_MODES}, got {self.mode!r}")
+        for flag, endpoints in (("connect", self.connect), ("listen", self.listen)):
+            for endpoint in endpoints or ():
+                if not isinstance(endpoint, str) or not _ENDPOINT.match(endpoint):
+                    raise ValueError(
+                        f"--{flag} {endpoint!r}: expected an endpoint like tcp/127.0.0.1:7447"
+                    )
+
+    @property
+    def resolved_config_file(self) -> Path:
+        if self.config_file is not None:
+            return self.config_file
+        return ZENOH_CONFIG_DIR / f"{self.mode or 'peer'}.json5"
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--mode``, ``--zenoh-config``, ``--connect``, ``--listen``, ``--multicast-scouting``."""
+    group = parser.add_argument_group("zenoh")
+    group.add_argument(
+        "--mode",
+        choices=ZENOH_MODES,
+        default=None,
+        help="zenoh session mode (default: the config file's; peer.json5 if no file)",
+    )
+    group.add_argument(
+        "--zenoh-config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help=f"zenoh JSON5 config (default: {ZENOH_CONFIG_DIR}/<mode>.json5)",
+    )
+    group.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447; repeatable; replaces the file's",
+    )
+    group.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint to listen on, e.g. tcp/127.0.0.1:0; repeatable; replaces the file's",
+    )
+    group.add_argument(
+        "--multicast-scouting",
+        action="store_true",
+        help="find peers by UDP multicast (off by default)",
+    )
+
+
+def zenoh_options_from_args(args: argparse.Namespace) -> ZenohOptions:
+    """:class:`ZenohOptions` from a namespace parsed with :func:`add_zenoh_arguments`."""
+    return ZenohOptions(
+        mode=args.mode,
+        config_file=args.zenoh_config,
+        # No flag keeps the file's endpoints; the CLI cannot ask for none.
+        connect=tuple(args.connect) or None,
+        listen=tuple(args.listen) or None,
+        multicast_scouting=bool(args.multicast_scouting),
+    )
+
+
+def build_zenoh_config(options: ZenohOptions) -> zenoh.Config:
+    """A ``zenoh.Config`` from the options' file and overrides.
+
+    Raises:
+        ValueError: the file is missing or Zenoh refuses it or an override,
+            naming the file (and the key).
+    """
+    path = options.resolved_config_file
+    if not path.is_file():
+        raise ValueError(f"zenoh config file {path} does not exist")
+    try:
+        config = zenoh.Config.from_file(path)
+    except zenoh.ZError as exc:
+        raise ValueError(f"zenoh config file {path}: {exc}") from None
+    overrides: list[tuple[str, object]] = [
+        ("scouting/multicast/enabled", options.multicast_scouting),
+    ]
+    if options.mode is not None:
+        overrides.append(("mode", options.mode))
+    if options.connect is not None:
+        overrides.append(("connect/endpoints", list(options.connect)))
+    if options.listen is not None:
+        overrides.append(("listen/endpoints", list(options.listen)))
+    for key, value in overrides:
+        try:
+            config.insert_json5(key, json.dumps(value))
+        except zenoh.ZError as exc:
+            raise ValueError(f"zenoh config {path}: cannot set {key} to {value!r}: {exc}") from None
+    return config

@@ -1,0 +1,1 @@
+"""Real Zenoh sessions on loopback, multicast scouting off."""
