@@ -1,0 +1,192 @@
+"""The supervisor's configuration: code defaults here, overrides from a TOML file.
+
+A bad value is refused at start-up, naming the field, the allowed range and
+(when loaded from a file) the file.
+
+The velocity defaults are the paper's crossroad envelope in SI for a 0.1 m
+cell and a 0.2 s step (|v| <= 5 cells/step = 2.5 m/s, 2 cells/step per step
+= 5 m/s^2); a deployment sets its own in ``deploy/``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from typing import Any
+
+__all__ = ["SupervisorConfig", "config_from_mapping", "load_config"]
+
+_MAX_TIMEOUT_S = 60.0
+
+
+def _check_float(name: str, value: float, *, low: float, high: float, low_open: bool) -> None:
+    ok_low = value > low if low_open else value >= low
+    if not (math.isfinite(value) and ok_low and value <= high):
+        bracket = "(" if low_open else "["
+        raise ValueError(f"{name} must be in {bracket}{low}, {high}], got {value!r}")
+
+
+def _check_pair(name: str, value: tuple[float, float]) -> None:
+    if len(value) != 2 or not all(math.isfinite(v) for v in value):
+        raise ValueError(f"{name} must be a pair (x, y) of finite numbers, got {value!r}")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SupervisorConfig:
+    """Rates, timeouts and the velocity envelope the supervisor enforces.
+
+    Attributes:
+        command_rate_hz: how often the node calls ``Supervisor.tick`` and sends a command.
+        proposal_timeout_s: the latest accepted proposal may be this old (monotonic,
+            since it arrived) before the supervisor brakes: a hung planner whose
+            liveliness token is still up.
+        grid_timeout_s: the grid the planner works on may be this old (age at
+            arrival by its stamp, plus time since arrival) before the supervisor brakes.
+        scan_timeout_s: the same for the latest scan.
+        max_stamp_age_s: a proposal stamped earlier than this before its arrival
+            (wall clock) is invalid, which catches a burst delivered late after a
+            stall; one stamped later than this after arrival is invalid too.
+        resume_after_valid: consecutive fresh valid proposals needed after a fault,
+            with every fault condition cleared, before motion resumes.
+        velocity_min_mps: per-axis ``(x, y)`` lower velocity bound; must admit zero.
+        velocity_max_mps: per-axis ``(x, y)`` upper velocity bound; must admit zero.
+        accel_max_mps2: per-axis ``(x, y)`` acceleration bound: of a forwarded
+            proposal relative to the last command, and the supervisor's own ramps.
+        required_services: services whose liveliness must be seen before motion
+            and whose loss brakes.
+        planner_service: the service that sends proposals; when its liveliness
+            comes back after a loss it is a new planner whose ``seq`` restarts.
+        envelope_tolerance: slack on every envelope comparison, relative to the
+            bound (absolute below a bound of 1), for float rounding only.
+    """
+
+    command_rate_hz: float = 20.0
+    proposal_timeout_s: float = 0.5
+    grid_timeout_s: float = 0.5
+    scan_timeout_s: float = 0.5
+    max_stamp_age_s: float = 0.3
+    resume_after_valid: int = 3
+    velocity_min_mps: tuple[float, float] = (-2.5, -2.5)
+    velocity_max_mps: tuple[float, float] = (2.5, 2.5)
+    accel_max_mps2: tuple[float, float] = (5.0, 5.0)
+    required_services: tuple[str, ...] = ("sensor_sim", "pvo_planner")
+    planner_service: str = "pvo_planner"
+    envelope_tolerance: float = 1e-6
+
+    def __post_init__(self) -> None:
+        _check_float("command_rate_hz", self.command_rate_hz, low=0.0, high=1000.0, low_open=True)
+        for name in ("proposal_timeout_s", "grid_timeout_s", "scan_timeout_s", "max_stamp_age_s"):
+            _check_float(name, getattr(self, name), low=0.0, high=_MAX_TIMEOUT_S, low_open=True)
+        if isinstance(self.resume_after_valid, bool) or not (1 <= self.resume_after_valid <= 1000):
+            raise ValueError(
+                "resume_after_valid must be an integer in [1, 1000], "
+                f"got {self.resume_after_valid!r}"
+            )
+        _check_pair("velocity_min_mps", self.velocity_min_mps)
+        _check_pair("velocity_max_mps", self.velocity_max_mps)
+        _check_pair("accel_max_mps2", self.accel_max_mps2)
+        for axis, (lo, hi) in enumerate(
+            zip(self.velocity_min_mps, self.velocity_max_mps, strict=True)
+        ):
+            # Braking ends at zero, so zero must be inside the envelope on every axis.
+            if not lo <= 0.0 <= hi:
+                raise ValueError(
+                    f"velocity_min_mps[{axis}] <= 0 <= velocity_max_mps[{axis}] is required "
+                    f"(braking ends at zero), got {lo!r} and {hi!r}"
+                )
+        for axis, accel in enumerate(self.accel_max_mps2):
+            if not accel > 0.0:
+                raise ValueError(f"accel_max_mps2[{axis}] must be in (0, inf), got {accel!r}")
+        names = self.required_services
+        if any(not isinstance(s, str) or not s for s in names) or len(set(names)) != len(names):
+            raise ValueError(
+                "required_services must be distinct non-empty names, "
+                f"got {self.required_services!r}"
+            )
+        if not isinstance(self.planner_service, str) or not self.planner_service:
+            raise ValueError(
+                f"planner_service must be a non-empty name, got {self.planner_service!r}"
+            )
+        _check_float(
+            "envelope_tolerance", self.envelope_tolerance, low=0.0, high=1e-2, low_open=False
+        )
+
+    @property
+    def command_period_s(self) -> float:
+        return 1.0 / self.command_rate_hz
+
+
+_PAIRS = ("velocity_min_mps", "velocity_max_mps", "accel_max_mps2")
+_FLOATS = (
+    "command_rate_hz",
+    "proposal_timeout_s",
+    "grid_timeout_s",
+    "scan_timeout_s",
+    "max_stamp_age_s",
+    "envelope_tolerance",
+)
+
+
+def _number(name: str, value: object) -> float:
+    # bool is an int in Python; `true` for a timeout is a typo, not 1 second.
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    return float(value)
+
+
+def config_from_mapping(
+    data: Mapping[str, object], *, source: str = "<mapping>"
+) -> SupervisorConfig:
+    """Build a config from parsed TOML (or CLI overrides); unknown keys are refused.
+
+    Raises:
+        ValueError: naming ``source`` and the offending field.
+    """
+    known = {f.name for f in fields(SupervisorConfig)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"{source}: unknown keys {unknown}; allowed: {sorted(known)}")
+    kwargs: dict[str, Any] = {}
+    try:
+        for name, value in data.items():
+            if name in _FLOATS:
+                kwargs[name] = _number(name, value)
+            elif name in _PAIRS:
+                if not isinstance(value, list | tuple) or len(value) != 2:
+                    raise ValueError(f"{name} must be a pair [x, y], got {value!r}")
+                kwargs[name] = (_number(f"{name}[0]", value[0]), _number(f"{name}[1]", value[1]))
+            elif name == "resume_after_valid":
+                if isinstance(value, bool) or not isinstance(value, int):
+                    raise ValueError(f"{name} must be an integer, got {value!r}")
+                kwargs[name] = value
+            elif name == "required_services":
+                if not isinstance(value, list | tuple) or not all(
+                    isinstance(s, str) for s in value
+                ):
+                    raise ValueError(f"{name} must be a list of names, got {value!r}")
+                kwargs[name] = tuple(value)
+            elif name == "planner_service":
+                if not isinstance(value, str):
+                    raise ValueError(f"{name} must be a name, got {value!r}")
+                kwargs[name] = value
+        return SupervisorConfig(**kwargs)
+    except ValueError as err:
+        raise ValueError(f"{source}: {err}") from err
+
+
+def load_config(path: str | os.PathLike[str]) -> SupervisorConfig:
+    """Load a ``SupervisorConfig`` from a TOML file of top-level keys.
+
+    Raises:
+        ValueError: the file path and what was wrong (unknown key, bad type, out of range).
+        OSError: the file cannot be read.
+    """
+    with open(path, "rb") as f:
+        try:
+            data = tomllib.load(f)
+        except tomllib.TOMLDecodeError as err:
+            raise ValueError(f"{os.fspath(path)}: not valid TOML: {err}") from err
+    return config_from_mapping(data, source=os.fspath(path))

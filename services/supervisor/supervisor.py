@@ -1,0 +1,536 @@
+"""The supervisor's pure core: a fail-closed state machine over proposals and input freshness.
+
+No bus, no clock, no logging: every call carries the time (``now_ns``, the
+monotonic clock, for intervals and watchdogs; ``wall_ns``, the wall clock,
+only to compare against message stamps made in other processes). The node
+feeds it messages and calls ``tick`` at ``command_rate_hz`` (and after each
+accepted proposal), sends the returned ``Command``, and logs when
+``Command.changed`` is set.
+
+States (``State``):
+
+* ``waiting``: fail-closed start, zero velocity until every input has been
+  seen: a valid proposal, a grid, a scan, and the liveliness of every
+  required service. Then ``running``.
+* ``running``: forwarding the latest accepted proposal's velocity.
+* ``braking``: a fault; the output goes towards zero by at most
+  ``accel_max * dt`` per axis per tick (never a jump, never an increase),
+  then ``stopped``.
+* ``stopped``: a fault, output zero.
+* ``estop``: latched by ``on_estop(engaged=True)``; brakes like ``braking``
+  and holds zero until ``on_estop(engaged=False)``, which leads to
+  ``braking``/``stopped``: release alone never resumes motion.
+
+Faults (``Cause``; each is the ``reason`` it gives, and a ``faults`` counter):
+e-stop, a required service's liveliness lost, the latest accepted proposal
+older than ``proposal_timeout_s`` (monotonic, since arrival), grid or scan
+older than its timeout, a proposal the planner marked ``braking`` (no safe
+velocity), and every rejected proposal. A fault in ``waiting`` goes straight
+to ``stopped`` (the output is already zero) and then needs the recovery
+below, like any other.
+
+Recovery: back to ``running`` only when no fault condition holds and the
+last ``resume_after_valid`` proposals were accepted, fresh, not braking,
+and all arrived while every input had been seen and no fault condition
+held; any fault (a rejection included) restarts the count.
+
+Choices the design had to make, and why:
+
+* The acceleration envelope of a proposal is checked only in ``running``
+  once the output has reached the proposals (the supervisor forwards them
+  exactly), against the last commanded velocity, over the time since the
+  proposal now commanded arrived (the previous one, when the node ticks after
+  each accepted proposal), not since the last tick: the planner changes
+  its velocity once per planner step (e.g. 0.2 s), while ticks repeat the
+  command at 20 Hz, so the tick interval would reject every legitimate
+  change. In steady running this is exactly "the time the commanded velocity
+  has been held". ``envelope_tolerance`` only absorbs rounding: a planner at
+  full acceleration whose proposal arrives early (delivery jitter) is
+  refused, so a deployment gives the supervisor's ``accel_max_mps2`` a
+  margin over the planner's.
+* Outside ``running`` the supervisor is not forwarding, so it does not
+  reject a proposal for its acceleration (the planner's velocity window
+  follows the decelerating robot and would be refused for it, resetting
+  recovery forever). Instead, on entering ``running`` (after a fault and at
+  start) the output is **clamped**: it ramps from where it is towards the
+  latest proposal by at most ``accel_max * dt`` per axis per tick (proposals
+  arriving meanwhile only move the target), and forwards proposals exactly
+  once it has reached one.
+* A proposal marked ``braking`` is accepted (a sane planner that found no
+  safe velocity) but is a fault; its velocity (the paper's emergency brake)
+  is ignored in favour of the supervisor's own ramp, and is not checked
+  against the envelope.
+* Sequence numbers must increase over accepted proposals; when the planner's
+  liveliness comes back after a loss the baseline is forgotten (a restarted
+  planner counts from 0 again), the stamp-age check still refusing replays.
+* Grid and scan age is measured, not guessed: their age at arrival by stamp
+  (wall clock, clamped at zero) plus monotonic time since; the freshest one
+  seen counts, so a replayed old message cannot extend the deadline.
+* ``reason`` is the most recent fault while it still holds, else the
+  highest-priority fault still holding (order of ``Cause`` below), else the
+  most recent fault: stable strings, so ``changed`` marks real transitions.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Mapping
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Protocol
+
+from services.supervisor.config import SupervisorConfig
+
+__all__ = [
+    "ACCEPTED",
+    "REASON_RUNNING",
+    "Cause",
+    "Command",
+    "ProposalLike",
+    "State",
+    "Supervisor",
+    "SupervisorCounters",
+    "Verdict",
+    "liveliness_lost",
+]
+
+NS_PER_S = 1_000_000_000
+
+ACCEPTED = "accepted"
+"""``Verdict.reason`` of an accepted proposal that can be forwarded."""
+
+REASON_RUNNING = "forwarding"
+"""``reason`` while ``running``."""
+
+
+class State(StrEnum):
+    WAITING = "waiting"
+    RUNNING = "running"
+    BRAKING = "braking"
+    STOPPED = "stopped"
+    ESTOP = "estop"
+
+
+class Cause(StrEnum):
+    """Why the supervisor brakes; in priority order for ``reason`` (see the module doc)."""
+
+    ESTOP = "estop"
+    LIVELINESS_LOST = "liveliness_lost"  # reported as "liveliness_lost:<service>"
+    PROPOSAL_TIMEOUT = "proposal_timeout"
+    GRID_STALE = "grid_stale"
+    SCAN_STALE = "scan_stale"
+    NO_SAFE_VELOCITY = "no_safe_velocity"
+    SEQ_REPEATED = "invalid_proposal:seq_repeated"
+    SEQ_REGRESSED = "invalid_proposal:seq_regressed"
+    STAMP_TOO_OLD = "invalid_proposal:stamp_too_old"
+    STAMP_FROM_FUTURE = "invalid_proposal:stamp_from_future"
+    NON_FINITE = "invalid_proposal:non_finite"
+    VELOCITY_BOUNDS = "invalid_proposal:velocity_bounds"
+    ACCELERATION = "invalid_proposal:acceleration"
+
+
+def liveliness_lost(service: str) -> str:
+    """The fault cause for a required service whose liveliness was lost."""
+    return f"{Cause.LIVELINESS_LOST}:{service}"
+
+
+class ProposalLike(Protocol):
+    """The fields of ``shared.messages.Proposal`` the supervisor reads."""
+
+    @property
+    def seq(self) -> int: ...
+    @property
+    def stamp_ns(self) -> int: ...
+    @property
+    def velocity_mps(self) -> tuple[float, float]: ...
+    @property
+    def braking(self) -> bool: ...
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Verdict:
+    """What ``on_proposal`` made of a proposal.
+
+    Attributes:
+        accepted: the proposal passed every check (it may still be a fault:
+            ``reason == Cause.NO_SAFE_VELOCITY``).
+        reason: ``ACCEPTED``, ``Cause.NO_SAFE_VELOCITY``, or the rejection cause.
+        seq: the proposal's ``seq``.
+    """
+
+    accepted: bool
+    reason: str
+    seq: int
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Command:
+    """The velocity to send now.
+
+    Attributes:
+        velocity_mps: ``(x, y)`` world-frame velocity command.
+        braking: the velocity is the supervisor's own (stop ramp or hold),
+            not a forwarded proposal: true in every state but ``running``.
+        state: the ``State`` after this tick.
+        reason: why (``REASON_RUNNING``, what ``waiting`` still waits for, or a fault cause).
+        source_seq: ``seq`` of the proposal the velocity comes from; None
+            unless ``running``.
+        changed: state or reason differs from the previous tick's (true on
+            the first): publish the state and log the transition now.
+    """
+
+    velocity_mps: tuple[float, float]
+    braking: bool
+    state: str
+    reason: str
+    source_seq: int | None
+    changed: bool
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SupervisorCounters:
+    """A snapshot of the counters.
+
+    Attributes:
+        proposals_accepted: proposals that passed every check (no-safe-velocity ones included).
+        proposals_rejected: rejections by cause.
+        faults: fault events by cause (a condition counts once per onset).
+        commands_issued: ``tick`` calls.
+    """
+
+    proposals_accepted: int
+    proposals_rejected: Mapping[str, int]
+    faults: Mapping[str, int]
+    commands_issued: int
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class _Accepted:
+    seq: int
+    velocity_mps: tuple[float, float]
+    braking: bool
+    arrival_ns: int
+
+
+def _step_toward(
+    current: tuple[float, float],
+    target: tuple[float, float],
+    *,
+    max_step: tuple[float, float],
+    tolerance: float,
+) -> tuple[float, float]:
+    """Move each axis towards ``target`` by at most ``max_step``; lands exactly on it when near.
+
+    Within ``tolerance`` (relative) of one step it snaps onto the target, so that
+    rounding (0.3 - 6 * 0.05 != 0) never leaves a 1e-17 residue for an extra tick.
+    """
+    out = []
+    for cur, tgt, step in zip(current, target, max_step, strict=True):
+        delta = tgt - cur
+        near = abs(delta) <= step * (1.0 + tolerance)
+        out.append(tgt if near else cur + math.copysign(step, delta))
+    return out[0], out[1]
+
+
+class Supervisor:
+    """Decides, at every tick, the velocity the robot gets (see the module doc)."""
+
+    def __init__(self, config: SupervisorConfig, *, now_ns: int) -> None:
+        self._config = config
+        self._proposal_timeout_ns = round(config.proposal_timeout_s * NS_PER_S)
+        self._grid_timeout_ns = round(config.grid_timeout_s * NS_PER_S)
+        self._scan_timeout_ns = round(config.scan_timeout_s * NS_PER_S)
+        self._max_stamp_age_ns = round(config.max_stamp_age_s * NS_PER_S)
+
+        self._state = State.WAITING
+        self._output_mps: tuple[float, float] = (0.0, 0.0)
+        self._output_since_ns = now_ns  # arrival of the proposal the output forwards
+        self._last_tick_ns = now_ns
+        self._ramping = False  # running, but still clamping towards the proposal
+        self._cause: str | None = None  # the most recent fault
+        self._valid_streak = 0
+        self._active: tuple[str, ...] = ()  # fault conditions holding at the last check
+        self._emitted: tuple[str, str] | None = None  # (state, reason) of the last tick
+
+        self._last_seq: int | None = None
+        self._latest: _Accepted | None = None
+        self._grid_deadline_ns: int | None = None
+        self._scan_deadline_ns: int | None = None
+        self._last_grid_seq: int | None = None
+        self._last_scan_seq: int | None = None
+        self._liveliness: dict[str, bool] = {}  # services seen alive at least once
+        self._estop_engaged = False
+
+        self._accepted = 0
+        self._rejected: Counter[str] = Counter()
+        self._faults: Counter[str] = Counter()
+        self._commands = 0
+
+    # --- inputs ------------------------------------------------------------
+
+    def on_proposal(self, proposal: ProposalLike, *, now_ns: int, wall_ns: int) -> Verdict:
+        """Validate a proposal; an invalid one is a fault (braking from the next tick)."""
+        self._refresh(now_ns)
+        rejection = self._check(proposal, now_ns=now_ns, wall_ns=wall_ns)
+        if rejection is not None:
+            self._rejected[rejection] += 1
+            self._fault(rejection)
+            return Verdict(accepted=False, reason=rejection, seq=proposal.seq)
+        self._accepted += 1
+        self._last_seq = proposal.seq
+        vx, vy = proposal.velocity_mps
+        self._latest = _Accepted(
+            seq=proposal.seq,
+            velocity_mps=(float(vx), float(vy)),
+            braking=bool(proposal.braking),
+            arrival_ns=now_ns,
+        )
+        self._refresh(now_ns)  # this proposal ends a proposal timeout
+        if proposal.braking:
+            self._fault(Cause.NO_SAFE_VELOCITY)
+            return Verdict(accepted=True, reason=Cause.NO_SAFE_VELOCITY, seq=proposal.seq)
+        # Only proposals that arrive with every input seen and every fault cleared count
+        # towards recovery: N proposals while everything is fine, not N before it was.
+        held = self._active or self._missing()
+        self._valid_streak = 0 if held else self._valid_streak + 1
+        return Verdict(accepted=True, reason=ACCEPTED, seq=proposal.seq)
+
+    def on_grid(self, *, seq: int, stamp_ns: int, now_ns: int, wall_ns: int) -> None:
+        """A grid reached the planner's side: its freshness is the planner's input's."""
+        deadline_ns = now_ns + self._grid_timeout_ns - max(0, wall_ns - stamp_ns)
+        if self._grid_deadline_ns is None or deadline_ns > self._grid_deadline_ns:
+            self._grid_deadline_ns = deadline_ns
+        self._last_grid_seq = seq
+        self._refresh(now_ns)
+
+    def on_scan(self, *, seq: int, stamp_ns: int, now_ns: int, wall_ns: int) -> None:
+        """A scan arrived."""
+        deadline_ns = now_ns + self._scan_timeout_ns - max(0, wall_ns - stamp_ns)
+        if self._scan_deadline_ns is None or deadline_ns > self._scan_deadline_ns:
+            self._scan_deadline_ns = deadline_ns
+        self._last_scan_seq = seq
+        self._refresh(now_ns)
+
+    def on_liveliness(self, service: str, *, alive: bool, now_ns: int) -> None:
+        """A liveliness token appeared (``alive``) or went away."""
+        planner = self._config.planner_service
+        if service == planner and alive and self._liveliness.get(service) is False:
+            # A new planner instance: its seq starts again.
+            self._last_seq = None
+        if alive or service in self._liveliness:
+            self._liveliness[service] = alive
+        self._refresh(now_ns)
+
+    def on_estop(self, *, engaged: bool, now_ns: int) -> None:
+        """Engage latches the e-stop; only an explicit release clears it."""
+        if engaged == self._estop_engaged:
+            self._refresh(now_ns)
+            return
+        self._estop_engaged = engaged
+        if not engaged:
+            self._state = State.BRAKING if self._output_mps != (0.0, 0.0) else State.STOPPED
+            self._valid_streak = 0
+        self._refresh(now_ns)
+
+    # --- output ------------------------------------------------------------
+
+    def tick(self, *, now_ns: int) -> Command:
+        """The command to send now; advances the ramps by the time since the last tick."""
+        self._refresh(now_ns)
+        dt_s = max(0, now_ns - self._last_tick_ns) / NS_PER_S
+        self._last_tick_ns = max(self._last_tick_ns, now_ns)
+        ax, ay = self._config.accel_max_mps2
+        max_step = (ax * dt_s, ay * dt_s)
+        tol = self._config.envelope_tolerance
+
+        if (self._state is State.WAITING and not self._missing()) or (
+            self._state in (State.BRAKING, State.STOPPED) and self._can_resume()
+        ):
+            self._state = State.RUNNING
+            self._ramping = True
+
+        source_seq: int | None = None
+        if self._state is State.RUNNING:
+            assert self._latest is not None  # running needs an accepted proposal
+            target = self._latest.velocity_mps
+            if self._ramping:
+                self._output_mps = _step_toward(
+                    self._output_mps, target, max_step=max_step, tolerance=tol
+                )
+                self._ramping = self._output_mps != target
+            else:
+                self._output_mps = target
+            if not self._ramping:
+                self._output_since_ns = self._latest.arrival_ns
+            source_seq = self._latest.seq
+        else:
+            self._output_mps = _step_toward(
+                self._output_mps, (0.0, 0.0), max_step=max_step, tolerance=tol
+            )
+            if self._state is State.BRAKING and self._output_mps == (0.0, 0.0):
+                self._state = State.STOPPED
+
+        reason = self.reason
+        changed = self._emitted != (self._state, reason)
+        self._emitted = (self._state, reason)
+        self._commands += 1
+        return Command(
+            velocity_mps=self._output_mps,
+            braking=self._state is not State.RUNNING,
+            state=self._state,
+            reason=reason,
+            source_seq=source_seq,
+            changed=changed,
+        )
+
+    # --- read-only views ---------------------------------------------------
+
+    @property
+    def state(self) -> str:
+        return self._state
+
+    @property
+    def reason(self) -> str:
+        """Why the supervisor is in its state (see the module doc)."""
+        if self._state is State.RUNNING:
+            return REASON_RUNNING
+        if self._state is State.WAITING:
+            return "waiting for: " + ", ".join(self._missing())
+        if self._state is State.ESTOP:
+            return Cause.ESTOP
+        if self._cause in self._active or not self._active:
+            return self._cause or ""
+        return self._active[0]
+
+    @property
+    def output_mps(self) -> tuple[float, float]:
+        """The velocity of the last command."""
+        return self._output_mps
+
+    @property
+    def valid_streak(self) -> int:
+        """Consecutive fresh valid proposals since the last fault."""
+        return self._valid_streak
+
+    @property
+    def active_faults(self) -> tuple[str, ...]:
+        """Fault conditions holding at the last call (priority order)."""
+        return self._active
+
+    @property
+    def last_grid_seq(self) -> int | None:
+        return self._last_grid_seq
+
+    @property
+    def last_scan_seq(self) -> int | None:
+        return self._last_scan_seq
+
+    @property
+    def counters(self) -> SupervisorCounters:
+        return SupervisorCounters(
+            proposals_accepted=self._accepted,
+            proposals_rejected=dict(self._rejected),
+            faults=dict(self._faults),
+            commands_issued=self._commands,
+        )
+
+    # --- internals ---------------------------------------------------------
+
+    def _conditions(self, now_ns: int) -> tuple[str, ...]:
+        """Fault conditions holding at ``now_ns``, in priority order; unseen inputs never hold."""
+        held: list[str] = []
+        if self._estop_engaged:
+            held.append(Cause.ESTOP)
+        held.extend(
+            liveliness_lost(s)
+            for s in self._config.required_services
+            if self._liveliness.get(s) is False
+        )
+        latest = self._latest
+        if latest is not None and now_ns - latest.arrival_ns > self._proposal_timeout_ns:
+            held.append(Cause.PROPOSAL_TIMEOUT)
+        if self._grid_deadline_ns is not None and now_ns > self._grid_deadline_ns:
+            held.append(Cause.GRID_STALE)
+        if self._scan_deadline_ns is not None and now_ns > self._scan_deadline_ns:
+            held.append(Cause.SCAN_STALE)
+        return tuple(held)
+
+    def _refresh(self, now_ns: int) -> None:
+        """Re-evaluate the conditions; each one that has just begun is a fault."""
+        active = self._conditions(now_ns)
+        for cause in active:
+            if cause not in self._active:
+                self._fault(cause)
+        self._active = active
+
+    def _fault(self, cause: str) -> None:
+        self._faults[cause] += 1
+        self._cause = cause
+        self._valid_streak = 0
+        self._ramping = False
+        if cause == Cause.ESTOP:
+            self._state = State.ESTOP
+        elif self._state is State.RUNNING:
+            self._state = State.BRAKING
+        elif self._state is State.WAITING:
+            self._state = State.STOPPED  # the output is still zero
+
+    def _missing(self) -> list[str]:
+        """What ``waiting`` still waits for."""
+        missing = []
+        if self._latest is None:
+            missing.append("proposal")
+        if self._grid_deadline_ns is None:
+            missing.append("grid")
+        if self._scan_deadline_ns is None:
+            missing.append("scan")
+        missing.extend(
+            f"liveliness:{s}" for s in self._config.required_services if s not in self._liveliness
+        )
+        return missing
+
+    def _can_resume(self) -> bool:
+        latest = self._latest
+        return (
+            not self._estop_engaged
+            and not self._active
+            and not self._missing()
+            and self._valid_streak >= self._config.resume_after_valid
+            and latest is not None
+            and not latest.braking
+        )
+
+    def _check(self, proposal: ProposalLike, *, now_ns: int, wall_ns: int) -> Cause | None:
+        """The first reason the proposal is invalid, or None."""
+        cfg = self._config
+        if self._last_seq is not None:
+            if proposal.seq == self._last_seq:
+                return Cause.SEQ_REPEATED
+            if proposal.seq < self._last_seq:
+                return Cause.SEQ_REGRESSED
+        age_ns = wall_ns - proposal.stamp_ns
+        if age_ns > self._max_stamp_age_ns:
+            return Cause.STAMP_TOO_OLD
+        if -age_ns > self._max_stamp_age_ns:
+            return Cause.STAMP_FROM_FUTURE
+        velocity = proposal.velocity_mps
+        if not all(math.isfinite(v) for v in velocity):
+            return Cause.NON_FINITE
+        if proposal.braking:
+            return None  # its velocity is not forwarded: the supervisor ramps on its own
+        tol = cfg.envelope_tolerance
+        for v, lo, hi in zip(velocity, cfg.velocity_min_mps, cfg.velocity_max_mps, strict=True):
+            if v < lo - tol * max(1.0, abs(lo)) or v > hi + tol * max(1.0, abs(hi)):
+                return Cause.VELOCITY_BOUNDS
+        if self._state is State.RUNNING and not self._ramping:
+            # Forwarding exactly: the proposal is the next command, so it must be reachable
+            # from the current one in the time that one has been held (measured from its
+            # proposal's arrival, so a tick missed in between changes nothing). While
+            # ramping, the ramp itself bounds the output.
+            held_s = (now_ns - self._output_since_ns) / NS_PER_S
+            for v, out, accel in zip(velocity, self._output_mps, cfg.accel_max_mps2, strict=True):
+                limit = accel * held_s
+                if abs(v - out) > limit + tol * max(1.0, limit):
+                    return Cause.ACCELERATION
+        return None
