@@ -1,0 +1,274 @@
+"""The vectorised PVO held against a slow, obvious per-cell loop (eqs. (5)-(9)).
+
+The reference re-derives the geometry independently: it measures the distance
+between the swept segment ``(t-1) v' -> t v'`` and each cell's square through
+the square's four edges (segment-segment distances), not through the slab
+test and vertex distances the kernel uses, and it never uses the
+``SO_t = SO_1 + (t-1) v'`` translation.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from services.pvo_planner.pvo import (
+    TOUCH_TOLERANCE_CELLS,
+    collision_terms,
+    search_stencil,
+    segment_square_distance,
+)
+from shared.geometry import GridGeometry
+
+pytestmark = pytest.mark.reference
+
+Point = tuple[float, float]
+
+
+def _point_segment(p: Point, a: Point, b: Point) -> float:
+    ex, ey = b[0] - a[0], b[1] - a[1]
+    length2 = ex * ex + ey * ey
+    if length2 == 0.0:
+        return math.hypot(p[0] - a[0], p[1] - a[1])
+    s = ((p[0] - a[0]) * ex + (p[1] - a[1]) * ey) / length2
+    s = min(1.0, max(0.0, s))
+    return math.hypot(a[0] + s * ex - p[0], a[1] + s * ey - p[1])
+
+
+def _cross(o: Point, a: Point, b: Point) -> float:
+    return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+
+def _on_segment(p: Point, a: Point, b: Point) -> bool:
+    return min(a[0], b[0]) <= p[0] <= max(a[0], b[0]) and min(a[1], b[1]) <= p[1] <= max(a[1], b[1])
+
+
+def _segments_intersect(p1: Point, p2: Point, q1: Point, q2: Point) -> bool:
+    d1, d2 = _cross(q1, q2, p1), _cross(q1, q2, p2)
+    d3, d4 = _cross(p1, p2, q1), _cross(p1, p2, q2)
+    if ((d1 > 0 > d2) or (d1 < 0 < d2)) and ((d3 > 0 > d4) or (d3 < 0 < d4)):
+        return True
+    return (
+        (d1 == 0 and _on_segment(p1, q1, q2))
+        or (d2 == 0 and _on_segment(p2, q1, q2))
+        or (d3 == 0 and _on_segment(q1, p1, p2))
+        or (d4 == 0 and _on_segment(q2, p1, p2))
+    )
+
+
+def _segment_segment(p1: Point, p2: Point, q1: Point, q2: Point) -> float:
+    if _segments_intersect(p1, p2, q1, q2):
+        return 0.0
+    return min(
+        _point_segment(p1, q1, q2),
+        _point_segment(p2, q1, q2),
+        _point_segment(q1, p1, p2),
+        _point_segment(q2, p1, p2),
+    )
+
+
+def reference_segment_square(a: Point, b: Point, center: Point) -> float:
+    """Distance from segment a-b to the closed unit square at ``center``, via its edges."""
+    cx, cy = center
+    if abs(a[0] - cx) <= 0.5 and abs(a[1] - cy) <= 0.5:
+        return 0.0
+    corners = [
+        (cx - 0.5, cy - 0.5),
+        (cx + 0.5, cy - 0.5),
+        (cx + 0.5, cy + 0.5),
+        (cx - 0.5, cy + 0.5),
+    ]
+    return min(_segment_segment(a, b, corners[i], corners[(i + 1) % 4]) for i in range(4))
+
+
+def reference_collision_terms(
+    occupancy: np.ndarray,
+    velocity_pdf: np.ndarray,
+    labels: np.ndarray,
+    *,
+    num_objects: int,
+    geometry: GridGeometry,
+    robot_velocities: np.ndarray,
+    horizon_steps: int,
+    robot_radius_cells: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Slow PVO: loops over r, n, t and every cell. Returns (P_t(k) [R, T, K+1], P_{0:t} [R, T])."""
+    nx, ny = geometry.size_cells
+    cx, cy = geometry.center_index
+    bins = geometry.velocity_bins()
+    num_r = robot_velocities.shape[0]
+    per_object = np.zeros((num_r, horizon_steps, num_objects + 1))
+    for r in range(num_r):
+        for t in range(1, horizon_steps + 1):
+            for n in range(bins.shape[0]):
+                vpx = float(robot_velocities[r, 0] - bins[n, 0])
+                vpy = float(robot_velocities[r, 1] - bins[n, 1])
+                a = ((t - 1) * vpx, (t - 1) * vpy)
+                b = (t * vpx, t * vpy)
+                best = [0.0] * (num_objects + 1)  # eq. (6), per object k
+                for ix in range(nx):
+                    for iy in range(ny):
+                        k = int(labels[ix, iy])
+                        if k < 0 or k > num_objects:
+                            continue  # free or robot
+                        d = reference_segment_square(a, b, (float(ix - cx), float(iy - cy)))
+                        if d <= robot_radius_cells + TOUCH_TOLERANCE_CELLS:
+                            best[k] = max(best[k], occupancy[ix, iy] * velocity_pdf[n, ix, iy])
+                for k in range(num_objects + 1):
+                    per_object[r, t - 1, k] += best[k]  # eq. (7)
+    per_object = np.minimum(per_object, 1.0)
+    cumulative = np.zeros((num_r, horizon_steps))
+    previous = 0.0
+    for r in range(num_r):
+        previous = 0.0
+        for t in range(horizon_steps):
+            p_t = 1.0 - float(np.prod(1.0 - per_object[r, t]))  # eq. (8)
+            previous = previous + (1.0 - previous) * p_t  # eq. (9)
+            cumulative[r, t] = previous
+    return per_object, cumulative
+
+
+def _random_grid(
+    seed: int, *, size: tuple[int, int], max_v: int, num_objects: int
+) -> tuple[GridGeometry, np.ndarray, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    geometry = GridGeometry(
+        size_cells=size, cell_size_m=0.2, step_s=0.5, max_velocity_cells_per_step=max_v
+    )
+    occupancy = rng.random(size).astype(np.float32)
+    hist = rng.random((geometry.num_velocity_bins, *size)) ** 3  # peaky, like real histograms
+    hist[rng.random(hist.shape) < 0.3] = 0.0  # exact zeros exercise the sparse path
+    hist[0] += 1e-3
+    velocity_pdf = (hist / hist.sum(axis=0, keepdims=True)).astype(np.float32)
+    labels = rng.integers(-1, num_objects + 2, size=size).astype(np.int64)  # -1 .. K+1
+    return geometry, occupancy, velocity_pdf, labels
+
+
+def _assert_matches_reference(
+    geometry: GridGeometry,
+    occupancy: np.ndarray,
+    velocity_pdf: np.ndarray,
+    labels: np.ndarray,
+    *,
+    num_objects: int,
+    robot_velocities: np.ndarray,
+    horizon_steps: int,
+    robot_radius_cells: float,
+) -> torch.Tensor:
+    """Run the kernel (float32) and the reference (float64); return the kernel's P_{0:t}."""
+    terms = collision_terms(
+        torch.from_numpy(occupancy),
+        torch.from_numpy(velocity_pdf),
+        torch.from_numpy(labels),
+        num_objects=num_objects,
+        geometry=geometry,
+        robot_velocities=torch.from_numpy(robot_velocities),
+        horizon_steps=horizon_steps,
+        robot_radius_cells=robot_radius_cells,
+    )
+    ref_per_object, ref_cumulative = reference_collision_terms(
+        occupancy.astype(np.float64),
+        velocity_pdf.astype(np.float64),
+        labels,
+        num_objects=num_objects,
+        geometry=geometry,
+        robot_velocities=robot_velocities,
+        horizon_steps=horizon_steps,
+        robot_radius_cells=robot_radius_cells,
+    )
+    # float32 kernel against a float64 loop: sums of up to N terms in float32.
+    torch.testing.assert_close(
+        terms.per_object, torch.from_numpy(ref_per_object).float(), rtol=1e-5, atol=1e-6
+    )
+    torch.testing.assert_close(
+        terms.cumulative, torch.from_numpy(ref_cumulative).float(), rtol=1e-5, atol=1e-6
+    )
+    return terms.cumulative
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_collision_terms_match_reference_on_random_grids(seed: int) -> None:
+    rng = np.random.default_rng(100 + seed)
+    geometry, occupancy, velocity_pdf, labels = _random_grid(
+        seed, size=(15, 17), max_v=2, num_objects=3
+    )
+    cumulative = _assert_matches_reference(
+        geometry,
+        occupancy,
+        velocity_pdf,
+        labels,
+        num_objects=3,
+        robot_velocities=rng.integers(-3, 4, size=(4, 2)).astype(np.int64),
+        horizon_steps=3,
+        robot_radius_cells=float(rng.uniform(0.3, 1.6)),
+    )
+    assert float(cumulative.max()) > 0.0  # the test must exercise something
+
+
+def test_collision_terms_match_reference_when_most_cells_are_out_of_reach() -> None:
+    # Slow candidates on a wide grid: most object cells lie outside every search
+    # region, which the kernel skips without looking them up.
+    rng = np.random.default_rng(42)
+    geometry, occupancy, velocity_pdf, labels = _random_grid(
+        42, size=(27, 25), max_v=1, num_objects=5
+    )
+    _assert_matches_reference(
+        geometry,
+        occupancy,
+        velocity_pdf,
+        labels,
+        num_objects=5,
+        robot_velocities=rng.integers(-1, 2, size=(5, 2)).astype(np.int64),
+        horizon_steps=2,
+        robot_radius_cells=0.8,
+    )
+
+
+@pytest.mark.parametrize("radius", [1.0, 1.5])
+def test_collision_terms_match_reference_with_integer_tangencies(radius: float) -> None:
+    # rho = 1.5 and rho = 1 put many cells exactly at distance rho of the swept
+    # segment: both implementations must agree that touching counts.
+    geometry, occupancy, velocity_pdf, labels = _random_grid(
+        7, size=(13, 11), max_v=1, num_objects=2
+    )
+    _assert_matches_reference(
+        geometry,
+        occupancy,
+        velocity_pdf,
+        labels,
+        num_objects=2,
+        robot_velocities=np.array([[0, 0], [2, 0], [1, 1], [-2, 1]], dtype=np.int64),
+        horizon_steps=2,
+        robot_radius_cells=radius,
+    )
+
+
+def test_segment_square_distance_matches_edge_based_reference() -> None:
+    rng = np.random.default_rng(3)
+    centers = rng.integers(-6, 7, size=(200, 2)).astype(np.float64)
+    for _ in range(40):
+        ax, ay, bx, by = (float(x) for x in rng.uniform(-5, 5, size=4))
+        if rng.random() < 0.2:
+            bx, by = ax, ay  # a point
+        fast = segment_square_distance((ax, ay), (bx, by), centers)
+        slow = np.array(
+            [reference_segment_square((ax, ay), (bx, by), (cx, cy)) for cx, cy in centers.tolist()]
+        )
+        np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("radius", [0.0, 0.5, 1.0, 1.37, 2.5])
+def test_search_stencil_matches_brute_force(radius: float) -> None:
+    for v in [(0, 0), (3, 0), (0, -2), (2, 2), (-3, 1), (5, -4)]:
+        stencil = {tuple(d) for d in search_stencil(v, robot_radius_cells=radius).tolist()}
+        brute = {
+            (dx, dy)
+            for dx in range(-12, 13)
+            for dy in range(-12, 13)
+            if reference_segment_square((0.0, 0.0), (float(v[0]), float(v[1])), (dx, dy))
+            <= radius + TOUCH_TOLERANCE_CELLS
+        }
+        assert stencil == brute, v
