@@ -41,6 +41,7 @@ from shared.messages import (
     Message,
     Odometry,
     Proposal,
+    ServiceStats,
     SupervisorState,
     Twist,
 )
@@ -60,7 +61,13 @@ DEFAULT_ROBOT = "r0"
 
 # The four services of the distributed stack; liveliness tokens are not
 # limited to these (tools such as ``pvonav echo`` may declare their own).
-SERVICE_NAMES: tuple[str, ...] = ("sensor_sim", "bof_estimator", "pvo_planner", "supervisor")
+SERVICE_NAMES: tuple[str, ...] = (
+    "sensor_sim",
+    "bof_estimator",
+    "pvo_planner",
+    "supervisor",
+    "router",
+)
 
 # `#` and `?` are forbidden by Zenoh; `$` starts its sub-chunk wildcard DSL and
 # `*` is a wildcard: neither may appear inside a name we build keys from.
@@ -225,6 +232,17 @@ class Keys:
     def supervisor_state(self) -> str:
         return f"{self.root}/supervisor/state"
 
+    def stats(self, service: str) -> str:
+        """One service's counters (:class:`ServiceStats`), ``<root>/stats/<service>``."""
+        if service not in SERVICE_NAMES:
+            raise ValueError(f"unknown service {service!r}; known: {', '.join(SERVICE_NAMES)}")
+        return f"{self.root}/stats/{service}"
+
+    @property
+    def stats_all(self) -> str:
+        """Matches every service's counters."""
+        return f"{self.root}/stats/*"
+
     # --- liveliness and wildcards ---------------------------------------------
 
     def liveliness(self, service: str) -> str:
@@ -269,6 +287,7 @@ class Keys:
                 self.cmd_vel: Twist,
                 self.estop: EStop,
                 self.supervisor_state: SupervisorState,
+                **{self.stats(service): ServiceStats for service in SERVICE_NAMES},
             }
         )
 

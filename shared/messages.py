@@ -70,6 +70,7 @@ __all__ = [
     "MessageBase",
     "Odometry",
     "Proposal",
+    "ServiceStats",
     "SupervisorState",
     "SupervisorStateName",
     "Twist",
@@ -319,6 +320,9 @@ class GroundTruth(MessageBase):
         collision: the robot overlaps an obstacle now.
         clearance_m: signed distance from the robot's boundary to the nearest
             obstacle's (negative when overlapping; ``+inf`` with no obstacle).
+        step: the simulator step this describes (``seq`` of the scan of that step).
+        reached_goal: the robot is within the goal's tolerance.
+        done: the run is over (goal reached or step limit); the last message.
     """
 
     type_tag: ClassVar[str] = "GroundTruth"
@@ -330,6 +334,9 @@ class GroundTruth(MessageBase):
         obstacle_radii_m=ArrayField(dtype="<f8", ndim=1, lo=0.0),
         collision=BoolField(),
         clearance_m=FloatField(allow_pos_inf=True),
+        step=IntField(lo=0),
+        reached_goal=BoolField(),
+        done=BoolField(),
     )
 
     robot_position_m: tuple[float, float]
@@ -339,6 +346,9 @@ class GroundTruth(MessageBase):
     obstacle_radii_m: npt.NDArray[np.float64]
     collision: bool
     clearance_m: float
+    step: int
+    reached_goal: bool
+    done: bool
 
     def _check_consistency(self) -> None:
         m = self.obstacle_radii_m.shape[0]
@@ -588,6 +598,7 @@ class Proposal(MessageBase):
         num_safe: candidates found safe; ``num_candidates``: candidates studied.
         compute_ms: planning time for this grid.
         grid_seq: ``seq`` of the :class:`GridMsg` this answers.
+        scan_seq: that grid's ``scan_seq`` (the simulator step it answers, in lockstep).
         scan_stamp_ns: that grid's ``scan_stamp_ns`` (end-to-end latency).
     """
 
@@ -601,6 +612,7 @@ class Proposal(MessageBase):
         num_candidates=IntField(lo=0),
         compute_ms=FloatField(lo=0.0),
         grid_seq=IntField(lo=0),
+        scan_seq=IntField(lo=-1),
         scan_stamp_ns=IntField(lo=0),
     )
 
@@ -612,6 +624,7 @@ class Proposal(MessageBase):
     num_candidates: int
     compute_ms: float
     grid_seq: int
+    scan_seq: int
     scan_stamp_ns: int
 
     def _check_consistency(self) -> None:
@@ -632,6 +645,8 @@ class Twist(MessageBase):
         angular_radps: ``(x, y, z)``.
         source_seq: ``seq`` of the :class:`Proposal` forwarded; ``-1`` when the
             supervisor commands on its own (braking with no proposal, e-stop).
+        scan_seq: the forwarded proposal's ``scan_seq`` (the simulator step
+            it answers, for lockstep); ``-1`` when none.
         braking: this command brakes (a fault, e-stop or the planner's brake).
         reason: why, for the log; empty when forwarding a proposal as is.
     """
@@ -642,6 +657,7 @@ class Twist(MessageBase):
         linear_mps=FloatTupleField(length=3),
         angular_radps=FloatTupleField(length=3),
         source_seq=IntField(lo=-1),
+        scan_seq=IntField(lo=-1),
         braking=BoolField(),
         reason=StrField(),
     )
@@ -650,6 +666,7 @@ class Twist(MessageBase):
     linear_mps: tuple[float, float, float]
     angular_radps: tuple[float, float, float]
     source_seq: int
+    scan_seq: int
     braking: bool
     reason: str
 
@@ -715,9 +732,56 @@ class EStop(MessageBase):
     source: str
 
 
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class ServiceStats(MessageBase):
+    """A service's counters, published every second and once more as it stops.
+
+    Attributes:
+        service: the service's name.
+        messages_in: messages received and accepted.
+        messages_out: messages published.
+        rejected: messages refused (undecodable, invalid, out of order).
+        faults: faults the service detected or acted on.
+        last_fault: the latest fault, or empty.
+        uptime_s: seconds since the service started.
+        final: this is the last report (the service is stopping).
+    """
+
+    type_tag: ClassVar[str] = "ServiceStats"
+    wire_fields: ClassVar[Mapping[str, Field]] = _spec(
+        service=StrField(),
+        messages_in=IntField(lo=0),
+        messages_out=IntField(lo=0),
+        rejected=IntField(lo=0),
+        faults=IntField(lo=0),
+        last_fault=StrField(),
+        uptime_s=FloatField(lo=0.0),
+        final=BoolField(),
+    )
+
+    service: str
+    messages_in: int
+    messages_out: int
+    rejected: int
+    faults: int
+    last_fault: str
+    uptime_s: float
+    final: bool
+
+
 # --- codec --------------------------------------------------------------------------
 
-Message = LaserScan | Odometry | GroundTruth | GridMsg | Proposal | Twist | SupervisorState | EStop
+Message = (
+    LaserScan
+    | Odometry
+    | GroundTruth
+    | GridMsg
+    | Proposal
+    | Twist
+    | SupervisorState
+    | EStop
+    | ServiceStats
+)
 _M = TypeVar("_M", bound=MessageBase)
 
 MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
@@ -732,6 +796,7 @@ MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
             Twist,
             SupervisorState,
             EStop,
+            ServiceStats,
         )
     }
 )

@@ -33,7 +33,7 @@ def _proposal(seq: int) -> Proposal:
     return Proposal(
         seq=seq, stamp_ns=1000 + seq, velocity_mps=(0.2, -0.1), braking=False, t_coll_s=0.5,
         p_collision=0.02, num_safe=5, num_candidates=25, compute_ms=4.5, grid_seq=seq,
-        scan_stamp_ns=990 + seq,
+        scan_seq=seq, scan_stamp_ns=990 + seq,
     )  # fmt: skip
 
 

@@ -36,7 +36,7 @@ def test_default_keys_spell_the_documented_topics() -> None:
 def test_prefix_and_robot_are_used_everywhere() -> None:
     keys = Keys(prefix="lab/test", robot="bot7")
     data_keys = list(keys.message_types)
-    assert len(data_keys) == 8
+    assert len(data_keys) == 8 + len(SERVICE_NAMES)  # data keys and one stats key per service
     for key in [*data_keys, keys.liveliness("x"), keys.liveliness_all, keys.all]:
         assert key.startswith("lab/test/bot7/")
 
@@ -100,8 +100,13 @@ def test_message_type_for_covers_every_data_key_and_type() -> None:
     assert keys.message_type_for(keys.cmd_vel) is messages.Twist
     assert keys.message_type_for(keys.estop) is messages.EStop
     assert keys.message_type_for(keys.supervisor_state) is messages.SupervisorState
-    # Each message type travels on exactly one key.
-    assert sorted(t.type_tag for t in keys.message_types.values()) == sorted(messages.MESSAGE_TYPES)
+    for service in SERVICE_NAMES:
+        assert keys.message_type_for(keys.stats(service)) is messages.ServiceStats
+    # Each message type travels on exactly one key, but for the per-service stats.
+    tags = {t.type_tag for t in keys.message_types.values()}
+    assert tags == set(messages.MESSAGE_TYPES)
+    per_type = [t.type_tag for t in keys.message_types.values() if t is not messages.ServiceStats]
+    assert len(per_type) == len(set(per_type))
     with pytest.raises(KeyError, match="known:"):
         keys.message_type_for(keys.liveliness("supervisor"))
     with pytest.raises(TypeError):

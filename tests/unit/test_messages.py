@@ -29,6 +29,7 @@ from shared.messages import (
     Message,
     Odometry,
     Proposal,
+    ServiceStats,
     SupervisorState,
     Twist,
     decode,
@@ -128,6 +129,9 @@ def ground_truths(draw: st.DrawFn) -> GroundTruth:
         obstacle_radii_m=draw(hnp.arrays(np.float64, m, elements=st.floats(0.0, 10.0))),
         collision=draw(st.booleans()),
         clearance_m=draw(st.one_of(finite, st.just(math.inf))),
+        step=draw(u64),
+        reached_goal=draw(st.booleans()),
+        done=draw(st.booleans()),
     )
 
 
@@ -184,6 +188,7 @@ def proposals(draw: st.DrawFn) -> Proposal:
         num_candidates=candidates,
         compute_ms=draw(nonneg),
         grid_seq=draw(u64),
+        scan_seq=draw(st.integers(-1, INT64_MAX)),
         scan_stamp_ns=draw(u64),
     )
 
@@ -196,6 +201,7 @@ twists = st.builds(
     linear_mps=vec3,
     angular_radps=vec3,
     source_seq=st.integers(-1, INT64_MAX),
+    scan_seq=st.integers(-1, INT64_MAX),
     braking=st.booleans(),
     reason=st.text(max_size=256),
 )
@@ -213,6 +219,19 @@ supervisor_states = st.builds(
     num_brakes=u64,
 )
 estops = st.builds(EStop, seq=u64, stamp_ns=u64, engaged=st.booleans(), source=text)
+service_stats = st.builds(
+    ServiceStats,
+    seq=u64,
+    stamp_ns=u64,
+    service=text,
+    messages_in=u64,
+    messages_out=u64,
+    rejected=u64,
+    faults=u64,
+    last_fault=text,
+    uptime_s=nonneg,
+    final=st.booleans(),
+)
 
 STRATEGIES: dict[type[Any], st.SearchStrategy[Any]] = {
     LaserScan: laser_scans(),
@@ -223,6 +242,7 @@ STRATEGIES: dict[type[Any], st.SearchStrategy[Any]] = {
     Twist: twists,
     SupervisorState: supervisor_states,
     EStop: estops,
+    ServiceStats: service_stats,
 }
 any_message = st.one_of(*STRATEGIES.values())
 
@@ -323,7 +343,7 @@ def _proposal() -> Proposal:
     return Proposal(
         seq=1, stamp_ns=2, velocity_mps=(0.1, 0.2), braking=False, t_coll_s=0.5,
         p_collision=0.01, num_safe=3, num_candidates=10, compute_ms=3.0, grid_seq=4,
-        scan_stamp_ns=1,
+        scan_seq=4, scan_stamp_ns=1,
     )  # fmt: skip
 
 

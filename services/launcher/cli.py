@@ -1,0 +1,233 @@
+"""``pvonav``: the command line.
+
+Every sub-command explains its options with ``--help``. Exit status: 0 on
+success, 2 when the input (scenario file, arguments) is refused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from shared.logs import init_logging
+from shared.scenario import ScenarioError, load_scenario, with_overrides
+
+__all__ = ["main"]
+
+logger = logging.getLogger(__name__)
+
+EXIT_BAD_INPUT = 2
+
+
+def _add_run(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "run",
+        help="run one scenario in a single process (closed loop) and write its report",
+        description=(
+            "Run a scenario to its goal or its step limit: world simulator -> grid "
+            "(oracle or Bayesian Occupancy Filter) -> PVO control rule -> world. Prints a "
+            "summary (with --json, as the last line of stdout) and writes trajectory.json "
+            "and run.png to --out."
+        ),
+    )
+    p.add_argument(
+        "--scenario",
+        required=True,
+        help="a shipped scenario name (occlusion, crossroad) or a path to a TOML file",
+    )
+    p.add_argument(
+        "--input",
+        choices=("perfect", "gaussian", "sensor"),
+        help="where the grid comes from: the true world (perfect), the truth with Gaussian "
+        "velocity uncertainty (gaussian), or the laser range finder through the BOF (sensor); "
+        "default: the scenario's",
+    )
+    p.add_argument("--sensor-range-m", type=float, help="override the laser's range (metres)")
+    p.add_argument("--seed", type=int, help="override the scenario's seed")
+    p.add_argument("--out", type=Path, help="directory for trajectory.json and run.png")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
+    p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from services.launcher.closed_loop import run_closed_loop  # heavy imports after parsing
+    from services.launcher.report import write_report
+
+    scenario = with_overrides(
+        load_scenario(args.scenario),
+        input=args.input,
+        sensor_range_m=args.sensor_range_m,
+        seed=args.seed,
+    )
+    torch.set_num_threads(args.threads)
+    result = run_closed_loop(scenario, input_mode=scenario.input, seed=scenario.seed)
+    summary = result.summary()
+    if args.out is not None:
+        paths = write_report(result, args.out)
+        summary["outputs"] = {k: str(v) for k, v in paths.items()}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        for key, value in summary.items():
+            print(f"{key:>18}: {value}")
+    return 0
+
+
+def _add_figure4(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "figure4",
+        help="compute the paper's figure 4 (P_0:T over robot velocities)",
+        description=(
+            "Robot at the centre, free space seen around it to a limited range, unknown "
+            "beyond; writes figure4.png and figure4.json (maps of P_0:T for T = 2, 4, 5 over "
+            "robot velocities in [-10, 10]^2 cells/step)."
+        ),
+    )
+    p.add_argument("--out", type=Path, default=Path("out/figure4"), help="output directory")
+    p.add_argument(
+        "--seen-radius-cells", type=float, default=12.0, help="range of the seen free space"
+    )
+    p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+
+
+def _cmd_figure4(args: argparse.Namespace) -> int:
+    from services.launcher.figure4 import compute_figure4, write_figure4
+
+    torch.set_num_threads(args.threads)
+    figure = compute_figure4(seen_radius_cells=args.seen_radius_cells)
+    paths = write_figure4(figure, args.out)
+    for t, m in sorted(figure.maps.items()):
+        c = (figure.side - 1) // 2
+        print(f"T={t}: P(standing still)={m[c, c]:.4f}  max={m.max():.4f}  mean={m.mean():.4f}")
+    for name, path in paths.items():
+        print(f"{name}: {path}")
+    return 0
+
+
+def _add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "bench",
+        help="benchmark the BOF step and the PVO against their slow references",
+        description=(
+            "Prints a table of medians and writes JSON: BOF step (predict, update, cluster) at "
+            "128x128x81 and 256x256x81; PVO over a 5x5 window and the full 21x21 map, T = 5, "
+            "16 objects; each against the slow reference on a grid where it finishes."
+        ),
+    )
+    p.add_argument("--out", type=Path, default=Path("out/bench.json"), help="JSON output file")
+    p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    p.add_argument("--repeats", type=int, default=30, help="timed repetitions per case")
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from services.launcher.bench import run_bench
+
+    return run_bench(out=args.out, threads=args.threads, repeats=args.repeats)
+
+
+def _add_up(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "up",
+        help="run the whole stack, each service its own process, over Zenoh on loopback",
+        description=(
+            "Starts a Zenoh router session on 127.0.0.1 (multicast scouting off) and the "
+            "services as processes (sensor_sim, bof_estimator in sensor mode, pvo_planner, "
+            "supervisor), waits until all are alive, runs to the goal or the step limit, prints "
+            "the same summary as `pvonav run` plus per-service counters, and stops everything."
+        ),
+    )
+    p.add_argument("--scenario", required=True, help="scenario name or TOML path")
+    p.add_argument("--input", choices=("perfect", "gaussian", "sensor"), help="input mode")
+    p.add_argument("--sensor-range-m", type=float, help="override the laser's range (metres)")
+    p.add_argument("--seed", type=int, help="override the scenario's seed")
+    p.add_argument(
+        "--clock",
+        choices=("lockstep", "realtime"),
+        default="lockstep",
+        help="lockstep: deterministic, the world waits for each command; realtime: the "
+        "world steps in wall time (default lockstep)",
+    )
+    p.add_argument(
+        "--without",
+        action="append",
+        default=[],
+        choices=("sensor_sim",),
+        help="do not start this service (real sensor publishers replace the simulator)",
+    )
+    p.add_argument("--robot", default="r0", help="robot name in the keys (default r0)")
+    p.add_argument("--prefix", default="pvonav", help="key prefix (default pvonav)")
+    p.add_argument("--out", type=Path, help="directory for logs, trajectory.json and run.png")
+    p.add_argument("--timeout-s", type=float, default=300.0, help="give up after this long")
+    p.add_argument("--threads", type=int, default=1, help="torch threads per service")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
+
+
+def _cmd_up(args: argparse.Namespace) -> int:
+    from services.launcher.report import write_report
+    from services.launcher.stack import StackOptions, run_stack
+
+    scenario = with_overrides(
+        load_scenario(args.scenario),
+        input=args.input,
+        sensor_range_m=args.sensor_range_m,
+        seed=args.seed,
+    )
+    options = StackOptions(
+        scenario=scenario,
+        scenario_arg=args.scenario,
+        clock=args.clock,
+        without=frozenset(args.without),
+        prefix=args.prefix,
+        robot=args.robot,
+        threads=args.threads,
+        run_dir=args.out,
+    )
+    result, summary = run_stack(options, timeout_s=args.timeout_s)
+    if args.out is not None and result.steps:
+        paths = write_report(result, args.out)
+        summary["outputs"] = {k: str(v) for k, v in paths.items()}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        for key, value in summary.items():
+            print(f"{key:>18}: {value}")
+    return 0 if summary["completed"] else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="pvonav",
+        description="Navigation among moving obstacles with a Bayesian Occupancy Filter and "
+        "cell-to-cell Probabilistic Velocity Obstacles.",
+    )
+    parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_run(sub)
+    _add_figure4(sub)
+    _add_bench(sub)
+    _add_up(sub)
+    return parser
+
+
+COMMANDS = {"run": _cmd_run, "figure4": _cmd_figure4, "bench": _cmd_bench, "up": _cmd_up}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    init_logging("pvonav", level=args.log_level.upper())
+    try:
+        return COMMANDS[args.command](args)
+    except ScenarioError as error:
+        print(f"pvonav: scenario refused:\n{error}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,431 @@
+"""``pvonav up``: the whole stack as processes on this machine, over Zenoh on loopback.
+
+The launcher opens a Zenoh session in router mode on ``127.0.0.1:<free
+port>`` (multicast scouting off; no external router), starts each service as
+its own process connecting to it, waits until all are alive, follows the run
+through the simulator's ground truth until it is over, then stops everything
+(SIGTERM, then SIGKILL after a grace period). Every child is started with
+``PR_SET_PDEATHSIG = SIGKILL``, so none is left behind even when the
+launcher itself is killed hard.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import math
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from services.launcher.closed_loop import InputMode, ObstacleRecord, RunResult, StepRecord
+from shared.auth import new_key_file
+from shared.bus import Bus, Sample, ZenohBus
+from shared.keys import Keys
+from shared.messages import CodecError, GroundTruth, Proposal, ServiceStats, decode
+from shared.scenario import Scenario
+from shared.zenoh_config import ZenohOptions, build_zenoh_config
+
+__all__ = ["Stack", "StackOptions", "StackRun", "free_port", "run_stack"]
+
+logger = logging.getLogger(__name__)
+
+ALL_SERVICES = ("supervisor", "pvo_planner", "bof_estimator", "sensor_sim")
+DEPLOY_DIR = Path(__file__).resolve().parents[2] / "deploy" / "services"
+STOP_GRACE_S = 3.0
+_PR_SET_PDEATHSIG = 1
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    libc = ctypes.CDLL("libc.so.6", use_errno=True)
+    libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
+# util-linux's setpriv sets the parent-death signal and execs the service, so no
+# Python code runs between fork and exec (preexec_fn is unsafe once Zenoh's
+# threads run); preexec_fn only where setpriv is missing.
+_SETPRIV = shutil.which("setpriv")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class StackOptions:
+    """What ``pvonav up`` runs.
+
+    Attributes:
+        scenario: the validated scenario (overrides applied).
+        scenario_arg: how the services find it (name or path).
+        clock: ``lockstep`` or ``realtime``.
+        without: services not started (e.g. ``sensor_sim`` for real sensors).
+        prefix, robot: the keys' root.
+        threads: torch threads per service.
+        run_dir: where logs and the command key go (a temporary folder if None).
+        extra_args: per-service extra command-line arguments.
+    """
+
+    scenario: Scenario
+    scenario_arg: str
+    clock: str = "lockstep"
+    without: frozenset[str] = frozenset()
+    prefix: str = "pvonav"
+    robot: str = "r0"
+    threads: int = 1
+    run_dir: Path | None = None
+    extra_args: dict[str, tuple[str, ...]] = field(default_factory=dict)
+
+    @property
+    def services(self) -> tuple[str, ...]:
+        wanted = [s for s in ALL_SERVICES if s not in self.without]
+        if self.scenario.input != "sensor":
+            wanted = [s for s in wanted if s != "bof_estimator"]  # the simulator is the oracle
+        return tuple(wanted)
+
+
+@dataclass(slots=True)
+class ServiceProcess:
+    name: str
+    popen: subprocess.Popen[bytes]
+    log_path: Path
+    argv: list[str]
+
+
+class Stack:
+    """The launcher's router session and the service processes (a context manager)."""
+
+    def __init__(self, options: StackOptions) -> None:
+        self.options = options
+        self.keys = Keys(prefix=options.prefix, robot=options.robot)
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self._tmp: tempfile.TemporaryDirectory[str] | None = None
+        self.run_dir = options.run_dir or Path(self._make_tmp())
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.key_file = self.run_dir / "command.key"
+        self.processes: dict[str, ServiceProcess] = {}
+        self.bus: Bus | None = None
+        self._alive: set[str] = set()
+        self._alive_cond = threading.Condition()
+
+    def _make_tmp(self) -> str:
+        self._tmp = tempfile.TemporaryDirectory(prefix="pvonav-up-")
+        return self._tmp.name
+
+    # --- processes -----------------------------------------------------------
+
+    def service_argv(self, name: str) -> list[str]:
+        o = self.options
+        argv = [
+            sys.executable,
+            "-m",
+            f"services.{name}",
+            "--robot",
+            o.robot,
+            "--prefix",
+            o.prefix,
+            "--threads",
+            str(o.threads),
+            "--mode",
+            "peer",
+            "--connect",
+            self.endpoint,
+            "--listen",
+            "tcp/127.0.0.1:0",
+        ]
+        config = DEPLOY_DIR / f"{name}.toml"
+        if config.is_file():
+            argv += ["--config", str(config)]
+        if name in ("sensor_sim", "bof_estimator", "pvo_planner"):
+            argv += ["--scenario", o.scenario_arg]
+        if name == "sensor_sim":
+            argv += [
+                "--input",
+                o.scenario.input,
+                "--clock",
+                o.clock,
+                "--seed",
+                str(o.scenario.seed),
+            ]
+            argv += ["--sensor-range-m", repr(o.scenario.sensor.range_m)]
+        if name in ("sensor_sim", "supervisor"):
+            argv += ["--command-key-file", str(self.key_file)]
+        if name == "supervisor":
+            required = ["pvo_planner"]
+            if "sensor_sim" not in o.without:
+                required.append("sensor_sim")
+            if o.scenario.input == "sensor":
+                required.append("bof_estimator")
+            for service in required:
+                argv += ["--require", service]
+            argv += ["--step-s", repr(o.scenario.planner.step_s)]
+        argv += list(o.extra_args.get(name, ()))
+        return argv
+
+    def start(self, name: str) -> ServiceProcess:
+        argv = self.service_argv(name)
+        log_path = self.run_dir / f"{name}.log"
+        log = log_path.open("ab")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        if _SETPRIV is not None:
+            popen = subprocess.Popen(
+                [_SETPRIV, "--pdeathsig", "KILL", "--", *argv],
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=env,
+            )
+        else:
+            popen = subprocess.Popen(
+                argv,
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=env,
+                preexec_fn=_die_with_parent,  # noqa: PLW1509 - prctl only
+            )
+        log.close()
+        process = ServiceProcess(name=name, popen=popen, log_path=log_path, argv=argv)
+        self.processes[name] = process
+        logger.info("started %s (pid %d), log %s", name, popen.pid, log_path)
+        return process
+
+    def signal(self, name: str, signum: int) -> None:
+        self.processes[name].popen.send_signal(signum)
+
+    def stop(self, name: str, *, grace_s: float = STOP_GRACE_S) -> int | None:
+        """SIGTERM, then SIGKILL after ``grace_s``; the exit status."""
+        process = self.processes[name].popen
+        if process.poll() is None:
+            process.send_signal(signal.SIGCONT)  # a stopped (SIGSTOP) process cannot exit
+            process.terminate()
+            try:
+                process.wait(timeout=grace_s)
+            except subprocess.TimeoutExpired:
+                logger.warning("%s did not stop within %.1f s: killing it", name, grace_s)
+                process.kill()
+                process.wait()
+        return process.returncode
+
+    def stop_all(self) -> dict[str, int | None]:
+        codes: dict[str, int | None] = {}
+        for name in reversed(list(self.processes)):
+            codes[name] = self.stop(name)
+        return codes
+
+    # --- liveliness ----------------------------------------------------------
+
+    def _on_token(self, key: str, alive: bool) -> None:
+        service = self.keys.service_of(key)
+        with self._alive_cond:
+            (self._alive.add if alive else self._alive.discard)(service)
+            self._alive_cond.notify_all()
+
+    def alive(self) -> set[str]:
+        with self._alive_cond:
+            return set(self._alive)
+
+    def wait_alive(self, services: Sequence[str], *, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        with self._alive_cond:
+            while not set(services) <= self._alive:
+                for name in services:
+                    process = self.processes.get(name)
+                    if process is not None and process.popen.poll() is not None:
+                        logger.error("%s exited with %s", name, process.popen.returncode)
+                        return False
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                self._alive_cond.wait(min(remaining, 0.2))
+        return True
+
+    # --- context -------------------------------------------------------------
+
+    def __enter__(self) -> Stack:
+        new_key_file(self.key_file)
+        options = ZenohOptions(mode="router", listen=(self.endpoint,), connect=())
+        self.bus = ZenohBus(build_zenoh_config(options))
+        self._token_watch = self.bus.watch_liveliness(self.keys.liveliness_all, self._on_token)
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        try:
+            self.stop_all()
+        finally:
+            if self.bus is not None:
+                self._token_watch.close()
+                self.bus.close()
+            if self._tmp is not None:
+                self._tmp.cleanup()
+
+
+@dataclass(slots=True)
+class StackRun:
+    """What the launcher saw of one run."""
+
+    truths: dict[int, GroundTruth] = field(default_factory=dict)
+    proposals: dict[int, Proposal] = field(default_factory=dict)  # by scan_seq
+    stats: dict[str, ServiceStats] = field(default_factory=dict)
+    done: threading.Event = field(default_factory=threading.Event)
+    rejected: int = 0
+
+    def on_truth(self, sample: Sample) -> None:
+        try:
+            truth = decode(GroundTruth, sample.payload)
+        except CodecError:
+            self.rejected += 1
+            return
+        self.truths[truth.step] = truth
+        if truth.done:
+            self.done.set()
+
+    def on_proposal(self, sample: Sample) -> None:
+        try:
+            proposal = decode(Proposal, sample.payload)
+        except CodecError:
+            self.rejected += 1
+            return
+        self.proposals.setdefault(proposal.scan_seq, proposal)
+
+    def on_stats(self, sample: Sample) -> None:
+        try:
+            stats = decode(ServiceStats, sample.payload)
+        except CodecError:
+            self.rejected += 1
+            return
+        self.stats[stats.service] = stats
+
+    def result(self, scenario: Scenario, *, input_mode: InputMode) -> RunResult:
+        """The run as the one-process loop would have recorded it."""
+        step_s = scenario.planner.step_s
+        names = [o.name for o in scenario.moving_obstacles]
+        result = RunResult(scenario=scenario, input_mode=input_mode, seed=scenario.seed)
+        steps = sorted(self.truths)
+        for k in steps:
+            truth, after = self.truths[k], self.truths.get(k + 1)
+            if truth.done or after is None:
+                continue
+            proposal = self.proposals.get(k)
+            obstacles = tuple(
+                ObstacleRecord(
+                    name=names[i] if i < len(names) else f"obstacle_{i}",
+                    position_m=(float(p[0]), float(p[1])),
+                    velocity_mps=(float(v[0]), float(v[1])),
+                )
+                for i, (p, v) in enumerate(
+                    zip(truth.obstacle_positions_m, truth.obstacle_velocities_mps, strict=True)
+                )
+            )
+            result.steps.append(
+                StepRecord(
+                    step=k,
+                    time_s=round(k * step_s, 6),
+                    robot_position_m=truth.robot_position_m,
+                    robot_velocity_mps=truth.robot_velocity_mps,
+                    command_mps=after.robot_velocity_mps,
+                    braked=proposal.braking if proposal is not None else True,
+                    num_safe=proposal.num_safe if proposal is not None else 0,
+                    num_candidates=proposal.num_candidates if proposal is not None else 0,
+                    p_collision=proposal.p_collision if proposal is not None else math.nan,
+                    t_coll_s=proposal.t_coll_s if proposal is not None else math.nan,
+                    planner_ms=proposal.compute_ms if proposal is not None else math.nan,
+                    clearance_m=after.clearance_m,
+                    collision=after.collision,
+                    obstacles=obstacles,
+                )
+            )
+            for o in obstacles:
+                result.obstacle_tracks.setdefault(o.name, []).append((k * step_s, *o.position_m))
+        last = self.truths[steps[-1]] if steps else None
+        if last is not None and last.reached_goal:
+            result.reached_goal = True
+            result.time_to_goal_s = round(last.step * step_s, 6)
+        return result
+
+
+@contextmanager
+def monitored(stack: Stack) -> Iterator[StackRun]:
+    """Follow ground truth, proposals and stats on the launcher's own session."""
+    assert stack.bus is not None
+    run = StackRun()
+    keys = stack.keys
+    with (
+        stack.bus.subscribe(keys.ground_truth, run.on_truth),
+        stack.bus.subscribe(keys.proposal, run.on_proposal),
+        stack.bus.subscribe(keys.stats_all, run.on_stats),
+    ):
+        yield run
+
+
+def run_stack(
+    options: StackOptions, *, timeout_s: float, start_timeout_s: float = 60.0
+) -> tuple[RunResult, dict[str, object]]:
+    """Start the stack, run to the goal or the step limit, stop it.
+
+    Returns the run as the one-process loop records it, and the summary (the
+    same fields as ``pvonav run``'s, plus ``clock``, ``completed`` and the
+    per-service counters).
+    """
+    interrupted = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        logger.warning("signal %s: stopping the stack", signal.Signals(signum).name)
+        interrupted.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with Stack(options) as stack, monitored(stack) as run:
+            for name in options.services:
+                stack.start(name)
+            alive = stack.wait_alive(options.services, timeout_s=start_timeout_s)
+            if not alive:
+                missing = sorted(set(options.services) - stack.alive())
+                logger.error("services not alive after %.0f s: %s", start_timeout_s, missing)
+            deadline = time.monotonic() + timeout_s
+            while alive and not run.done.is_set() and not interrupted.is_set():
+                if time.monotonic() > deadline:
+                    logger.error("run not over after %.0f s", timeout_s)
+                    break
+                crashed = [n for n, p in stack.processes.items() if p.popen.poll() is not None]
+                if crashed:
+                    logger.error("service(s) exited early: %s", crashed)
+                    break
+                run.done.wait(0.2)
+            exit_codes = stack.stop_all()
+            time.sleep(0.3)  # the final stats reports
+            result = run.result(options.scenario, input_mode=options.scenario.input)
+            summary = result.summary()
+            summary["clock"] = options.clock
+            summary["completed"] = run.done.is_set()
+            summary["services"] = {
+                name: {
+                    "messages_in": s.messages_in,
+                    "messages_out": s.messages_out,
+                    "rejected": s.rejected,
+                    "faults": s.faults,
+                    "last_fault": s.last_fault,
+                    "exit_code": exit_codes.get(name),
+                    "log": str(stack.processes[name].log_path) if options.run_dir else None,
+                }
+                for name, s in sorted(run.stats.items())
+            }
+            return result, summary
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
