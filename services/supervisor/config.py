@@ -61,6 +61,11 @@ class SupervisorConfig:
             comes back after a loss it is a new planner whose ``seq`` restarts.
         envelope_tolerance: slack on every envelope comparison, relative to the
             bound (absolute below a bound of 1), for float rounding only.
+        step_s: the planner's step ``tau`` (0 to ignore). The planner changes its
+            velocity once per step, within ``accel_max * step_s`` of the robot's
+            velocity, and the robot needs a step to follow; so a new proposal may
+            differ from the command it replaces by ``accel_max * step_s`` however
+            soon it arrives (in lockstep, steps take less wall time than ``step_s``).
     """
 
     command_rate_hz: float = 20.0
@@ -75,6 +80,7 @@ class SupervisorConfig:
     required_services: tuple[str, ...] = ("sensor_sim", "pvo_planner")
     planner_service: str = "pvo_planner"
     envelope_tolerance: float = 1e-6
+    step_s: float = 0.0
 
     def __post_init__(self) -> None:
         _check_float("command_rate_hz", self.command_rate_hz, low=0.0, high=1000.0, low_open=True)
@@ -113,6 +119,7 @@ class SupervisorConfig:
         _check_float(
             "envelope_tolerance", self.envelope_tolerance, low=0.0, high=1e-2, low_open=False
         )
+        _check_float("step_s", self.step_s, low=0.0, high=_MAX_TIMEOUT_S, low_open=False)
 
     @property
     def command_period_s(self) -> float:
@@ -127,6 +134,7 @@ _FLOATS = (
     "scan_timeout_s",
     "max_stamp_age_s",
     "envelope_tolerance",
+    "step_s",
 )
 
 

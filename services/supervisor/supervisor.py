@@ -261,6 +261,8 @@ class Supervisor:
         self._last_scan_seq: int | None = None
         self._liveliness: dict[str, bool] = {}  # services seen alive at least once
         self._estop_engaged = False
+        self._measured_mps: tuple[float, float] | None = None  # odometry, for the start ramp
+        self._ramp_seq: int | None = None  # the proposal whose step allowance is used
 
         self._accepted = 0
         self._rejected: Counter[str] = Counter()
@@ -322,6 +324,15 @@ class Supervisor:
             self._liveliness[service] = alive
         self._refresh(now_ns)
 
+    def on_odometry(self, *, velocity_mps: tuple[float, float], now_ns: int) -> None:
+        """The robot's measured velocity: where the start ramp begins (not zero when
+        the robot starts moving), so the first forwarded command is what the
+        planner asked from the velocity the robot really has."""
+        vx, vy = velocity_mps
+        if math.isfinite(vx) and math.isfinite(vy):
+            self._measured_mps = (float(vx), float(vy))
+        self._refresh(now_ns)
+
     def on_estop(self, *, engaged: bool, now_ns: int) -> None:
         """Engage latches the e-stop; only an explicit release clears it."""
         if engaged == self._estop_engaged:
@@ -340,15 +351,26 @@ class Supervisor:
         self._refresh(now_ns)
         dt_s = max(0, now_ns - self._last_tick_ns) / NS_PER_S
         self._last_tick_ns = max(self._last_tick_ns, now_ns)
-        ax, ay = self._config.accel_max_mps2
-        max_step = (ax * dt_s, ay * dt_s)
         tol = self._config.envelope_tolerance
 
-        if (self._state is State.WAITING and not self._missing()) or (
-            self._state in (State.BRAKING, State.STOPPED) and self._can_resume()
-        ):
+        if self._state is State.WAITING and not self._missing():
             self._state = State.RUNNING
             self._ramping = True
+            if self._measured_mps is not None:
+                self._output_mps = self._measured_mps
+        elif self._state in (State.BRAKING, State.STOPPED) and self._can_resume():
+            self._state = State.RUNNING
+            self._ramping = True
+
+        # A new proposal while running may move the output by one planner step's worth
+        # of acceleration (see SupervisorConfig.step_s); ticks in between by dt only.
+        ramp_s = dt_s
+        latest_seq = self._latest.seq if self._latest is not None else None
+        if self._state is State.RUNNING and latest_seq != self._ramp_seq:
+            ramp_s = max(dt_s, self._config.step_s)
+            self._ramp_seq = latest_seq
+        ax, ay = self._config.accel_max_mps2
+        max_step = (ax * ramp_s, ay * ramp_s)
 
         source_seq: int | None = None
         if self._state is State.RUNNING:
@@ -528,7 +550,7 @@ class Supervisor:
             # from the current one in the time that one has been held (measured from its
             # proposal's arrival, so a tick missed in between changes nothing). While
             # ramping, the ramp itself bounds the output.
-            held_s = (now_ns - self._output_since_ns) / NS_PER_S
+            held_s = max((now_ns - self._output_since_ns) / NS_PER_S, cfg.step_s)
             for v, out, accel in zip(velocity, self._output_mps, cfg.accel_max_mps2, strict=True):
                 limit = accel * held_s
                 if abs(v - out) > limit + tol * max(1.0, limit):

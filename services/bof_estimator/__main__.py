@@ -1,0 +1,5 @@
+import sys
+
+from services.bof_estimator.node import main
+
+sys.exit(main())

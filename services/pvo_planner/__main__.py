@@ -1,0 +1,5 @@
+import sys
+
+from services.pvo_planner.node import main
+
+sys.exit(main())

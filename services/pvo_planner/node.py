@@ -1,0 +1,119 @@
+"""The planner as a service: the dynamic grid in, a velocity proposal out.
+
+Grids are read keep-the-latest: the planner always answers the newest grid.
+The grid carries the odometry it was built with (pose and velocity), which
+is the robot state the plan must start from. A grid that does not decode, is
+stale, or whose ``seq`` does not increase is refused and counted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from collections.abc import Sequence
+
+import torch
+
+from services.pvo_planner.config import PlannerConfig
+from services.pvo_planner.planner import Planner
+from shared.clock import NS_PER_S
+from shared.config import load_config_file
+from shared.messages import CodecError, GridMsg, Proposal, decode, encode
+from shared.scenario import Scenario, load_scenario
+from shared.service import ServiceContext, common_parser, run_service
+
+__all__ = ["main", "plan"]
+
+logger = logging.getLogger(__name__)
+
+SERVICE = "pvo_planner"
+
+
+def propose(planner: Planner, message: GridMsg, *, seq: int, stamp_ns: int) -> Proposal:
+    """The proposal answering one grid message."""
+    started = time.perf_counter()
+    grid = message.to_grid()
+    decision = planner.decide(
+        grid,
+        robot_position_m=message.robot_position_m,
+        current_cells_per_step=planner.to_cells_per_step(message.robot_velocity_mps),
+    )
+    compute_ms = (time.perf_counter() - started) * 1e3
+    index = decision.chosen_index if decision.chosen_index is not None else 0
+    step_s = planner.geometry.step_s
+    has_candidates = decision.p_collision.numel() > 0
+    return Proposal(
+        seq=seq,
+        stamp_ns=stamp_ns,
+        velocity_mps=planner.to_mps(decision.velocity_cells_per_step),
+        braking=decision.braked,
+        t_coll_s=float(decision.t_coll_steps[index]) * step_s if has_candidates else 0.0,
+        p_collision=min(1.0, float(decision.p_collision[index, -1])) if has_candidates else 1.0,
+        num_safe=decision.num_safe,
+        num_candidates=int(decision.candidates.shape[0]),
+        compute_ms=compute_ms,
+        grid_seq=message.seq,
+        scan_seq=message.scan_seq,
+        scan_stamp_ns=message.scan_stamp_ns,
+    )
+
+
+def plan(ctx: ServiceContext, *, scenario: Scenario, config: PlannerConfig) -> None:
+    """The planner's loop (see the module doc)."""
+    planner = Planner(scenario)
+    last_grid_seq: int | None = None
+    seq = 0
+    max_age_ns = round(config.max_grid_age_s * NS_PER_S)
+    with (
+        ctx.bus.subscriber(ctx.keys.grid, latest_only=True) as grids,
+        ctx.bus.publisher(ctx.keys.proposal) as proposals,
+        torch.inference_mode(),
+    ):
+        ctx.ready()
+        while not ctx.stop.is_set():
+            sample = grids.recv(timeout_s=0.1)
+            if sample is None:
+                continue
+            try:
+                message = decode(GridMsg, sample.payload)
+                if last_grid_seq is not None and message.seq <= last_grid_seq:
+                    raise CodecError(f"GridMsg.seq: {message.seq} not after {last_grid_seq}")
+                age_ns = ctx.clock.wall_ns() - message.stamp_ns
+                if age_ns > max_age_ns:
+                    raise CodecError(f"GridMsg.stamp_ns: {age_ns / 1e6:.0f} ms old, stale grid")
+                if message.geometry != planner.geometry:
+                    raise CodecError(
+                        f"GridMsg.geometry: {message.geometry} is not the planner's "
+                        f"{planner.geometry}"
+                    )
+            except CodecError as error:
+                ctx.counters.reject(sample.key, error)
+                continue
+            ctx.counters.count_in()
+            last_grid_seq = message.seq
+            proposal = propose(planner, message, seq=seq, stamp_ns=ctx.clock.wall_ns())
+            ctx.publish(proposals, encode(proposal))
+            seq += 1
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = common_parser(SERVICE, description=__doc__.split("\n\n")[0] if __doc__ else "")
+    parser.add_argument(
+        "--scenario",
+        default="crossroad",
+        help="scenario (name or TOML path) giving the robot's limits, goal, T_pred, P_safe",
+    )
+    parser.add_argument("--device", help="override the torch device (e.g. cpu, cuda)")
+
+    def prepare(args: argparse.Namespace) -> tuple[Scenario, PlannerConfig]:
+        config = load_config_file(PlannerConfig, args.config, overrides={"device": args.device})
+        return load_scenario(args.scenario), config
+
+    def body(ctx: ServiceContext, prepared: tuple[Scenario, PlannerConfig]) -> None:
+        scenario, config = prepared
+        plan(ctx, scenario=scenario, config=config)
+
+    return run_service(
+        SERVICE, parser=parser, argv=argv, prepare=prepare, body=body, uses_torch=True
+    )

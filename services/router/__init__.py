@@ -1,0 +1,1 @@
+"""A Zenoh router for deployments across machines: clients connect to it at fixed endpoints."""

@@ -1,0 +1,5 @@
+import sys
+
+from services.router.node import main
+
+sys.exit(main())

@@ -1,0 +1,5 @@
+import sys
+
+from services.sensor_sim.node import main
+
+sys.exit(main())

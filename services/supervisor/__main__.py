@@ -1,0 +1,5 @@
+import sys
+
+from services.supervisor.node import main
+
+sys.exit(main())

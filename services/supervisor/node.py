@@ -1,0 +1,251 @@
+"""The supervisor as a service: the only publisher of velocity commands to the robot.
+
+Callbacks (Zenoh's thread) decode and queue events; one loop owns the pure
+:class:`services.supervisor.supervisor.Supervisor`, feeds it the events, and
+sends a signed command after each proposal and at ``command_rate_hz``. It
+publishes its state at each change (and every second), and logs every stop
+with its cause and timestamps.
+
+A command's ``scan_seq`` says which simulator step it answers: the
+forwarded proposal's while running, the latest scan's while braking (a
+braking command answers the step at hand), ``-1`` while waiting.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import cast
+
+from services.supervisor.config import SupervisorConfig
+from services.supervisor.supervisor import Command, State, Supervisor
+from shared.auth import CommandSigner, load_key
+from shared.bus import Sample
+from shared.clock import NS_PER_S
+from shared.config import load_config_file
+from shared.messages import (
+    CodecError,
+    EStop,
+    GridMsg,
+    LaserScan,
+    MessageBase,
+    Odometry,
+    Proposal,
+    SupervisorState,
+    SupervisorStateName,
+    Twist,
+    decode,
+    encode,
+)
+from shared.service import ServiceContext, common_parser, run_service
+
+__all__ = ["main"]
+
+logger = logging.getLogger(__name__)
+
+SERVICE = "supervisor"
+STATE_PERIOD_S = 1.0
+_KEPT_SCAN_SEQS = 256
+
+
+@dataclass(frozen=True, slots=True)
+class _Event:
+    kind: str  # proposal | grid | scan | odometry | estop | liveliness
+    message: object
+    received_ns: int
+    received_wall_ns: int
+    service: str = ""
+    alive: bool = False
+
+
+def supervise(ctx: ServiceContext, *, config: SupervisorConfig, key: bytes) -> None:
+    """The supervisor's loop (see the module doc)."""
+    signer = CommandSigner(key)
+    events: queue.SimpleQueue[_Event] = queue.SimpleQueue()
+    clock = ctx.clock
+    keys = ctx.keys
+
+    def decoder(kind: str, message_type: type[MessageBase]) -> Callable[[Sample], None]:
+        def on_sample(sample: Sample) -> None:
+            try:
+                message = decode(message_type, sample.payload)
+            except CodecError as error:
+                ctx.counters.reject(sample.key, error)
+                return
+            events.put(_Event(kind, message, clock.now_ns(), clock.wall_ns()))
+
+        return on_sample
+
+    def on_liveliness(token_key: str, alive: bool) -> None:
+        service = keys.service_of(token_key)
+        events.put(_Event("liveliness", None, clock.now_ns(), clock.wall_ns(), service, alive))
+
+    supervisor = Supervisor(config, now_ns=clock.now_ns())
+    scan_seq_of: OrderedDict[int, int] = OrderedDict()  # proposal seq -> its scan seq
+    last_scan_seq = -1
+    command_seq = 0
+    state_seq = 0
+    last_state_ns = 0
+    period_ns = round(config.command_period_s * NS_PER_S)
+
+    with (
+        ctx.bus.publisher(keys.cmd_vel) as cmd_pub,
+        ctx.bus.publisher(keys.supervisor_state) as state_pub,
+        ctx.bus.subscribe(keys.proposal, decoder("proposal", Proposal)),
+        ctx.bus.subscribe(keys.grid, decoder("grid", GridMsg)),
+        ctx.bus.subscribe(keys.scan, decoder("scan", LaserScan)),
+        ctx.bus.subscribe(keys.odometry, decoder("odometry", Odometry)),
+        ctx.bus.subscribe(keys.estop, decoder("estop", EStop)),
+        ctx.bus.watch_liveliness(keys.liveliness_all, on_liveliness),
+    ):
+
+        def send(command: Command) -> None:
+            nonlocal command_seq, state_seq, last_state_ns
+            if command.state == State.RUNNING and command.source_seq is not None:
+                answers = scan_seq_of.get(command.source_seq, -1)
+            elif command.state == State.WAITING:
+                answers = -1
+            else:
+                answers = last_scan_seq
+            twist = Twist(
+                seq=command_seq,
+                stamp_ns=clock.wall_ns(),
+                frame_id="odom",
+                linear_mps=(command.velocity_mps[0], command.velocity_mps[1], 0.0),
+                angular_radps=(0.0, 0.0, 0.0),
+                source_seq=command.source_seq if command.source_seq is not None else -1,
+                scan_seq=answers,
+                braking=command.braking,
+                reason="" if command.state == State.RUNNING else command.reason,
+            )
+            ctx.publish(cmd_pub, signer.sign(encode(twist)))
+            command_seq += 1
+            now_ns = clock.now_ns()
+            if command.changed:
+                if command.state in (State.BRAKING, State.STOPPED, State.ESTOP):
+                    logger.warning(
+                        "stop: state %s, cause %s, wall %d ns, monotonic %d ns, output %s",
+                        command.state,
+                        command.reason,
+                        clock.wall_ns(),
+                        now_ns,
+                        command.velocity_mps,
+                    )
+                    ctx.counters.fault(command.reason)
+                else:
+                    logger.info("state %s (%s)", command.state, command.reason)
+            if command.changed or now_ns - last_state_ns >= STATE_PERIOD_S * NS_PER_S:
+                counters = supervisor.counters
+                state = SupervisorState(
+                    seq=state_seq,
+                    stamp_ns=clock.wall_ns(),
+                    state=cast(SupervisorStateName, command.state),
+                    reason=command.reason[:256],
+                    since_ns=clock.wall_ns(),
+                    num_commands=counters.commands_issued,
+                    num_proposals=counters.proposals_accepted,
+                    num_rejected=sum(counters.proposals_rejected.values()),
+                    num_stale=sum(
+                        n
+                        for cause, n in counters.faults.items()
+                        if "timeout" in cause or "stale" in cause
+                    ),
+                    num_brakes=sum(counters.faults.values()),
+                )
+                ctx.publish(state_pub, encode(state))
+                state_seq += 1
+                last_state_ns = now_ns
+
+        ctx.ready()
+        next_tick_ns = clock.now_ns()
+        while not ctx.stop.is_set():
+            timeout_s = max(0.0, (next_tick_ns - clock.now_ns()) / NS_PER_S)
+            try:
+                event = events.get(timeout=timeout_s)
+            except queue.Empty:
+                event = None
+            if event is not None:
+                now_ns, wall_ns = event.received_ns, event.received_wall_ns
+                if event.kind == "proposal":
+                    proposal = event.message
+                    assert isinstance(proposal, Proposal)
+                    verdict = supervisor.on_proposal(proposal, now_ns=now_ns, wall_ns=wall_ns)
+                    if verdict.accepted:
+                        ctx.counters.count_in()
+                        scan_seq_of[proposal.seq] = proposal.scan_seq
+                        while len(scan_seq_of) > _KEPT_SCAN_SEQS:
+                            scan_seq_of.popitem(last=False)
+                    else:
+                        ctx.counters.reject(keys.proposal, ValueError(verdict.reason))
+                    send(supervisor.tick(now_ns=clock.now_ns()))
+                    continue
+                ctx.counters.count_in()
+                message = event.message
+                if isinstance(message, GridMsg):
+                    supervisor.on_grid(
+                        seq=message.seq, stamp_ns=message.stamp_ns, now_ns=now_ns, wall_ns=wall_ns
+                    )
+                elif isinstance(message, LaserScan):
+                    last_scan_seq = max(last_scan_seq, message.seq)
+                    supervisor.on_scan(
+                        seq=message.seq, stamp_ns=message.stamp_ns, now_ns=now_ns, wall_ns=wall_ns
+                    )
+                elif isinstance(message, Odometry):
+                    supervisor.on_odometry(
+                        velocity_mps=message.planar_velocity_world_mps(), now_ns=now_ns
+                    )
+                elif isinstance(message, EStop):
+                    logger.warning(
+                        "e-stop %s by %r",
+                        "engaged" if message.engaged else "released",
+                        message.source,
+                    )
+                    supervisor.on_estop(engaged=message.engaged, now_ns=now_ns)
+                    send(supervisor.tick(now_ns=clock.now_ns()))
+                elif event.kind == "liveliness":
+                    if not event.alive:
+                        logger.warning("liveliness lost: %s", event.service)
+                    supervisor.on_liveliness(event.service, alive=event.alive, now_ns=now_ns)
+                continue
+            if clock.now_ns() >= next_tick_ns:
+                send(supervisor.tick(now_ns=clock.now_ns()))
+                next_tick_ns += period_ns
+                if next_tick_ns < clock.now_ns():  # overrun: skip missed ticks, keep the phase
+                    missed = (clock.now_ns() - next_tick_ns) // period_ns + 1
+                    next_tick_ns += missed * period_ns
+                    logger.debug("command loop overran by %d ticks", missed)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = common_parser(SERVICE, description=__doc__.split("\n\n")[0] if __doc__ else "")
+    parser.add_argument(
+        "--command-key-file",
+        type=Path,
+        required=True,
+        help="hex key shared with the robot (simulator); commands are signed with it",
+    )
+    parser.add_argument(
+        "--require",
+        action="append",
+        metavar="SERVICE",
+        help="a service whose liveliness is required (repeatable; overrides the config)",
+    )
+    parser.add_argument("--step-s", type=float, help="override the planner's step (tau)")
+
+    def prepare(args: argparse.Namespace) -> tuple[SupervisorConfig, bytes]:
+        overrides: dict[str, object] = {"step_s": args.step_s}
+        if args.require:
+            overrides["required_services"] = list(args.require)
+        config = load_config_file(SupervisorConfig, args.config, overrides=overrides)
+        return config, load_key(args.command_key_file)
+
+    def body(ctx: ServiceContext, prepared: tuple[SupervisorConfig, bytes]) -> None:
+        config, key = prepared
+        supervise(ctx, config=config, key=key)
+
+    return run_service(SERVICE, parser=parser, argv=argv, prepare=prepare, body=body)

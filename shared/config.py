@@ -1,0 +1,66 @@
+"""Loading a service's frozen config dataclass from TOML (STYLE.md item 14).
+
+Code defaults live in the dataclass, range checks in its ``__post_init__``;
+a TOML file under ``deploy/`` sets what differs; CLI flags override last. A
+bad file is refused at start-up with the file, the field and what is allowed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, TypeVar
+
+__all__ = ["ConfigError", "config_from_mapping", "load_config_file"]
+
+_T = TypeVar("_T")
+
+
+class ConfigError(ValueError):
+    """A configuration refused at start-up; the message names the file and the field."""
+
+
+def _normalise(value: object) -> object:
+    # TOML arrays arrive as lists; the dataclasses hold tuples (frozen, hashable).
+    if isinstance(value, list):
+        return tuple(_normalise(v) for v in value)
+    return value
+
+
+def config_from_mapping(cls: type[_T], data: Mapping[str, Any], *, source: str) -> _T:
+    """Build ``cls`` from a mapping, refusing unknown keys; errors name ``source``."""
+    if not dataclasses.is_dataclass(cls):
+        raise TypeError(f"{cls!r} is not a dataclass")
+    known = {f.name for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(
+            f"{source}: unknown key(s) {', '.join(unknown)}; allowed: {', '.join(sorted(known))}"
+        )
+    try:
+        return cls(**{k: _normalise(v) for k, v in data.items()})
+    except (TypeError, ValueError) as error:
+        raise ConfigError(f"{source}: {error}") from error
+
+
+def load_config_file(
+    cls: type[_T], path: Path | None, *, overrides: Mapping[str, Any] | None = None
+) -> _T:
+    """``cls`` from the defaults, then the TOML file (if any), then ``overrides``."""
+    data: dict[str, Any] = {}
+    source = "defaults"
+    if path is not None:
+        source = str(path)
+        try:
+            with path.open("rb") as f:
+                data.update(tomllib.load(f))
+        except OSError as error:
+            raise ConfigError(f"{path}: cannot read: {error.strerror}") from error
+        except tomllib.TOMLDecodeError as error:
+            raise ConfigError(f"{path}: not valid TOML: {error}") from error
+    if overrides:
+        data.update({k: v for k, v in overrides.items() if v is not None})
+        source += " (with command-line overrides)"
+    return config_from_mapping(cls, data, source=source)
