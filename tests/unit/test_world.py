@@ -121,8 +121,9 @@ def test_an_obstacle_behind_a_box_gets_no_beam() -> None:
 def test_occlusion_scenario_hides_the_crosser_during_the_approach() -> None:
     """The shipped occluder hides the disc from the robot's start and approach.
 
-    Where the disc is in range it is behind the box, until it is about to reach
-    the robot's path (x > -1.3 m) or the robot is past the box.
+    While the robot is below y = 1 m, wherever the disc is in range it is
+    behind the wall, until it comes within 1.8 m of the robot's path (its top
+    shows over the wall's end); once the robot is past the wall all is in sight.
     """
     s = load_scenario("occlusion")
     world = World(s, seed=0)
@@ -133,10 +134,10 @@ def test_occlusion_scenario_hides_the_crosser_during_the_approach() -> None:
     angles = np.linspace(-math.pi, math.pi, 3600, endpoint=False)
     dirs = np.stack([np.cos(angles), np.sin(angles)], axis=1)
     assert crosser.radius_m is not None
-    for robot_y in np.arange(0.0, 1.6, 0.1):
+    for robot_y in np.arange(0.0, 1.05, 0.1):
         origin = np.array([0.0, robot_y])
         wall = ray_segment_distances_m(origin, dirs, segments_m=segments).min(axis=1)
-        for x in np.arange(crosser.start_m[0], -1.3, 0.1):
+        for x in np.arange(crosser.start_m[0], -1.8, 0.1):
             d = ray_disc_distances_m(
                 origin,
                 dirs,
