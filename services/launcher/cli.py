@@ -91,7 +91,7 @@ def _add_figure4(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     )
     p.add_argument("--out", type=Path, default=Path("out/figure4"), help="output directory")
     p.add_argument(
-        "--seen-radius-cells", type=float, default=12.0, help="range of the seen free space"
+        "--seen-radius-cells", type=float, default=10.0, help="range of the seen free space (cells)"
     )
     p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
 

@@ -42,7 +42,7 @@ def figure4_grid(
     *,
     size_cells: int = 160,
     max_velocity_cells_per_step: int = 3,
-    seen_radius_cells: float = 12.0,
+    seen_radius_cells: float = 10.0,
     free_occupancy: float = 0.01,
     robot_radius_cells: float = 2.0,
 ) -> DynamicGrid:
@@ -72,7 +72,7 @@ def figure4_grid(
 
 
 def compute_figure4(
-    *, robot_speed_cells_per_step: int = 10, seen_radius_cells: float = 12.0
+    *, robot_speed_cells_per_step: int = 10, seen_radius_cells: float = 10.0
 ) -> Figure4:
     robot_radius_cells = 2.0
     grid = figure4_grid(seen_radius_cells=seen_radius_cells, robot_radius_cells=robot_radius_cells)
