@@ -17,7 +17,7 @@ import torch
 
 from services.pvo_planner.config import PlannerConfig
 from services.pvo_planner.planner import Planner
-from shared.clock import NS_PER_S
+from shared.clock import NS_PER_S, Clock
 from shared.config import load_config_file
 from shared.messages import CodecError, GridMsg, Proposal, decode, encode
 from shared.scenario import Scenario, load_scenario
@@ -30,8 +30,8 @@ logger = logging.getLogger(__name__)
 SERVICE = "pvo_planner"
 
 
-def propose(planner: Planner, message: GridMsg, *, seq: int, stamp_ns: int) -> Proposal:
-    """The proposal answering one grid message."""
+def propose(planner: Planner, message: GridMsg, *, seq: int, clock: Clock) -> Proposal:
+    """The proposal answering one grid message, stamped when it is ready."""
     started = time.perf_counter()
     grid = message.to_grid()
     decision = planner.decide(
@@ -45,7 +45,7 @@ def propose(planner: Planner, message: GridMsg, *, seq: int, stamp_ns: int) -> P
     has_candidates = decision.p_collision.numel() > 0
     return Proposal(
         seq=seq,
-        stamp_ns=stamp_ns,
+        stamp_ns=clock.wall_ns(),
         velocity_mps=planner.to_mps(decision.velocity_cells_per_step),
         braking=decision.braked,
         t_coll_s=float(decision.t_coll_steps[index]) * step_s if has_candidates else 0.0,
@@ -92,7 +92,7 @@ def plan(ctx: ServiceContext, *, scenario: Scenario, config: PlannerConfig) -> N
                 continue
             ctx.counters.count_in()
             last_grid_seq = message.seq
-            proposal = propose(planner, message, seq=seq, stamp_ns=ctx.clock.wall_ns())
+            proposal = propose(planner, message, seq=seq, clock=ctx.clock)
             ctx.publish(proposals, encode(proposal))
             seq += 1
 

@@ -523,6 +523,17 @@ class Supervisor:
             and not latest.braking
         )
 
+    def _reachable(
+        self, velocity: tuple[float, float], start: tuple[float, float], interval_s: float
+    ) -> bool:
+        """``velocity`` is within ``accel_max * interval_s`` of ``start`` on every axis."""
+        tol = self._config.envelope_tolerance
+        for v, v0, accel in zip(velocity, start, self._config.accel_max_mps2, strict=True):
+            limit = accel * interval_s
+            if abs(v - v0) > limit + tol * max(1.0, limit):
+                return False
+        return True
+
     def _check(self, proposal: ProposalLike, *, now_ns: int, wall_ns: int) -> Cause | None:
         """The first reason the proposal is invalid, or None."""
         cfg = self._config
@@ -551,8 +562,12 @@ class Supervisor:
             # proposal's arrival, so a tick missed in between changes nothing). While
             # ramping, the ramp itself bounds the output.
             held_s = max((now_ns - self._output_since_ns) / NS_PER_S, cfg.step_s)
-            for v, out, accel in zip(velocity, self._output_mps, cfg.accel_max_mps2, strict=True):
-                limit = accel * held_s
-                if abs(v - out) > limit + tol * max(1.0, limit):
-                    return Cause.ACCELERATION
+            if not self._reachable(velocity, self._output_mps, held_s) and not (
+                # In realtime the robot follows commands a step late, and the planner
+                # plans from the velocity odometry measured: one step of acceleration
+                # from the robot's real velocity is as sound as from the last command.
+                self._measured_mps is not None
+                and self._reachable(velocity, self._measured_mps, cfg.step_s)
+            ):
+                return Cause.ACCELERATION
         return None

@@ -957,3 +957,63 @@ def test_load_config_refuses_broken_toml(tmp_path: Path) -> None:
 def test_config_from_mapping_names_its_source() -> None:
     with pytest.raises(ValueError, match=r"^--set: unknown keys"):
         config_from_mapping({"rate": 1}, source="--set")
+
+
+# --- planner steps and measured velocity (lockstep and realtime timing) ---------------
+
+STEP_CFG = SupervisorConfig(
+    velocity_min_mps=(-2.5, -2.5),
+    velocity_max_mps=(2.5, 2.5),
+    accel_max_mps2=(5.0, 5.0),
+    required_services=SERVICES,
+    step_s=0.2,
+)
+
+
+def test_a_new_proposal_may_change_by_one_planner_step_however_soon_it_comes() -> None:
+    """Lockstep: steps take 30 ms of wall time, the planner changes by a * tau per step."""
+    rig = Rig(STEP_CFG)
+    rig.start_running((0.0, 0.5))
+    rig.clock.advance(30 * MS)
+    assert rig.propose((0.0, 1.5)).accepted  # 5 m/s^2 * 0.2 s = 1 m/s
+    assert rig.tick().velocity_mps == (0.0, 1.5)
+    rig.clock.advance(30 * MS)
+    verdict = rig.propose((0.0, 0.49))  # 1.01 m/s less: beyond one step
+    assert verdict.reason == Cause.ACCELERATION
+
+
+def test_without_a_step_the_acceleration_is_bounded_by_wall_time() -> None:
+    rig = Rig(dataclasses_replace(STEP_CFG, step_s=0.0))
+    rig.start_running((0.0, 0.5))
+    rig.clock.advance(30 * MS)
+    assert rig.propose((0.0, 1.5)).reason == Cause.ACCELERATION
+
+
+def test_the_start_ramp_begins_at_the_measured_velocity() -> None:
+    """The robot starts moving at 0.5 m/s: the first command is the planner's, not a ramp from 0."""
+    rig = Rig(STEP_CFG)
+    rig.sup.on_odometry(velocity_mps=(0.0, 0.5), now_ns=rig.clock.now_ns())
+    rig.alive(*SERVICES)
+    rig.grid()
+    rig.scan()
+    assert rig.propose((0.0, 1.5)).accepted
+    command = rig.tick()
+    assert command.state == State.RUNNING
+    assert command.velocity_mps == (0.0, 1.5)
+
+
+def test_a_proposal_reachable_from_the_measured_velocity_is_accepted() -> None:
+    """Realtime: the robot is a step behind the last command; the planner plans from odometry."""
+    rig = Rig(STEP_CFG)
+    rig.start_running((0.0, 2.0))
+    rig.sup.on_odometry(velocity_mps=(0.0, 0.5), now_ns=rig.clock.now_ns())
+    rig.clock.advance(30 * MS)
+    assert rig.propose((0.0, 0.0)).accepted  # 2 m/s below the command, 0.5 below the robot
+    rig.clock.advance(30 * MS)
+    assert rig.propose((0.0, -1.0)).reason == Cause.ACCELERATION  # from neither
+
+
+def dataclasses_replace(config: SupervisorConfig, **changes: float) -> SupervisorConfig:
+    import dataclasses
+
+    return dataclasses.replace(config, **changes)  # type: ignore[arg-type]
