@@ -67,6 +67,7 @@ SERVICE_NAMES: tuple[str, ...] = (
     "pvo_planner",
     "supervisor",
     "router",
+    "ros2_bridge",
 )
 
 # `#` and `?` are forbidden by Zenoh; `$` starts its sub-chunk wildcard DSL and

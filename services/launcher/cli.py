@@ -160,6 +160,14 @@ def _add_up(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         choices=("sensor_sim",),
         help="do not start this service (real sensor publishers replace the simulator)",
     )
+    p.add_argument(
+        "--with",
+        dest="with_services",
+        action="append",
+        default=[],
+        choices=("ros2_bridge",),
+        help="also start this service (ros2_bridge: a ROS 2 robot over Zenoh; see README)",
+    )
     p.add_argument("--robot", default="r0", help="robot name in the keys (default r0)")
     p.add_argument("--prefix", default="pvonav", help="key prefix (default pvonav)")
     p.add_argument("--out", type=Path, help="directory for logs, trajectory.json and run.png")
@@ -183,6 +191,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         scenario_arg=args.scenario,
         clock=args.clock,
         without=frozenset(args.without),
+        with_services=frozenset(args.with_services),
         prefix=args.prefix,
         robot=args.robot,
         threads=args.threads,

@@ -41,6 +41,7 @@ __all__ = ["Stack", "StackOptions", "StackRun", "free_port", "run_stack"]
 logger = logging.getLogger(__name__)
 
 ALL_SERVICES = ("supervisor", "pvo_planner", "bof_estimator", "sensor_sim")
+OPTIONAL_SERVICES = ("ros2_bridge",)
 DEPLOY_DIR = Path(__file__).resolve().parents[2] / "deploy" / "services"
 STOP_GRACE_S = 3.0
 _PR_SET_PDEATHSIG = 1
@@ -74,6 +75,8 @@ class StackOptions:
         scenario_arg: how the services find it (name or path).
         clock: ``lockstep`` or ``realtime``.
         without: services not started (e.g. ``sensor_sim`` for real sensors).
+        with_services: optional services started too (``ros2_bridge``: a ROS 2 robot
+            over Zenoh instead of, or beside, the simulator).
         prefix, robot: the keys' root.
         threads: torch threads per service.
         run_dir: where logs and the command key go (a temporary folder if None).
@@ -84,6 +87,7 @@ class StackOptions:
     scenario_arg: str
     clock: str = "lockstep"
     without: frozenset[str] = frozenset()
+    with_services: frozenset[str] = frozenset()
     prefix: str = "pvonav"
     robot: str = "r0"
     threads: int = 1
@@ -93,6 +97,7 @@ class StackOptions:
     @property
     def services(self) -> tuple[str, ...]:
         wanted = [s for s in ALL_SERVICES if s not in self.without]
+        wanted += [s for s in OPTIONAL_SERVICES if s in self.with_services]
         if self.scenario.input != "sensor":
             wanted = [s for s in wanted if s != "bof_estimator"]  # the simulator is the oracle
         return tuple(wanted)
@@ -163,7 +168,7 @@ class Stack:
                 str(o.scenario.seed),
             ]
             argv += ["--sensor-range-m", repr(o.scenario.sensor.range_m)]
-        if name in ("sensor_sim", "supervisor"):
+        if name in ("sensor_sim", "supervisor", "ros2_bridge"):
             argv += ["--command-key-file", str(self.key_file)]
         if name == "supervisor":
             required = ["pvo_planner"]
@@ -171,6 +176,8 @@ class Stack:
                 required.append("sensor_sim")
             if o.scenario.input == "sensor":
                 required.append("bof_estimator")
+            if "ros2_bridge" in o.with_services:
+                required.append("ros2_bridge")
             for service in required:
                 argv += ["--require", service]
             argv += ["--step-s", repr(o.scenario.planner.step_s)]

@@ -1,0 +1,166 @@
+"""The ROS 2 bridge's configuration (``deploy/services/ros2_bridge.toml``), and its ROS-side keys.
+
+Two key conventions, the two ways a ROS 2 robot reaches Zenoh:
+
+* ``rmw_zenoh`` (ROS 2 nodes on ``RMW_IMPLEMENTATION=rmw_zenoh_cpp``): a topic
+  ``/<namespace>/<topic>`` of type ``pkg/msg/Name`` travels on
+  ``<domain_id>/<namespace>/<topic>/pkg::msg::dds_::Name_/<type hash>``, the
+  hash being REP 2011's ``RIHS01_<sha256>`` (``TypeHashNotSupported`` on
+  Humble: ``type_hash_mode = "not_supported"``). The bridge subscribes with
+  ``*`` in the hash chunk and refuses (counts) a sample whose hash differs.
+* ``ros2dds`` (DDS robots behind ``zenoh-bridge-ros2dds``): the key is the
+  topic name without its leading ``/``, ``[<namespace>/]<topic>``; the bridge's
+  own ``namespace`` option, if set there, is part of ``namespace`` here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Final, Literal
+
+from services.ros2_bridge.ros_codec import (
+    LASER_SCAN,
+    ODOMETRY,
+    ROS_DISTROS,
+    TWIST,
+    TYPE_HASH_NOT_SUPPORTED,
+    RosCodec,
+    dds_type_name,
+)
+from shared.keys import validate_key
+
+__all__ = ["KEY_CONVENTIONS", "BridgeConfig", "RosKeys", "ros_keys"]
+
+KeyConvention = Literal["rmw_zenoh", "ros2dds"]
+KEY_CONVENTIONS: Final[tuple[str, ...]] = ("rmw_zenoh", "ros2dds")
+TYPE_HASH_MODES: Final[tuple[str, ...]] = ("rihs01", "not_supported")
+_MAX_DOMAIN_ID = 232  # ROS 2's documented range (DDS ports); rmw_zenoh keeps it
+
+
+def _check_name(field: str, value: str, *, empty_ok: bool) -> None:
+    if not isinstance(value, str):
+        raise ValueError(f"{field} must be a string, got {value!r}")
+    stripped = value.strip("/")
+    if not stripped:
+        if empty_ok:
+            return
+        raise ValueError(f"{field} must be a ROS name such as 'scan', got {value!r}")
+    try:
+        validate_key(stripped)
+    except ValueError as error:
+        raise ValueError(f"{field} {value!r} is not a usable ROS name: {error}") from None
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class BridgeConfig:
+    """Attributes:
+    key_convention: ``rmw_zenoh`` or ``ros2dds`` (module doc).
+    domain_id: ROS domain id (rmw_zenoh keys start with it), 0..232.
+    namespace: the robot's ROS namespace (``""`` or e.g. ``robot1``).
+    scan_topic, odom_topic, cmd_vel_topic: topic names relative to ``namespace``.
+    ros_distro: message definitions and type hashes of this distribution.
+    type_hash_mode: ``rihs01`` (Iron and later) or ``not_supported`` (Humble).
+    odom_frame_id: an Odometry whose ``header.frame_id`` differs is refused
+        (``""``: any).
+    base_frame_id: the same for its ``child_frame_id``; also the frame the
+        Twist out is expressed in.
+    laser_frame_id: a scan whose frame differs is refused (``""``: any).
+    max_command_age_s: a stack command stamped earlier (or later) than this
+        is stale: refused, not forwarded.
+    max_odometry_lag_s: a scan stamped more than this after the latest
+        odometry is not forwarded (the pair would lie about the pose).
+    """
+
+    key_convention: str = "rmw_zenoh"
+    domain_id: int = 0
+    namespace: str = ""
+    scan_topic: str = "scan"
+    odom_topic: str = "odom"
+    cmd_vel_topic: str = "cmd_vel"
+    ros_distro: str = "jazzy"
+    type_hash_mode: str = "rihs01"
+    odom_frame_id: str = "odom"
+    base_frame_id: str = "base_link"
+    laser_frame_id: str = ""
+    max_command_age_s: float = 0.5
+    max_odometry_lag_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.key_convention not in KEY_CONVENTIONS:
+            raise ValueError(
+                f"key_convention must be one of {', '.join(KEY_CONVENTIONS)}, "
+                f"got {self.key_convention!r}"
+            )
+        if not isinstance(self.domain_id, int) or not 0 <= self.domain_id <= _MAX_DOMAIN_ID:
+            raise ValueError(f"domain_id must be an integer in [0, 232], got {self.domain_id!r}")
+        _check_name("namespace", self.namespace, empty_ok=True)
+        for field in ("scan_topic", "odom_topic", "cmd_vel_topic"):
+            _check_name(field, getattr(self, field), empty_ok=False)
+        if self.ros_distro not in ROS_DISTROS:
+            raise ValueError(
+                f"ros_distro must be one of {', '.join(ROS_DISTROS)}, got {self.ros_distro!r}"
+            )
+        if self.type_hash_mode not in TYPE_HASH_MODES:
+            raise ValueError(
+                f"type_hash_mode must be one of {', '.join(TYPE_HASH_MODES)}, "
+                f"got {self.type_hash_mode!r}"
+            )
+        if not self.base_frame_id:
+            raise ValueError("base_frame_id must name the robot's body frame, e.g. 'base_link'")
+        for field in ("max_command_age_s", "max_odometry_lag_s"):
+            value = getattr(self, field)
+            if not (isinstance(value, int | float) and math.isfinite(value) and 0 < value <= 60):
+                raise ValueError(f"{field} must be in (0, 60] s, got {value!r}")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RosKeys:
+    """The ROS-side key expressions of one configuration.
+
+    Attributes:
+        scan, odometry: what the bridge subscribes to (``*`` in the hash chunk
+            for rmw_zenoh, so a wrong hash is heard and refused).
+        cmd_vel: the concrete key the Twist goes out on.
+        scan_hash, odometry_hash: the type hash an rmw_zenoh key must carry
+            (``None`` for ros2dds: its keys carry none).
+    """
+
+    scan: str
+    odometry: str
+    cmd_vel: str
+    scan_hash: str | None
+    odometry_hash: str | None
+
+
+def _topic(config: BridgeConfig, topic: str) -> str:
+    parts = [p.strip("/") for p in (config.namespace, topic) if p.strip("/")]
+    return "/".join(parts)
+
+
+def ros_keys(config: BridgeConfig) -> RosKeys:
+    """The ROS-side keys of ``config`` (module doc)."""
+    scan = _topic(config, config.scan_topic)
+    odometry = _topic(config, config.odom_topic)
+    cmd_vel = _topic(config, config.cmd_vel_topic)
+    if config.key_convention == "ros2dds":
+        return RosKeys(
+            scan=scan, odometry=odometry, cmd_vel=cmd_vel, scan_hash=None, odometry_hash=None
+        )
+    codec = RosCodec(config.ros_distro)
+
+    def hash_of(ros_type: str) -> str:
+        if config.type_hash_mode == "not_supported":
+            return TYPE_HASH_NOT_SUPPORTED
+        return codec.type_hash(ros_type)
+
+    def key(topic: str, ros_type: str, type_hash: str) -> str:
+        return f"{config.domain_id}/{topic}/{dds_type_name(ros_type)}/{type_hash}"
+
+    return RosKeys(
+        scan=key(scan, LASER_SCAN, "*"),
+        odometry=key(odometry, ODOMETRY, "*"),
+        cmd_vel=key(cmd_vel, TWIST, hash_of(TWIST)),
+        scan_hash=hash_of(LASER_SCAN),
+        odometry_hash=hash_of(ODOMETRY),
+    )

@@ -1,0 +1,220 @@
+"""The ROS 2 bridge as a service: a ROS 2 robot's scan and odometry in, its velocity commands out,
+all in CDR over Zenoh (rmw_zenoh's keys, or zenoh-bridge-ros2dds's).
+
+In: each CDR ``LaserScan`` is numbered ``seq`` = 0, 1, 2, ... in arrival
+order; when it arrives, the latest CDR ``Odometry`` is published on the
+stack's odometry key with that same ``seq`` (the estimator pairs scan and
+odometry by ``seq``), then the scan. A scan with no odometry yet, or whose
+odometry is older than ``max_odometry_lag_s``, is not forwarded (a fault is
+counted). Out: the supervisor's signed ``cmd_vel`` (refused unless correctly
+signed, fresh and in order) is rotated from the odometry frame into the
+body frame by the latest odometry yaw and sent as a CDR
+``geometry_msgs/msg/Twist``. Anything malformed is refused and counted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+
+from services.ros2_bridge.config import KEY_CONVENTIONS, BridgeConfig, RosKeys, ros_keys
+from services.ros2_bridge.ros_codec import RosCodec, RosCodecError, rotate_to_body
+from shared.auth import AuthError, CommandSigner, load_key
+from shared.bus import Publisher, Sample
+from shared.clock import NS_PER_S
+from shared.config import load_config_file
+from shared.messages import CodecError, Odometry, Twist, decode, encode
+from shared.service import ServiceContext, common_parser, run_service
+
+__all__ = ["Bridge", "main"]
+
+logger = logging.getLogger(__name__)
+
+SERVICE = "ros2_bridge"
+
+
+def _hash_chunk(key: str) -> str:
+    return key.rsplit("/", 1)[-1]
+
+
+class Bridge:
+    """The bridge's state and its three callbacks (they run on Zenoh's threads)."""
+
+    def __init__(
+        self,
+        ctx: ServiceContext,
+        *,
+        config: BridgeConfig,
+        signer: CommandSigner,
+        scan_out: Publisher,
+        odometry_out: Publisher,
+        twist_out: Publisher,
+    ) -> None:
+        self._ctx = ctx
+        self._config = config
+        self._keys: RosKeys = ros_keys(config)
+        self._codec = RosCodec(config.ros_distro)
+        self._signer = signer
+        self._scan_out = scan_out
+        self._odometry_out = odometry_out
+        self._twist_out = twist_out
+        self._lock = threading.Lock()
+        self._odometry: Odometry | None = None
+        self._next_scan_seq = 0
+        self._last_scan_stamp_ns: int | None = None
+        self._last_command_seq: int | None = None
+        self._max_command_age_ns = round(config.max_command_age_s * NS_PER_S)
+        self._max_odometry_lag_ns = round(config.max_odometry_lag_s * NS_PER_S)
+
+    @property
+    def ros_keys(self) -> RosKeys:
+        return self._keys
+
+    def _check_hash(self, key: str, expected: str | None, *, what: str) -> None:
+        if expected is not None and _hash_chunk(key) != expected:
+            raise RosCodecError(
+                f"{what} type hash {_hash_chunk(key)!r} is not this bridge's {expected!r} "
+                f"({self._config.ros_distro} definitions)"
+            )
+
+    def on_odometry(self, sample: Sample) -> None:
+        try:
+            self._check_hash(sample.key, self._keys.odometry_hash, what="Odometry")
+            odometry = self._codec.decode_odometry(sample.payload, seq=0)
+            frames = (self._config.odom_frame_id, self._config.base_frame_id)
+            got = (odometry.frame_id, odometry.child_frame_id)
+            for want, have in zip(frames, got, strict=True):
+                if want and have != want:
+                    raise RosCodecError(f"Odometry frames {got} are not the configured {frames}")
+        except CodecError as error:
+            self._ctx.counters.reject(sample.key, error)
+            return
+        self._ctx.counters.count_in()
+        with self._lock:
+            self._odometry = odometry
+
+    def on_scan(self, sample: Sample) -> None:
+        with self._lock:
+            try:
+                self._check_hash(sample.key, self._keys.scan_hash, what="LaserScan")
+                scan = self._codec.decode_laser_scan(sample.payload, seq=self._next_scan_seq)
+                want = self._config.laser_frame_id
+                if want and scan.frame_id != want:
+                    raise RosCodecError(f"LaserScan frame {scan.frame_id!r} is not {want!r}")
+                last = self._last_scan_stamp_ns
+                if last is not None and scan.stamp_ns <= last:
+                    raise RosCodecError(
+                        f"LaserScan stamp {scan.stamp_ns} ns not after the last, {last} ns"
+                    )
+            except CodecError as error:
+                self._ctx.counters.reject(sample.key, error)
+                return
+            self._ctx.counters.count_in()
+            odometry = self._odometry
+            if odometry is None:
+                self._ctx.counters.fault("no_odometry", "a scan arrived before any odometry")
+                return
+            if scan.stamp_ns - odometry.stamp_ns > self._max_odometry_lag_ns:
+                lag_ms = (scan.stamp_ns - odometry.stamp_ns) / 1e6
+                self._ctx.counters.fault("stale_odometry", f"latest odometry {lag_ms:.0f} ms old")
+                return
+            self._last_scan_stamp_ns = scan.stamp_ns
+            self._next_scan_seq += 1
+            paired = dataclasses.replace(odometry, seq=scan.seq)
+            self._ctx.publish(self._odometry_out, encode(paired))
+            self._ctx.publish(self._scan_out, encode(scan))
+
+    def on_command(self, sample: Sample) -> None:
+        try:
+            twist = decode(Twist, self._signer.verify(sample.payload))
+            age_ns = self._ctx.clock.wall_ns() - twist.stamp_ns
+            if abs(age_ns) > self._max_command_age_ns:
+                raise CodecError(f"Twist.stamp_ns: {age_ns / 1e6:.0f} ms old, stale command")
+            with self._lock:
+                if self._last_command_seq is not None and twist.seq <= self._last_command_seq:
+                    raise CodecError(f"Twist.seq: {twist.seq} not after {self._last_command_seq}")
+                self._last_command_seq = twist.seq
+                odometry = self._odometry
+            vx, vy = twist.linear_mps[0], twist.linear_mps[1]
+            odom_frame = self._config.odom_frame_id or "odom"
+            if twist.frame_id not in {odom_frame, self._config.base_frame_id}:
+                raise CodecError(
+                    f"Twist.frame_id: {twist.frame_id!r}, expected {odom_frame!r} "
+                    f"or {self._config.base_frame_id!r}"
+                )
+            if twist.frame_id == odom_frame and (vx, vy) != (0.0, 0.0):
+                if odometry is None:
+                    raise CodecError(f"Twist in {odom_frame!r}: no odometry yet to rotate by")
+                vx, vy = rotate_to_body((vx, vy), yaw_rad=odometry.yaw_rad)
+            payload = self._codec.encode_twist(
+                linear_mps=(vx, vy, twist.linear_mps[2]), angular_radps=twist.angular_radps
+            )
+        except (AuthError, CodecError) as error:
+            self._ctx.counters.reject(sample.key, error)
+            return
+        self._ctx.counters.count_in()
+        self._ctx.publish(self._twist_out, payload)
+
+
+def bridge(ctx: ServiceContext, *, config: BridgeConfig, key: bytes) -> None:
+    """The bridge's loop: declare everything, say ready, serve until stopped."""
+    keys = ros_keys(config)
+    logger.info(
+        "%s keys: scan %s, odometry %s, cmd_vel %s",
+        config.key_convention,
+        keys.scan,
+        keys.odometry,
+        keys.cmd_vel,
+    )
+    with (
+        ctx.bus.publisher(ctx.keys.scan) as scan_out,
+        ctx.bus.publisher(ctx.keys.odometry) as odometry_out,
+        ctx.bus.publisher(keys.cmd_vel) as twist_out,
+    ):
+        state = Bridge(
+            ctx,
+            config=config,
+            signer=CommandSigner(key),
+            scan_out=scan_out,
+            odometry_out=odometry_out,
+            twist_out=twist_out,
+        )
+        with (
+            ctx.bus.subscribe(keys.odometry, state.on_odometry),
+            ctx.bus.subscribe(keys.scan, state.on_scan),
+            ctx.bus.subscribe(ctx.keys.cmd_vel, state.on_command),
+        ):
+            ctx.ready()
+            ctx.stop.wait()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = common_parser(SERVICE, description=__doc__.split("\n\n")[0] if __doc__ else "")
+    parser.add_argument(
+        "--command-key-file",
+        type=Path,
+        required=True,
+        help="hex key shared with the supervisor; unsigned commands are not forwarded",
+    )
+    parser.add_argument("--key-convention", choices=KEY_CONVENTIONS, help="ROS-side key layout")
+    parser.add_argument("--domain-id", type=int, help="override the ROS domain id")
+    parser.add_argument("--namespace", help="override the robot's ROS namespace")
+
+    def prepare(args: argparse.Namespace) -> tuple[BridgeConfig, bytes]:
+        overrides = {
+            "key_convention": args.key_convention,
+            "domain_id": args.domain_id,
+            "namespace": args.namespace,
+        }
+        config = load_config_file(BridgeConfig, args.config, overrides=overrides)
+        return config, load_key(args.command_key_file)
+
+    def body(ctx: ServiceContext, prepared: tuple[BridgeConfig, bytes]) -> None:
+        config, key = prepared
+        bridge(ctx, config=config, key=key)
+
+    return run_service(SERVICE, parser=parser, argv=argv, prepare=prepare, body=body)
