@@ -68,6 +68,7 @@ SERVICE_NAMES: tuple[str, ...] = (
     "supervisor",
     "router",
     "ros2_bridge",
+    "viewer",
 )
 
 # `#` and `?` are forbidden by Zenoh; `$` starts its sub-chunk wildcard DSL and

@@ -171,6 +171,13 @@ def _add_up(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--robot", default="r0", help="robot name in the keys (default r0)")
     p.add_argument("--prefix", default="pvonav", help="key prefix (default pvonav)")
     p.add_argument("--out", type=Path, help="directory for logs, trajectory.json and run.png")
+    p.add_argument(
+        "--port",
+        type=int,
+        default=7447,
+        help="the launcher's router listens on tcp/127.0.0.1:PORT (default 7447, where "
+        "pvonav list/echo/hz/estop/view connect by default; 0: any free port)",
+    )
     p.add_argument("--timeout-s", type=float, default=300.0, help="give up after this long")
     p.add_argument("--threads", type=int, default=1, help="torch threads per service")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
@@ -196,7 +203,10 @@ def _cmd_up(args: argparse.Namespace) -> int:
         robot=args.robot,
         threads=args.threads,
         run_dir=args.out,
+        port=args.port or None,
     )
+    if options.port is not None:
+        print(f"pvonav up: router on tcp/127.0.0.1:{options.port}", file=sys.stderr)
     result, summary = run_stack(options, timeout_s=args.timeout_s)
     if args.out is not None and result.steps:
         paths = write_report(result, args.out)
@@ -221,10 +231,25 @@ def build_parser() -> argparse.ArgumentParser:
     _add_figure4(sub)
     _add_bench(sub)
     _add_up(sub)
+    from services.viewer.node import add_parser as _add_view
+
+    _add_view(sub)
     return parser
 
 
-COMMANDS = {"run": _cmd_run, "figure4": _cmd_figure4, "bench": _cmd_bench, "up": _cmd_up}
+def _cmd_view(args: argparse.Namespace) -> int:
+    from services.viewer.node import cmd
+
+    return cmd(args)
+
+
+COMMANDS = {
+    "run": _cmd_run,
+    "figure4": _cmd_figure4,
+    "bench": _cmd_bench,
+    "up": _cmd_up,
+    "view": _cmd_view,
+}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

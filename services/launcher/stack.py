@@ -79,6 +79,7 @@ class StackOptions:
             over Zenoh instead of, or beside, the simulator).
         prefix, robot: the keys' root.
         threads: torch threads per service.
+        port: the router's port on 127.0.0.1 (None: a free one).
         run_dir: where logs and the command key go (a temporary folder if None).
         extra_args: per-service extra command-line arguments.
     """
@@ -92,6 +93,7 @@ class StackOptions:
     robot: str = "r0"
     threads: int = 1
     run_dir: Path | None = None
+    port: int | None = None
     extra_args: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
     @property
@@ -117,7 +119,7 @@ class Stack:
     def __init__(self, options: StackOptions) -> None:
         self.options = options
         self.keys = Keys(prefix=options.prefix, robot=options.robot)
-        self.port = free_port()
+        self.port = options.port if options.port is not None else free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self._tmp: tempfile.TemporaryDirectory[str] | None = None
         self.run_dir = options.run_dir or Path(self._make_tmp())
@@ -268,6 +270,7 @@ class Stack:
         new_key_file(self.key_file)
         options = ZenohOptions(mode="router", listen=(self.endpoint,), connect=())
         self.bus = ZenohBus(build_zenoh_config(options))
+        logger.info("stack router on %s (logs in %s)", self.endpoint, self.run_dir)
         self._token_watch = self.bus.watch_liveliness(self.keys.liveliness_all, self._on_token)
         return self
 

@@ -1,0 +1,5 @@
+import sys
+
+from services.viewer.node import main
+
+sys.exit(main())
