@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from shared.logs import init_logging
-from shared.scenario import ScenarioError, load_scenario, with_overrides
+from shared.scenario import Scenario, ScenarioError, load_scenario, with_overrides
 
 __all__ = ["main"]
 
@@ -25,17 +25,8 @@ logger = logging.getLogger(__name__)
 EXIT_BAD_INPUT = 2
 
 
-def _add_run(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser(
-        "run",
-        help="run one scenario in a single process (closed loop) and write its report",
-        description=(
-            "Run a scenario to its goal or its step limit: world simulator -> grid "
-            "(oracle or Bayesian Occupancy Filter) -> PVO control rule -> world. Prints a "
-            "summary (with --json, as the last line of stdout) and writes trajectory.json "
-            "and run.png to --out."
-        ),
-    )
+def _add_scenario_arguments(p: argparse.ArgumentParser) -> None:
+    """``--scenario`` and its overrides, the same for ``run`` and ``up``."""
     p.add_argument(
         "--scenario",
         required=True,
@@ -50,6 +41,29 @@ def _add_run(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     p.add_argument("--sensor-range-m", type=float, help="override the laser's range (metres)")
     p.add_argument("--seed", type=int, help="override the scenario's seed")
+
+
+def _scenario_from(args: argparse.Namespace) -> Scenario:
+    return with_overrides(
+        load_scenario(args.scenario),
+        input=args.input,
+        sensor_range_m=args.sensor_range_m,
+        seed=args.seed,
+    )
+
+
+def _add_run(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "run",
+        help="run one scenario in a single process (closed loop) and write its report",
+        description=(
+            "Run a scenario to its goal or its step limit: world simulator -> grid "
+            "(oracle or Bayesian Occupancy Filter) -> PVO control rule -> world. Prints a "
+            "summary (with --json, as the last line of stdout) and writes trajectory.json "
+            "and run.png to --out."
+        ),
+    )
+    _add_scenario_arguments(p)
     p.add_argument("--out", type=Path, help="directory for trajectory.json and run.png")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
     p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
@@ -59,12 +73,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from services.launcher.closed_loop import run_closed_loop  # heavy imports after parsing
     from services.launcher.report import write_report
 
-    scenario = with_overrides(
-        load_scenario(args.scenario),
-        input=args.input,
-        sensor_range_m=args.sensor_range_m,
-        seed=args.seed,
-    )
+    scenario = _scenario_from(args)
     torch.set_num_threads(args.threads)
     result = run_closed_loop(scenario, input_mode=scenario.input, seed=scenario.seed)
     summary = result.summary()
@@ -142,10 +151,7 @@ def _add_up(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
             "the same summary as `pvonav run` plus per-service counters, and stops everything."
         ),
     )
-    p.add_argument("--scenario", required=True, help="scenario name or TOML path")
-    p.add_argument("--input", choices=("perfect", "gaussian", "sensor"), help="input mode")
-    p.add_argument("--sensor-range-m", type=float, help="override the laser's range (metres)")
-    p.add_argument("--seed", type=int, help="override the scenario's seed")
+    _add_scenario_arguments(p)
     p.add_argument(
         "--clock",
         choices=("lockstep", "realtime"),
@@ -187,12 +193,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
     from services.launcher.report import write_report
     from services.launcher.stack import StackOptions, run_stack
 
-    scenario = with_overrides(
-        load_scenario(args.scenario),
-        input=args.input,
-        sensor_range_m=args.sensor_range_m,
-        seed=args.seed,
-    )
+    scenario = _scenario_from(args)
     options = StackOptions(
         scenario=scenario,
         scenario_arg=args.scenario,
