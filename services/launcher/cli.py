@@ -10,7 +10,7 @@ import argparse
 import json
 import logging
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
@@ -232,8 +232,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_figure4(sub)
     _add_bench(sub)
     _add_up(sub)
+    from services.launcher.recorder import add_parsers as _add_record_parsers
     from services.viewer.node import add_parser as _add_view
 
+    _add_record_parsers(sub)
     _add_view(sub)
     return parser
 
@@ -253,12 +255,18 @@ COMMANDS = {
 }
 
 
+def _commands() -> dict[str, Callable[[argparse.Namespace], int]]:
+    from services.launcher.recorder import COMMANDS as RECORD_COMMANDS
+
+    return {**COMMANDS, **RECORD_COMMANDS}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     init_logging("pvonav", level=args.log_level.upper())
     try:
-        return COMMANDS[args.command](args)
+        return _commands()[args.command](args)
     except ScenarioError as error:
         print(f"pvonav: scenario refused:\n{error}", file=sys.stderr)
         return EXIT_BAD_INPUT

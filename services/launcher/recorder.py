@@ -1,0 +1,1071 @@
+"""``pvonav record | replay``: every key of a robot into one MCAP file, and back onto the bus.
+
+Recording (``pvonav record OUT.mcap``) subscribes to ``<prefix>/<robot>/**``
+and writes one MCAP channel per concrete key:
+
+* message encoding ``msgpack`` (the stack's own codec, :mod:`shared.messages`);
+  ``cmd_vel`` is ``pvonav.hmac-sha256+msgpack``: the supervisor's 32-byte
+  HMAC-SHA256 tag (:mod:`shared.auth`) followed by the msgpack ``Twist``; its
+  channel metadata says ``payload_prefix_bytes = 32``. A key that carries no
+  known message type is recorded as ``application/octet-stream`` without a
+  schema.
+* schema named after the message type (``LaserScan``, ``GridMsg``, ...),
+  encoding ``jsonschema``: a JSON Schema (draft 2020-12) generated from the
+  message's wire fields (:attr:`shared.messages.MessageBase.wire_fields`).
+  Arrays are maps ``{dtype, shape, data}`` whose ``data`` is a msgpack ``bin``
+  (JSON Schema has no byte type; the schema marks it
+  ``contentMediaType: application/octet-stream``).
+* ``log_time`` is when the recorder received the message (wall clock, ns);
+  ``publish_time`` is the same (reading the message's own ``stamp_ns`` would
+  cost a decode per message); ``sequence`` counts per channel.
+* a metadata record ``pvonav`` holds ``prefix``, ``robot``, ``scenario`` and
+  ``input`` (when given with ``--scenario`` / ``--input``), and
+  ``started_wall_ns``; ``pvonav report`` reads it.
+
+Recording never slows the stack: the Zenoh callback only stamps the sample
+and puts it in a bounded queue (by messages and by bytes; what does not fit
+is dropped and counted per key), a writer thread writes. Chunks are small
+(64 KiB by default) and the file is flushed at least once a second, so a
+recorder killed hard leaves a file readable up to its last written chunk;
+SIGINT or SIGTERM finalise it (summary, chunk and message indexes). The
+recorder declares the liveliness token ``<root>/alive/recorder`` once
+subscribed, so a launcher can wait for it before starting a run.
+
+Replay (``pvonav replay FILE.mcap``) republishes the recorded messages
+with their original spacing in ``log_time``, scaled by ``--rate``, under the
+recorded keys or re-rooted with ``--prefix``/``--robot``; ``--only`` picks
+channels. ``--lockstep`` replays the sensors of a lockstep run step by step:
+odometry ``k``, then scan ``k``, then it waits for the proposal whose
+``scan_seq`` is ``k`` before step ``k + 1``: an estimator and a planner fed
+this way see exactly what they saw in the recorded run.
+
+Both print a progress line every second on stderr and a summary at the end.
+Exit status: 0 on success, 1 when the job could not be done, 2 on bad
+arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+from mcap.exceptions import McapError
+from mcap.reader import McapReader, NonSeekingReader, make_reader
+from mcap.writer import CompressionType, Writer
+
+from shared.auth import TAG_BYTES
+from shared.bus import Bus, BusError, Publisher, Sample, ZenohBus
+from shared.clock import NS_PER_S, Clock, SystemClock
+from shared.codec import (
+    ArrayField,
+    BoolField,
+    Field,
+    FloatField,
+    FloatTupleField,
+    GeometryField,
+    IntField,
+    IntTupleField,
+    OptionalArrayField,
+    StrField,
+)
+from shared.keys import DEFAULT_PREFIX, DEFAULT_ROBOT, Keys
+from shared.messages import (
+    CodecError,
+    LaserScan,
+    MessageBase,
+    Odometry,
+    Proposal,
+    decode,
+)
+from shared.service import StopSignals
+from shared.zenoh_config import ZenohOptions, build_zenoh_config
+
+__all__ = [
+    "COMMANDS",
+    "METADATA_NAME",
+    "RECORDER_TOKEN",
+    "RecordStats",
+    "RecordedMessage",
+    "Recorder",
+    "ReplayStats",
+    "add_parsers",
+    "channel_spec",
+    "iter_recording",
+    "json_schema",
+    "read_metadata",
+    "remap_key",
+    "replay_lockstep",
+    "replay_timed",
+]
+
+logger = logging.getLogger(__name__)
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_BAD_ARGS = 2
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+METADATA_NAME = "pvonav"
+RECORDER_TOKEN = "recorder"
+SCHEMA_ENCODING = "jsonschema"
+MESSAGE_ENCODING = "msgpack"
+SIGNED_MESSAGE_ENCODING = "pvonav.hmac-sha256+msgpack"
+RAW_MESSAGE_ENCODING = "application/octet-stream"
+DEFAULT_CHUNK_BYTES = 64 * 1024
+DEFAULT_QUEUE_MESSAGES = 4096
+DEFAULT_QUEUE_BYTES = 256 * 1024 * 1024
+DEFAULT_REPORT_STEPS = (5, 10, 20)
+FLUSH_PERIOD_S = 1.0
+PROGRESS_PERIOD_S = 1.0
+_MIB = 1 << 20
+_COMPRESSIONS = {
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+    "none": CompressionType.NONE,
+}
+
+
+class ToolError(Exception):
+    """The command cannot do its job; ``exit_code`` says how to exit."""
+
+    def __init__(self, message: str, *, exit_code: int = EXIT_FAILED) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+# --- channels and schemas ----------------------------------------------------------
+
+
+def _field_schema(f: Field) -> dict[str, object]:
+    """JSON Schema of one wire field."""
+    if isinstance(f, IntField):
+        return {"type": "integer", "minimum": f.lo, "maximum": f.hi}
+    if isinstance(f, FloatField):
+        out: dict[str, object] = {"type": "number"}
+        if f.lo is not None:
+            out["minimum"] = f.lo
+        if f.hi is not None:
+            out["maximum"] = f.hi
+        if f.allow_pos_inf:
+            out["description"] = "+inf allowed (msgpack float)"
+        return out
+    if isinstance(f, BoolField):
+        return {"type": "boolean"}
+    if isinstance(f, StrField):
+        s: dict[str, object] = {"type": "string", "maxLength": f.max_chars}
+        if f.choices is not None:
+            s["enum"] = list(f.choices)
+        return s
+    if isinstance(f, FloatTupleField):
+        return {
+            "type": "array",
+            "items": {"type": "number"},
+            "minItems": f.length,
+            "maxItems": f.length,
+        }
+    if isinstance(f, IntTupleField):
+        return {
+            "type": "array",
+            "items": {"type": "integer", "minimum": f.lo, "maximum": f.hi},
+            "minItems": f.length,
+            "maxItems": f.length,
+        }
+    if isinstance(f, ArrayField):
+        return {
+            "type": "object",
+            "description": f"numpy array, {f.ndim}-D, dtype {f.dtype}, raw bytes in C order"
+            + ("" if f.lo is None else f", values >= {f.lo}")
+            + ("" if f.hi is None else f", values <= {f.hi}"),
+            "properties": {
+                "dtype": {"const": f.dtype},
+                "shape": {
+                    "type": "array",
+                    "items": {"type": "integer", "minimum": 0},
+                    "minItems": f.ndim,
+                    "maxItems": f.ndim,
+                },
+                "data": {"contentMediaType": "application/octet-stream"},
+            },
+            "required": ["dtype", "shape", "data"],
+            "additionalProperties": False,
+        }
+    if isinstance(f, OptionalArrayField):
+        return {"oneOf": [{"type": "null"}, _field_schema(f.inner)]}
+    if isinstance(f, GeometryField):
+        return {
+            "type": "object",
+            "properties": {
+                "size_cells": {
+                    "type": "array",
+                    "items": {"type": "integer", "minimum": 3},
+                    "minItems": 2,
+                    "maxItems": 2,
+                },
+                "cell_size_m": {"type": "number"},
+                "step_s": {"type": "number"},
+                "max_velocity_cells_per_step": {"type": "integer", "minimum": 0},
+            },
+            "required": ["size_cells", "cell_size_m", "step_s", "max_velocity_cells_per_step"],
+            "additionalProperties": False,
+        }
+    return {"description": f"field of kind {type(f).__name__}"}
+
+
+def json_schema(message_type: type[MessageBase], *, signed: bool = False) -> dict[str, object]:
+    """The JSON Schema of ``message_type``'s msgpack map (see the module doc)."""
+    properties: dict[str, object] = {
+        "type": {"const": message_type.type_tag},
+        "schema_version": {"const": message_type.schema_version},
+    }
+    for name, f in message_type.wire_fields.items():
+        properties[name] = _field_schema(f)
+    description = (message_type.__doc__ or message_type.type_tag).strip().split("\n\n")[0]
+    if signed:
+        description += (
+            f" On the wire: a {TAG_BYTES}-byte HMAC-SHA256 tag over the msgpack bytes, "
+            "then the msgpack map this schema describes."
+        )
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": message_type.type_tag,
+        "description": description,
+        "type": "object",
+        "properties": properties,
+        "required": list(properties),
+        "additionalProperties": False,
+    }
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ChannelSpec:
+    """How one key is written: encodings, schema (None: no schema) and channel metadata."""
+
+    message_encoding: str
+    schema_name: str | None
+    schema_data: bytes
+    metadata: Mapping[str, str]
+
+
+def channel_spec(keys: Keys, key: str) -> ChannelSpec:
+    """The MCAP channel of ``key`` (see the module doc)."""
+    try:
+        message_type = keys.message_type_for(key)
+    except KeyError:
+        return ChannelSpec(
+            message_encoding=RAW_MESSAGE_ENCODING, schema_name=None, schema_data=b"", metadata={}
+        )
+    signed = key == keys.cmd_vel
+    schema = json.dumps(json_schema(message_type, signed=signed), indent=1).encode()
+    metadata = {"message_type": message_type.type_tag}
+    if signed:
+        metadata["payload_prefix_bytes"] = str(TAG_BYTES)
+        metadata["payload_prefix"] = "hmac-sha256 tag"
+    return ChannelSpec(
+        message_encoding=SIGNED_MESSAGE_ENCODING if signed else MESSAGE_ENCODING,
+        schema_name=message_type.type_tag,
+        schema_data=schema,
+        metadata=metadata,
+    )
+
+
+# --- recording -----------------------------------------------------------------------
+
+
+@dataclass(slots=True)
+class RecordStats:
+    """What a recorder did so far."""
+
+    messages: int = 0
+    bytes_written: int = 0
+    dropped: int = 0
+    dropped_by_key: Counter[str] = field(default_factory=Counter)
+    messages_by_key: Counter[str] = field(default_factory=Counter)
+
+    def line(self) -> str:
+        return (
+            f"recorded {self.messages} messages, {self.bytes_written / _MIB:.1f} MB, "
+            f"{self.dropped} dropped"
+        )
+
+    def summary(self) -> dict[str, object]:
+        return {
+            "messages": self.messages,
+            "bytes": self.bytes_written,
+            "dropped": self.dropped,
+            "dropped_by_key": dict(self.dropped_by_key),
+            "messages_by_key": dict(sorted(self.messages_by_key.items())),
+        }
+
+
+class Recorder:
+    """Writes samples into an MCAP file: :meth:`offer` on the bus's thread, a writer thread.
+
+    Use as a context manager: entering starts the writer thread, leaving
+    drains the queue and finalises the file (summary and indexes).
+    """
+
+    def __init__(
+        self,
+        output: IO[bytes],
+        *,
+        keys: Keys,
+        metadata: Mapping[str, str],
+        chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+        compression: str = "zstd",
+        max_queue_messages: int = DEFAULT_QUEUE_MESSAGES,
+        max_queue_bytes: int = DEFAULT_QUEUE_BYTES,
+        clock: Clock | None = None,
+    ) -> None:
+        if compression not in _COMPRESSIONS:
+            raise ValueError(f"compression {compression!r}: one of {', '.join(_COMPRESSIONS)}")
+        if chunk_bytes < 1 or max_queue_messages < 1 or max_queue_bytes < 1:
+            raise ValueError("chunk_bytes, max_queue_messages and max_queue_bytes must be >= 1")
+        self._keys = keys
+        self._clock = clock or SystemClock()
+        self._output = output
+        self._writer = Writer(
+            output, chunk_size=chunk_bytes, compression=_COMPRESSIONS[compression]
+        )
+        self._writer.start(profile="", library="pvonav-recorder")
+        self._writer.add_metadata(METADATA_NAME, dict(metadata))
+        self._max_messages = max_queue_messages
+        self._max_bytes = max_queue_bytes
+        self._queue: deque[tuple[int, Sample]] = deque()
+        self._queued_bytes = 0
+        self._cond = threading.Condition()
+        self._closing = False
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        self._sequences: Counter[str] = Counter()
+        self._stats = RecordStats()
+        self._thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
+        self._error: BaseException | None = None
+
+    # Called on Zenoh's thread: stamp, enqueue, return.
+    def offer(self, sample: Sample) -> None:
+        size = len(sample.payload)
+        with self._cond:
+            # Stamped under the lock, so the file's messages are in log-time order.
+            log_time_ns = self._clock.wall_ns()
+            if (
+                self._closing
+                or len(self._queue) >= self._max_messages
+                or self._queued_bytes + size > self._max_bytes
+            ):
+                self._stats.dropped += 1
+                self._stats.dropped_by_key[sample.key] += 1
+                return
+            self._queue.append((log_time_ns, sample))
+            self._queued_bytes += size
+            self._cond.notify()
+
+    def stats(self) -> RecordStats:
+        with self._cond:
+            s = self._stats
+            return RecordStats(
+                messages=s.messages,
+                bytes_written=s.bytes_written,
+                dropped=s.dropped,
+                dropped_by_key=Counter(s.dropped_by_key),
+                messages_by_key=Counter(s.messages_by_key),
+            )
+
+    @property
+    def error(self) -> BaseException | None:
+        """Why the writer thread stopped early, if it did."""
+        return self._error
+
+    def _channel(self, key: str) -> int:
+        channel_id = self._channels.get(key)
+        if channel_id is None:
+            spec = channel_spec(self._keys, key)
+            schema_id = 0
+            if spec.schema_name is not None:
+                schema_id = self._schemas.get(spec.schema_name, 0)
+                if not schema_id:
+                    schema_id = self._writer.register_schema(
+                        name=spec.schema_name, encoding=SCHEMA_ENCODING, data=spec.schema_data
+                    )
+                    self._schemas[spec.schema_name] = schema_id
+            channel_id = self._writer.register_channel(
+                topic=key,
+                message_encoding=spec.message_encoding,
+                schema_id=schema_id,
+                metadata=dict(spec.metadata),
+            )
+            self._channels[key] = channel_id
+        return channel_id
+
+    def _write_loop(self) -> None:
+        next_flush_ns = self._clock.now_ns() + round(FLUSH_PERIOD_S * NS_PER_S)
+        try:
+            while True:
+                with self._cond:
+                    while not self._queue and not self._closing:
+                        remaining_s = (next_flush_ns - self._clock.now_ns()) / NS_PER_S
+                        if remaining_s <= 0:
+                            break
+                        self._cond.wait(remaining_s)
+                    batch = list(self._queue)
+                    self._queue.clear()
+                    self._queued_bytes = 0
+                    closing = self._closing
+                for log_time_ns, sample in batch:
+                    channel_id = self._channel(sample.key)
+                    self._writer.add_message(
+                        channel_id=channel_id,
+                        log_time=log_time_ns,
+                        publish_time=log_time_ns,
+                        data=sample.payload,
+                        sequence=self._sequences[sample.key],
+                    )
+                    self._sequences[sample.key] += 1
+                with self._cond:
+                    for _, sample in batch:
+                        self._stats.messages += 1
+                        self._stats.bytes_written += len(sample.payload)
+                        self._stats.messages_by_key[sample.key] += 1
+                if self._clock.now_ns() >= next_flush_ns:
+                    self._writer.flush()  # type: ignore[no-untyped-call]  # ends the chunk: a hard kill loses at most ~1 s
+                    next_flush_ns = self._clock.now_ns() + round(FLUSH_PERIOD_S * NS_PER_S)
+                if closing:
+                    with self._cond:
+                        if not self._queue:
+                            return
+        except Exception as error:  # the file is broken: say so, stop taking messages
+            logger.exception("the MCAP writer failed")
+            self._error = error
+            with self._cond:
+                self._closing = True
+
+    def __enter__(self) -> Recorder:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Drain the queue and finalise the file (idempotent)."""
+        with self._cond:
+            if self._closing and not self._thread.is_alive():
+                return
+            self._closing = True
+            self._cond.notify_all()
+        if self._thread.is_alive():
+            self._thread.join()
+        if self._error is None:
+            self._writer.finish()  # type: ignore[no-untyped-call]
+        self._output.flush()
+
+
+# --- reading ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RecordedMessage:
+    key: str
+    log_time_ns: int
+    payload: bytes
+    message_encoding: str
+
+
+_READ_ERRORS = (McapError, EOFError, ValueError, KeyError)
+
+
+def _reader(stream: IO[bytes]) -> McapReader:
+    """A reader of a finalised file, or a linear one for a file cut short.
+
+    mcap's seeking reader locates the summary through the footer; a recorder
+    killed hard left none, and reading garbage as one raises. Such a file is
+    still readable from the start, record after record.
+    """
+    reader = make_reader(stream)
+    try:
+        reader.get_summary()
+    except _READ_ERRORS:
+        stream.seek(0)
+        return NonSeekingReader(stream)
+    return reader
+
+
+def read_metadata(path: Path) -> dict[str, str]:
+    """The recording's ``pvonav`` metadata record (empty if absent)."""
+    with path.open("rb") as stream:
+        try:
+            for record in _reader(stream).iter_metadata():
+                if record.name == METADATA_NAME:
+                    return dict(record.metadata)
+        except _READ_ERRORS as error:  # cut short: the metadata comes first, keep what we got
+            logger.warning("%s: metadata unreadable (%s)", path, error)
+    return {}
+
+
+def iter_recording(path: Path, *, keys: Sequence[str] | None = None) -> Iterator[RecordedMessage]:
+    """Messages in ``log_time`` order; a file cut short ends at its last complete chunk."""
+    with path.open("rb") as stream:
+        reader = _reader(stream)
+        try:
+            # File order is log-time order (the recorder stamps under its queue's lock);
+            # sorting would read the whole file first and lose it all to a truncated end.
+            for _schema, channel, message in reader.iter_messages(
+                topics=keys, log_time_order=False
+            ):
+                yield RecordedMessage(
+                    key=channel.topic,
+                    log_time_ns=message.log_time,
+                    payload=message.data,
+                    message_encoding=channel.message_encoding,
+                )
+        except _READ_ERRORS as error:
+            logger.warning("%s ends early (%r): the rest is lost", path, error)
+
+
+def remap_key(key: str, *, source_root: str, target_root: str) -> str:
+    """``key`` moved from under ``source_root`` to under ``target_root``."""
+    if key == source_root or key.startswith(source_root + "/"):
+        return target_root + key[len(source_root) :]
+    return key
+
+
+# --- replay --------------------------------------------------------------------------
+
+
+@dataclass(slots=True)
+class ReplayStats:
+    messages: int = 0
+    bytes_sent: int = 0
+    steps: int = 0
+    late_max_ms: float = 0.0
+    by_key: Counter[str] = field(default_factory=Counter)
+
+    def line(self) -> str:
+        return f"replayed {self.messages} messages, {self.bytes_sent / _MIB:.1f} MB" + (
+            f", {self.steps} steps" if self.steps else ""
+        )
+
+    def summary(self) -> dict[str, object]:
+        return {
+            "messages": self.messages,
+            "bytes": self.bytes_sent,
+            "steps": self.steps,
+            "late_max_ms": round(self.late_max_ms, 3),
+            "by_key": dict(sorted(self.by_key.items())),
+        }
+
+
+class _Publishers:
+    def __init__(self, bus: Bus) -> None:
+        self._bus = bus
+        self._pubs: dict[str, Publisher] = {}
+
+    def put(self, key: str, payload: bytes) -> None:
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = self._bus.publisher(key)
+        pub.put(payload)
+
+    def close(self) -> None:
+        for pub in self._pubs.values():
+            pub.close()
+
+
+ProgressCallback = Callable[[ReplayStats], None]
+
+
+def replay_timed(
+    bus: Bus,
+    messages: Iterator[RecordedMessage],
+    *,
+    rate: float,
+    remap: Callable[[str], str],
+    stop: threading.Event,
+    clock: Clock | None = None,
+    progress: ProgressCallback | None = None,
+) -> ReplayStats:
+    """Publish each message at its recorded ``log_time`` offset divided by ``rate``."""
+    if not rate > 0:
+        raise ValueError(f"rate must be > 0, got {rate}")
+    clock = clock or SystemClock()
+    stats = ReplayStats()
+    publishers = _Publishers(bus)
+    first_log_ns: int | None = None
+    start_ns = clock.now_ns()
+    next_progress_ns = start_ns + round(PROGRESS_PERIOD_S * NS_PER_S)
+    try:
+        for message in messages:
+            if first_log_ns is None:
+                first_log_ns = message.log_time_ns
+            due_ns = start_ns + round((message.log_time_ns - first_log_ns) / rate)
+            if not clock.sleep_until(due_ns, stop=stop):
+                break
+            stats.late_max_ms = max(stats.late_max_ms, (clock.now_ns() - due_ns) / 1e6)
+            key = remap(message.key)
+            publishers.put(key, message.payload)
+            stats.messages += 1
+            stats.bytes_sent += len(message.payload)
+            stats.by_key[key] += 1
+            if progress is not None and clock.now_ns() >= next_progress_ns:
+                progress(stats)
+                next_progress_ns += round(PROGRESS_PERIOD_S * NS_PER_S)
+    finally:
+        publishers.close()
+    return stats
+
+
+def replay_lockstep(
+    bus: Bus,
+    messages: Iterator[RecordedMessage],
+    *,
+    recorded_keys: Keys,
+    target_keys: Keys,
+    stop: threading.Event,
+    step_timeout_s: float = 10.0,
+    first_step_timeout_s: float = 60.0,
+    resend_after_s: float = 2.0,
+    progress: ProgressCallback | None = None,
+) -> tuple[ReplayStats, dict[int, Proposal]]:
+    """Replay odometry and scans step by step, waiting for each step's proposal.
+
+    Step ``k`` publishes the recorded odometry of ``seq`` ``k``, then the scan
+    of ``seq`` ``k``, then waits for a proposal with ``scan_seq == k`` on
+    ``target_keys.proposal``. A step whose proposal has not come after
+    ``resend_after_s`` is sent again (a publisher's first messages may go out
+    before the route to a new subscriber is known; the estimator refuses a scan
+    it already has). Returns the stats and the proposals by ``scan_seq``.
+
+    Raises:
+        ToolError: no proposal for a step within its timeout.
+    """
+    odometry: dict[int, bytes] = {}
+    scans: list[tuple[int, bytes]] = []
+    for message in messages:
+        if message.key == recorded_keys.odometry:
+            odometry[decode(Odometry, message.payload).seq] = message.payload
+        elif message.key == recorded_keys.scan:
+            scans.append((decode(LaserScan, message.payload).seq, message.payload))
+    proposals: dict[int, Proposal] = {}
+    cond = threading.Condition()
+
+    def on_proposal(sample: Sample) -> None:
+        try:
+            proposal = decode(Proposal, sample.payload)
+        except CodecError:
+            return
+        with cond:
+            proposals.setdefault(proposal.scan_seq, proposal)
+            cond.notify_all()
+
+    stats = ReplayStats()
+    next_progress_s = time.monotonic() + PROGRESS_PERIOD_S
+    with (
+        bus.subscribe(target_keys.proposal, on_proposal),
+        bus.publisher(target_keys.odometry) as odometry_pub,
+        bus.publisher(target_keys.scan) as scan_pub,
+    ):
+        for index, (seq, scan) in enumerate(scans):
+            if stop.is_set():
+                break
+            timeout_s = first_step_timeout_s if index == 0 else step_timeout_s
+            deadline_s = time.monotonic() + timeout_s
+            answered = False
+            while not answered and not stop.is_set():
+                pose = odometry.get(seq)
+                if pose is not None:
+                    odometry_pub.put(pose)
+                    stats.messages += 1
+                    stats.bytes_sent += len(pose)
+                    stats.by_key[target_keys.odometry] += 1
+                scan_pub.put(scan)
+                stats.messages += 1
+                stats.bytes_sent += len(scan)
+                stats.by_key[target_keys.scan] += 1
+                resend_s = min(deadline_s, time.monotonic() + resend_after_s)
+                with cond:
+                    while seq not in proposals and time.monotonic() < resend_s:
+                        if stop.is_set():
+                            break
+                        cond.wait(min(0.1, max(0.0, resend_s - time.monotonic())))
+                    answered = seq in proposals
+                if not answered and time.monotonic() >= deadline_s:
+                    raise ToolError(f"no proposal for scan {seq} within {timeout_s:g} s")
+            stats.steps += 1
+            if progress is not None and time.monotonic() >= next_progress_s:
+                progress(stats)
+                next_progress_s += PROGRESS_PERIOD_S
+    with cond:
+        return stats, dict(proposals)
+
+
+# --- command line --------------------------------------------------------------------
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
+    return value
+
+
+def _add_connection(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint of the stack's router (default {DEFAULT_ENDPOINT}); repeatable",
+    )
+    p.add_argument(
+        "--mode",
+        choices=("client", "peer"),
+        default="client",
+        help="join as a Zenoh client of the router (default) or as a peer",
+    )
+    p.add_argument(
+        "--zenoh-config",
+        type=Path,
+        metavar="FILE",
+        help="Zenoh JSON5 config to start from (default deploy/zenoh/<mode>.json5)",
+    )
+
+
+def _steps(text: str) -> tuple[int, ...]:
+    try:
+        steps = tuple(int(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"steps must be integers, e.g. 5,10,20: {text!r}"
+        ) from None
+    if not steps or min(steps) < 0:
+        raise argparse.ArgumentTypeError(f"steps must be >= 0: {text!r}")
+    return steps
+
+
+def _add_report_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "report",
+        help="trajectory, grid and P_0:T pictures of a run from its MCAP recording",
+        description="Rebuild the run from the recorded ground truth and proposals (run.png, "
+        "trajectory.json), draw the recorded grid (occupancy, labels) and recompute P_0:T over "
+        "the scenario's whole velocity window at --steps (step_NNNN.png), and write "
+        "summary.json.",
+    )
+    p.add_argument("file", type=Path, metavar="FILE.mcap")
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument(
+        "--scenario", help="scenario name or TOML path (default: the recording's metadata)"
+    )
+    p.add_argument(
+        "--steps",
+        type=_steps,
+        default=DEFAULT_REPORT_STEPS,
+        help="comma-separated steps for grid and P_0:T pictures (default 5,10,20)",
+    )
+    p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
+
+
+def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add ``record``, ``replay`` and ``report`` to a sub-parser set (no heavy imports)."""
+    p = sub.add_parser(
+        "record",
+        help="record every key of a robot into an MCAP file",
+        description="Subscribe to <prefix>/<robot>/** and write each key as an MCAP channel "
+        "(msgpack messages, jsonschema schemas named after the message type; cmd_vel keeps "
+        "its 32-byte HMAC tag in front). Stops on Ctrl-C/SIGTERM (the file is finalised) or "
+        "after --duration-s; a progress line every second on stderr.",
+    )
+    p.add_argument("out", type=Path, metavar="OUT.mcap", help="file to write")
+    _add_connection(p)
+    p.add_argument("--robot", default=DEFAULT_ROBOT, help=f"robot (default {DEFAULT_ROBOT})")
+    p.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"prefix (default {DEFAULT_PREFIX})")
+    p.add_argument("--duration-s", type=_positive_float, help="stop after this long")
+    p.add_argument("--scenario", help="scenario name or path, stored in the file's metadata")
+    p.add_argument(
+        "--input", choices=("perfect", "gaussian", "sensor"), help="input mode, stored too"
+    )
+    p.add_argument(
+        "--chunk-kib",
+        type=_positive_int,
+        default=DEFAULT_CHUNK_BYTES // 1024,
+        help="MCAP chunk size in KiB (default 64): a hard kill loses at most one chunk",
+    )
+    p.add_argument("--compression", choices=tuple(_COMPRESSIONS), default="zstd")
+    p.add_argument(
+        "--queue-mib",
+        type=_positive_int,
+        default=DEFAULT_QUEUE_BYTES // _MIB,
+        help="writer queue bound in MiB (default 256); messages beyond it are dropped",
+    )
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
+
+    p = sub.add_parser(
+        "replay",
+        help="republish an MCAP recording with its original timing",
+        description="Publish the recorded messages with their log-time spacing scaled by "
+        "--rate (2 = twice as fast), under the recorded keys or re-rooted with --prefix/"
+        "--robot. --lockstep replays scan and odometry step by step, waiting for each "
+        "step's proposal.",
+    )
+    p.add_argument("file", type=Path, metavar="FILE.mcap")
+    _add_connection(p)
+    p.add_argument("--rate", type=_positive_float, default=1.0, help="speed factor (default 1)")
+    p.add_argument(
+        "--only",
+        help="comma-separated keys to replay: full keys, keys under the robot's root "
+        "(sensor/scan) or short names (scan, odometry, grid, proposal, cmd_vel, estop, state, "
+        "ground_truth)",
+    )
+    p.add_argument("--robot", help="publish under this robot (default: the recorded one)")
+    p.add_argument("--prefix", help="publish under this prefix (default: the recorded one)")
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="odometry k, scan k, wait for the proposal with scan_seq k, next step",
+    )
+    p.add_argument(
+        "--step-timeout-s",
+        type=_positive_float,
+        default=10.0,
+        help="--lockstep: give up when a step's proposal takes longer (default 10)",
+    )
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
+    _add_report_parser(sub)
+
+
+def _open_bus(args: argparse.Namespace) -> ZenohBus:
+    endpoints = tuple(args.connect) or (DEFAULT_ENDPOINT,)
+    try:
+        options = ZenohOptions(
+            mode=args.mode, config_file=args.zenoh_config, connect=endpoints, listen=()
+        )
+        config = build_zenoh_config(options)
+    except ValueError as error:
+        raise ToolError(str(error), exit_code=EXIT_BAD_ARGS) from None
+    try:
+        return ZenohBus(config)
+    except BusError as error:
+        raise ToolError(
+            f"cannot reach a Zenoh router at {', '.join(endpoints)}: is the stack up? ({error})"
+        ) from None
+
+
+def _stderr(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+def _interruptible(stop: threading.Event) -> StopSignals | None:
+    if threading.current_thread() is threading.main_thread():
+        return StopSignals(stop)
+    return None
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    try:
+        keys = Keys(prefix=args.prefix, robot=args.robot)
+    except ValueError as error:
+        _stderr(f"pvonav: {error}")
+        return EXIT_BAD_ARGS
+    clock = SystemClock()
+    metadata = {
+        "prefix": keys.prefix,
+        "robot": keys.robot,
+        "started_wall_ns": str(clock.wall_ns()),
+        "schema_encoding": SCHEMA_ENCODING,
+    }
+    if args.scenario:
+        metadata["scenario"] = args.scenario
+    if args.input:
+        metadata["input"] = args.input
+    stop = threading.Event()
+    signals = _interruptible(stop)
+    if signals is not None:
+        signals.__enter__()
+    try:
+        try:
+            bus = _open_bus(args)
+        except ToolError as error:
+            _stderr(f"pvonav: {error}")
+            return error.exit_code
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        # A chunk (64 KiB) outgrows the file buffer and reaches the kernel as soon as it
+        # is finished, and the recorder flushes every second: a hard kill loses ~1 s at most.
+        with (
+            bus,
+            args.out.open("wb") as stream,
+            Recorder(
+                stream,
+                keys=keys,
+                metadata=metadata,
+                chunk_bytes=args.chunk_kib * 1024,
+                compression=args.compression,
+                max_queue_bytes=args.queue_mib * _MIB,
+                clock=clock,
+            ) as recorder,
+            bus.subscribe(keys.all, recorder.offer),
+            bus.declare_liveliness(keys.liveliness(RECORDER_TOKEN)),
+        ):
+            _stderr(f"recording {keys.all} into {args.out}")
+            started_ns = clock.now_ns()
+            end_ns = (
+                None if args.duration_s is None else started_ns + round(args.duration_s * NS_PER_S)
+            )
+            next_ns = started_ns + round(PROGRESS_PERIOD_S * NS_PER_S)
+            while not stop.is_set() and recorder.error is None:
+                deadline_ns = next_ns if end_ns is None else min(next_ns, end_ns)
+                clock.sleep_until(deadline_ns, stop=stop)
+                if end_ns is not None and clock.now_ns() >= end_ns:
+                    break
+                if clock.now_ns() >= next_ns:
+                    _stderr(recorder.stats().line())
+                    next_ns += round(PROGRESS_PERIOD_S * NS_PER_S)
+        stats = recorder.stats()
+        summary = {"file": str(args.out), **stats.summary()}
+        if recorder.error is not None:
+            _stderr(f"pvonav: writing {args.out} failed: {recorder.error}")
+            return EXIT_FAILED
+        _stderr(stats.line() + f" into {args.out} (finalised)")
+        if args.json:
+            print(json.dumps(summary), flush=True)
+        return EXIT_OK
+    finally:
+        if signals is not None:
+            signals.__exit__(None, None, None)
+
+
+def _resolve_only(text: str, keys: Keys) -> list[str]:
+    aliases = {
+        "scan": keys.scan,
+        "odometry": keys.odometry,
+        "grid": keys.grid,
+        "proposal": keys.proposal,
+        "cmd_vel": keys.cmd_vel,
+        "estop": keys.estop,
+        "state": keys.supervisor_state,
+        "ground_truth": keys.ground_truth,
+    }
+    out = []
+    for item in (t.strip() for t in text.split(",")):
+        if not item:
+            continue
+        if item in aliases:
+            out.append(aliases[item])
+        elif item.startswith(keys.root + "/"):
+            out.append(item)
+        else:
+            out.append(f"{keys.root}/{item}")
+    return out
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    if not args.file.is_file():
+        _stderr(f"pvonav: {args.file}: no such file")
+        return EXIT_BAD_ARGS
+    metadata = read_metadata(args.file)
+    try:
+        recorded = Keys(
+            prefix=metadata.get("prefix", DEFAULT_PREFIX),
+            robot=metadata.get("robot", DEFAULT_ROBOT),
+        )
+        target = Keys(
+            prefix=args.prefix or recorded.prefix,
+            robot=args.robot or recorded.robot,
+        )
+    except ValueError as error:
+        _stderr(f"pvonav: {error}")
+        return EXIT_BAD_ARGS
+    only = _resolve_only(args.only, recorded) if args.only else None
+    if args.lockstep:
+        only = [recorded.odometry, recorded.scan]
+    stop = threading.Event()
+    signals = _interruptible(stop)
+    if signals is not None:
+        signals.__enter__()
+    try:
+        bus = _open_bus(args)
+        with bus:
+            messages = iter_recording(args.file, keys=only)
+            progress = _progress_printer()
+            if args.lockstep:
+                stats, _ = replay_lockstep(
+                    bus,
+                    messages,
+                    recorded_keys=recorded,
+                    target_keys=target,
+                    stop=stop,
+                    step_timeout_s=args.step_timeout_s,
+                    progress=progress,
+                )
+            else:
+                stats = replay_timed(
+                    bus,
+                    messages,
+                    rate=args.rate,
+                    remap=lambda k: remap_key(
+                        k, source_root=recorded.root, target_root=target.root
+                    ),
+                    stop=stop,
+                    progress=progress,
+                )
+        _stderr(stats.line() + (" (interrupted)" if stop.is_set() else ""))
+        if args.json:
+            print(json.dumps({"file": str(args.file), **stats.summary()}), flush=True)
+        return EXIT_OK
+    except ToolError as error:
+        _stderr(f"pvonav: {error}")
+        return error.exit_code
+    finally:
+        if signals is not None:
+            signals.__exit__(None, None, None)
+
+
+def _progress_printer() -> ProgressCallback:
+    def show(stats: ReplayStats) -> None:
+        _stderr(stats.line())
+
+    return show
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from services.launcher.mcap_report import cmd_report  # noqa: PLC0415 - torch, matplotlib
+
+    return cmd_report(args)
+
+
+COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
+    "record": cmd_record,
+    "replay": cmd_replay,
+    "report": _cmd_report,
+}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m services.launcher.recorder record|replay|report ...``."""
+    from shared.logs import init_logging  # noqa: PLC0415
+
+    parser = argparse.ArgumentParser(prog="pvonav")
+    parser.add_argument("--log-level", default="WARNING")
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_parsers(sub)
+    args = parser.parse_args(argv)
+    init_logging("pvonav", level=args.log_level.upper())
+    return COMMANDS[args.command](args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
