@@ -13,8 +13,6 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-import torch
-
 from shared.logs import init_logging
 from shared.scenario import Scenario, ScenarioError, load_scenario, with_overrides
 
@@ -74,6 +72,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from services.launcher.report import write_report
 
     scenario = _scenario_from(args)
+    import torch
+
     torch.set_num_threads(args.threads)
     result = run_closed_loop(scenario, input_mode=scenario.input, seed=scenario.seed)
     summary = result.summary()
@@ -106,6 +106,8 @@ def _add_figure4(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
 
 
 def _cmd_figure4(args: argparse.Namespace) -> int:
+    import torch
+
     from services.launcher.figure4 import compute_figure4, write_figure4
 
     torch.set_num_threads(args.threads)
@@ -233,9 +235,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_bench(sub)
     _add_up(sub)
     from services.launcher.recorder import add_parsers as _add_record_parsers
+    from services.launcher.tools import add_tool_parsers
     from services.viewer.node import add_parser as _add_view
 
     _add_record_parsers(sub)
+    add_tool_parsers(sub)
     _add_view(sub)
     return parser
 
@@ -257,8 +261,9 @@ COMMANDS = {
 
 def _commands() -> dict[str, Callable[[argparse.Namespace], int]]:
     from services.launcher.recorder import COMMANDS as RECORD_COMMANDS
+    from services.launcher.tools import TOOL_COMMANDS
 
-    return {**COMMANDS, **RECORD_COMMANDS}
+    return {**COMMANDS, **RECORD_COMMANDS, **TOOL_COMMANDS}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

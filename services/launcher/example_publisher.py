@@ -1,0 +1,346 @@
+"""A real robot's driver in miniature: publish LaserScan + Odometry, obey only signed cmd_vel.
+
+Start the stack without the simulator, then this in its place::
+
+    pvonav up --scenario crossroad --input sensor --without sensor_sim --clock realtime \\
+        --out run/
+    python -m services.launcher.example_publisher --connect tcp/127.0.0.1:PORT \\
+        --command-key-file run/command.key --scenario crossroad
+
+Its "robot" is the simulator's world (:class:`services.sensor_sim.world.World`)
+stepped in wall time: the scans it publishes are that world's, and the world's
+robot moves only by the velocity commands it accepts. Everything else is what
+a real driver must do, in this order:
+
+1. **Join the bus**: one Zenoh session connected to the stack's router
+   (``--connect``; multicast scouting off), keys from ``--prefix``/``--robot``
+   (:class:`shared.keys.Keys`).
+2. **Listen before announcing**: subscribe to ``control/cmd_vel``, then
+   declare the liveliness token ``alive/<--name>`` (``pvonav list`` shows it).
+3. **Every sensor cycle** (the scenario's ``step_s``): publish
+   :class:`~shared.messages.Odometry` first, then the
+   :class:`~shared.messages.LaserScan` taken at the same pose, both with the
+   same ``seq`` (+1 per cycle, from 0) and ``stamp_ns`` (wall-clock ns when
+   the data was true); the estimator pairs a scan with the odometry of its
+   ``seq``. Encoding is :func:`shared.messages.encode`: a msgpack map, ranges
+   as float32 raw bytes, ``+inf`` for "no return", angles in radians in the
+   sensor frame, pose in ``odom``, twist in the body frame (``base_link``).
+4. **Commands**: each ``cmd_vel`` payload is a 32-byte HMAC-SHA256 tag then
+   an encoded :class:`~shared.messages.Twist` (:mod:`shared.auth`). Verify
+   the tag with the key shared with the supervisor (``--command-key-file``),
+   decode, refuse a command stamped more than ``--max-command-age-s`` away
+   from now or whose ``seq`` does not increase (a replay); apply
+   ``linear_mps[0:2]``, a velocity in the ``odom`` frame (the robot is
+   holonomic). Anything refused is logged (rate-limited) and ignored.
+5. **Dead-man**: with no valid command for ``--deadman-timeout-s`` the robot
+   brakes to a stop by itself (the world clamps to its deceleration).
+6. **Stop cleanly**: SIGINT/SIGTERM or ``--duration-s`` end the loop; the
+   token, subscriptions and session close in ``with`` blocks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import threading
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from services.sensor_sim.world import Scan, World
+from shared.auth import AuthError, CommandSigner, load_key
+from shared.bus import Sample, ZenohBus
+from shared.clock import NS_PER_S, Clock, Pacer, SystemClock
+from shared.keys import DEFAULT_PREFIX, DEFAULT_ROBOT, Keys
+from shared.logs import init_logging
+from shared.messages import (
+    CodecError,
+    LaserScan,
+    Odometry,
+    Twist,
+    decode,
+    encode,
+    quaternion_from_yaw,
+)
+from shared.scenario import load_scenario
+from shared.service import StopSignals
+from shared.zenoh_config import ZenohOptions, build_zenoh_config
+
+__all__ = ["CommandGate", "laser_scan", "main", "odometry"]
+
+logger = logging.getLogger(__name__)
+
+EXIT_OK = 0
+EXIT_BAD_CONFIG = 2
+REFUSAL_LOG_INTERVAL_S = 5.0
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class AcceptedCommand:
+    velocity_mps: tuple[float, float]
+    seq: int
+    received_ns: int
+
+
+class CommandGate:
+    """Signed ``cmd_vel`` in, the latest valid velocity out (step 4 of the module doc).
+
+    ``offer`` runs on Zenoh's thread: verify, decode, check, store; nothing else.
+    """
+
+    def __init__(self, *, signer: CommandSigner, max_age_s: float, clock: Clock) -> None:
+        self._signer = signer
+        self._max_age_ns = round(max_age_s * NS_PER_S)
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._latest: AcceptedCommand | None = None
+        self.accepted = 0
+        self.refused = 0
+        self._last_log_ns: int | None = None
+        self._unlogged = 0
+
+    def offer(self, sample: Sample) -> None:
+        try:
+            twist = decode(Twist, self._signer.verify(sample.payload))
+            age_ns = self._clock.wall_ns() - twist.stamp_ns
+            if abs(age_ns) > self._max_age_ns:
+                raise CodecError(f"Twist.stamp_ns: {age_ns / 1e6:.0f} ms from now, refused")
+            with self._lock:
+                last = self._latest
+            if last is not None and twist.seq <= last.seq:
+                raise CodecError(f"Twist.seq: {twist.seq} not after {last.seq} (a replay?)")
+            if twist.frame_id != "odom":
+                raise CodecError(f"Twist.frame_id: {twist.frame_id!r}, this robot takes 'odom'")
+        except (AuthError, CodecError) as error:
+            self._refuse(sample.key, error)
+            return
+        command = AcceptedCommand(
+            velocity_mps=(twist.linear_mps[0], twist.linear_mps[1]),
+            seq=twist.seq,
+            received_ns=self._clock.now_ns(),
+        )
+        with self._lock:
+            self._latest = command
+            self.accepted += 1
+
+    def _refuse(self, key: str, error: Exception) -> None:
+        now_ns = self._clock.now_ns()
+        with self._lock:
+            self.refused += 1
+            quiet = (
+                self._last_log_ns is not None
+                and now_ns - self._last_log_ns < REFUSAL_LOG_INTERVAL_S * NS_PER_S
+            )
+            if quiet:
+                self._unlogged += 1
+                return
+            self._last_log_ns, unlogged, self._unlogged = now_ns, self._unlogged, 0
+        more = f" ({unlogged} more refused since the last report)" if unlogged else ""
+        logger.warning("refused a command on %s: %s%s", key, error, more)
+
+    def fresh_velocity_mps(self, *, timeout_s: float) -> tuple[float, float] | None:
+        """The latest accepted velocity if it came within ``timeout_s``, else None (dead-man)."""
+        with self._lock:
+            latest = self._latest
+        if latest is None or self._clock.now_ns() - latest.received_ns > timeout_s * NS_PER_S:
+            return None
+        return latest.velocity_mps
+
+
+def odometry(world: World, *, seq: int, stamp_ns: int) -> Odometry:
+    """The fake robot's odometry: pose in ``odom``, twist in the body frame (yaw 0 here)."""
+    x, y = (float(v) for v in world.robot_position_m)
+    vx, vy = (float(v) for v in world.robot_velocity_mps)
+    yaw_rad = 0.0  # the simulated robot never turns; a real one rotates the twist into its body
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return Odometry(
+        seq=seq,
+        stamp_ns=stamp_ns,
+        frame_id="odom",
+        child_frame_id="base_link",
+        position_m=(x, y, 0.0),
+        orientation_xyzw=quaternion_from_yaw(yaw_rad),
+        linear_mps=(c * vx + s * vy, -s * vx + c * vy, 0.0),
+        angular_radps=(0.0, 0.0, 0.0),
+    )
+
+
+def laser_scan(scan: Scan, *, seq: int, stamp_ns: int, scan_time_s: float) -> LaserScan:
+    """One scan as ``sensor_msgs/LaserScan``: float32 ranges, ``+inf`` where no return."""
+    beams = scan.ranges_m.shape[0]
+    return LaserScan(
+        seq=seq,
+        stamp_ns=stamp_ns,
+        frame_id="base_laser",
+        angle_min_rad=scan.angle_min_rad,
+        angle_max_rad=scan.angle_min_rad + scan.angle_increment_rad * (beams - 1),
+        angle_increment_rad=scan.angle_increment_rad if beams > 1 else 0.0,
+        time_increment_s=0.0,
+        scan_time_s=scan_time_s,
+        range_min_m=scan.range_min_m,
+        range_max_m=scan.range_max_m,
+        ranges_m=np.asarray(scan.ranges_m, dtype=np.float32),
+        intensities=np.zeros(0, dtype=np.float32),  # none: an empty array, not zeros per beam
+    )
+
+
+def drive(
+    bus: ZenohBus,
+    keys: Keys,
+    *,
+    world: World,
+    gate: CommandGate,
+    name: str,
+    duration_s: float,
+    deadman_timeout_s: float,
+    clock: Clock,
+    stop: threading.Event,
+) -> int:
+    """The driver's loop (steps 2-5 of the module doc); returns the cycles published."""
+    step_s = world.step_s
+    seq = 0
+    end_ns = clock.now_ns() + round(duration_s * NS_PER_S)
+    stopped_by_deadman = False
+    at_goal = False
+    with (
+        bus.publisher(keys.odometry) as odometry_pub,
+        bus.publisher(keys.scan) as scan_pub,
+        bus.subscribe(keys.cmd_vel, gate.offer),
+        bus.declare_liveliness(keys.liveliness(name)),
+    ):
+        logger.info("publishing %s and %s every %.3f s", keys.odometry, keys.scan, step_s)
+        pacer = Pacer(step_s, clock=clock)
+        while not stop.is_set() and clock.now_ns() < end_ns:
+            stamp_ns = clock.wall_ns()
+            odometry_pub.put(encode(odometry(world, seq=seq, stamp_ns=stamp_ns)))
+            scan = laser_scan(world.scan(), seq=seq, stamp_ns=stamp_ns, scan_time_s=step_s)
+            scan_pub.put(encode(scan))
+            seq += 1
+            if not pacer.wait_next(stop=stop):
+                break
+            if pacer.last_overrun is not None:
+                logger.warning("cycle overran by %.1f ms", pacer.last_overrun.late_ns / 1e6)
+            velocity = gate.fresh_velocity_mps(timeout_s=deadman_timeout_s)
+            if velocity is None:
+                if not stopped_by_deadman and gate.accepted:
+                    logger.warning(
+                        "dead-man: no valid command for %.2f s, braking", deadman_timeout_s
+                    )
+                stopped_by_deadman = True
+                velocity = (0.0, 0.0)
+            elif stopped_by_deadman:
+                logger.info("valid commands again at cycle %d", seq)
+                stopped_by_deadman = False
+            world.apply_command(velocity)
+            world.advance()
+            if world.reached_goal() and not at_goal:
+                logger.info("the robot is at the scenario's goal (cycle %d)", seq)
+            at_goal = world.reached_goal()
+    logger.info(
+        "stopped after %d cycles: %d commands accepted, %d refused",
+        seq,
+        gate.accepted,
+        gate.refused,
+    )
+    return seq
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m services.launcher.example_publisher",
+        description="Example real-sensor publisher: LaserScan + Odometry from a synthetic "
+        "robot (the scenario's simulated world) on the stack's keys, moved only by signed "
+        "cmd_vel. See the module documentation for what a real driver must do.",
+    )
+    parser.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="Zenoh endpoint of the stack's router, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    parser.add_argument(
+        "--mode",
+        choices=("peer", "client"),
+        default="peer",
+        help="Zenoh session mode (default peer, like the services)",
+    )
+    parser.add_argument("--robot", default=DEFAULT_ROBOT, help="robot name in the keys")
+    parser.add_argument("--prefix", default=DEFAULT_PREFIX, help="key prefix")
+    parser.add_argument(
+        "--scenario",
+        default="crossroad",
+        help="scenario (name or TOML path) whose world is the synthetic source",
+    )
+    parser.add_argument("--seed", type=int, help="override the scenario's seed")
+    parser.add_argument(
+        "--command-key-file",
+        type=Path,
+        required=True,
+        help="hex key shared with the supervisor (pvonav up writes RUN_DIR/command.key)",
+    )
+    parser.add_argument(
+        "--name",
+        default="example_publisher",
+        help="liveliness token name, alive/<name> (default example_publisher)",
+    )
+    parser.add_argument(
+        "--duration-s", type=float, default=60.0, help="stop after this long (default 60)"
+    )
+    parser.add_argument(
+        "--deadman-timeout-s",
+        type=float,
+        default=0.5,
+        help="brake when no valid command came for this long (default 0.5)",
+    )
+    parser.add_argument(
+        "--max-command-age-s",
+        type=float,
+        default=0.5,
+        help="refuse commands stamped further than this from now (default 0.5)",
+    )
+    parser.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    init_logging(args.name, level=str(args.log_level).upper())
+    try:
+        for flag in ("duration_s", "deadman_timeout_s", "max_command_age_s"):
+            value = getattr(args, flag)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"--{flag.replace('_', '-')} must be > 0, got {value}")
+        scenario = load_scenario(args.scenario)
+        key = load_key(args.command_key_file)
+        keys = Keys(prefix=args.prefix, robot=args.robot)
+        keys.liveliness(args.name)  # refuses a name that is no single key chunk
+        options = ZenohOptions(mode=args.mode, connect=tuple(args.connect) or None)
+        config = build_zenoh_config(options)
+    except ValueError as error:  # ScenarioError included
+        logger.error("refused configuration: %s", error)
+        return EXIT_BAD_CONFIG
+    clock = SystemClock()
+    world = World(scenario, seed=scenario.seed if args.seed is None else args.seed)
+    gate = CommandGate(signer=CommandSigner(key), max_age_s=args.max_command_age_s, clock=clock)
+    stop = threading.Event()
+    with StopSignals(stop), ZenohBus(config) as bus:
+        drive(
+            bus,
+            keys,
+            world=world,
+            gate=gate,
+            name=args.name,
+            duration_s=args.duration_s,
+            deadman_timeout_s=args.deadman_timeout_s,
+            clock=clock,
+            stop=stop,
+        )
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
