@@ -362,9 +362,9 @@ def test_grid_from_a_world_follows_the_robot_and_the_obstacles() -> None:
     )
     assert grid.num_objects == 6
     assert grid.origin_cell == (1, -10)
-    # "right" (label 6) started at x = 2.5 moving -1 m/s: at t = 1 s it is at (1.5, 0).
+    # "right" (label 6) started at x = 2.7 moving -1 m/s: at t = 1 s it is at (1.7, 0).
     cells = cells_of(grid, 6)
     centers = [s.geometry.index_to_world(np.array(c), origin_cell=grid.origin_cell) for c in cells]
-    np.testing.assert_allclose(np.mean(centers, axis=0), [1.5, 0.0], atol=0.02)
+    np.testing.assert_allclose(np.mean(centers, axis=0), [1.7, 0.0], atol=0.02)
     bin_left = s.geometry.bin_index(-2, 0)
     assert all(grid.velocity_pdf[bin_left, i, j] == 1.0 for i, j in cells)
