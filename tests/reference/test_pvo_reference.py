@@ -4,12 +4,11 @@ The reference re-derives the geometry independently: it measures the distance
 between the swept segment ``(t-1) v' -> t v'`` and each cell's square through
 the square's four edges (segment-segment distances), not through the slab
 test and vertex distances the kernel uses, and it never uses the
-``SO_t = SO_1 + (t-1) v'`` translation.
+``SO_t = SO_1 + (t-1) v'`` translation. It lives in ``services.pvo_planner.reference``
+so that ``pvonav bench`` can time it.
 """
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 import pytest
@@ -21,114 +20,10 @@ from services.pvo_planner.pvo import (
     search_stencil,
     segment_square_distance,
 )
+from services.pvo_planner.reference import reference_collision_terms, reference_segment_square
 from shared.geometry import GridGeometry
 
 pytestmark = pytest.mark.reference
-
-Point = tuple[float, float]
-
-
-def _point_segment(p: Point, a: Point, b: Point) -> float:
-    ex, ey = b[0] - a[0], b[1] - a[1]
-    length2 = ex * ex + ey * ey
-    if length2 == 0.0:
-        return math.hypot(p[0] - a[0], p[1] - a[1])
-    s = ((p[0] - a[0]) * ex + (p[1] - a[1]) * ey) / length2
-    s = min(1.0, max(0.0, s))
-    return math.hypot(a[0] + s * ex - p[0], a[1] + s * ey - p[1])
-
-
-def _cross(o: Point, a: Point, b: Point) -> float:
-    return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
-
-
-def _on_segment(p: Point, a: Point, b: Point) -> bool:
-    return min(a[0], b[0]) <= p[0] <= max(a[0], b[0]) and min(a[1], b[1]) <= p[1] <= max(a[1], b[1])
-
-
-def _segments_intersect(p1: Point, p2: Point, q1: Point, q2: Point) -> bool:
-    d1, d2 = _cross(q1, q2, p1), _cross(q1, q2, p2)
-    d3, d4 = _cross(p1, p2, q1), _cross(p1, p2, q2)
-    if ((d1 > 0 > d2) or (d1 < 0 < d2)) and ((d3 > 0 > d4) or (d3 < 0 < d4)):
-        return True
-    return (
-        (d1 == 0 and _on_segment(p1, q1, q2))
-        or (d2 == 0 and _on_segment(p2, q1, q2))
-        or (d3 == 0 and _on_segment(q1, p1, p2))
-        or (d4 == 0 and _on_segment(q2, p1, p2))
-    )
-
-
-def _segment_segment(p1: Point, p2: Point, q1: Point, q2: Point) -> float:
-    if _segments_intersect(p1, p2, q1, q2):
-        return 0.0
-    return min(
-        _point_segment(p1, q1, q2),
-        _point_segment(p2, q1, q2),
-        _point_segment(q1, p1, p2),
-        _point_segment(q2, p1, p2),
-    )
-
-
-def reference_segment_square(a: Point, b: Point, center: Point) -> float:
-    """Distance from segment a-b to the closed unit square at ``center``, via its edges."""
-    cx, cy = center
-    if abs(a[0] - cx) <= 0.5 and abs(a[1] - cy) <= 0.5:
-        return 0.0
-    corners = [
-        (cx - 0.5, cy - 0.5),
-        (cx + 0.5, cy - 0.5),
-        (cx + 0.5, cy + 0.5),
-        (cx - 0.5, cy + 0.5),
-    ]
-    return min(_segment_segment(a, b, corners[i], corners[(i + 1) % 4]) for i in range(4))
-
-
-def reference_collision_terms(
-    occupancy: np.ndarray,
-    velocity_pdf: np.ndarray,
-    labels: np.ndarray,
-    *,
-    num_objects: int,
-    geometry: GridGeometry,
-    robot_velocities: np.ndarray,
-    horizon_steps: int,
-    robot_radius_cells: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Slow PVO: loops over r, n, t and every cell. Returns (P_t(k) [R, T, K+1], P_{0:t} [R, T])."""
-    nx, ny = geometry.size_cells
-    cx, cy = geometry.center_index
-    bins = geometry.velocity_bins()
-    num_r = robot_velocities.shape[0]
-    per_object = np.zeros((num_r, horizon_steps, num_objects + 1))
-    for r in range(num_r):
-        for t in range(1, horizon_steps + 1):
-            for n in range(bins.shape[0]):
-                vpx = float(robot_velocities[r, 0] - bins[n, 0])
-                vpy = float(robot_velocities[r, 1] - bins[n, 1])
-                a = ((t - 1) * vpx, (t - 1) * vpy)
-                b = (t * vpx, t * vpy)
-                best = [0.0] * (num_objects + 1)  # eq. (6), per object k
-                for ix in range(nx):
-                    for iy in range(ny):
-                        k = int(labels[ix, iy])
-                        if k < 0 or k > num_objects:
-                            continue  # free or robot
-                        d = reference_segment_square(a, b, (float(ix - cx), float(iy - cy)))
-                        if d <= robot_radius_cells + TOUCH_TOLERANCE_CELLS:
-                            best[k] = max(best[k], occupancy[ix, iy] * velocity_pdf[n, ix, iy])
-                for k in range(num_objects + 1):
-                    per_object[r, t - 1, k] += best[k]  # eq. (7)
-    per_object = np.minimum(per_object, 1.0)
-    cumulative = np.zeros((num_r, horizon_steps))
-    previous = 0.0
-    for r in range(num_r):
-        previous = 0.0
-        for t in range(horizon_steps):
-            p_t = 1.0 - float(np.prod(1.0 - per_object[r, t]))  # eq. (8)
-            previous = previous + (1.0 - previous) * p_t  # eq. (9)
-            cumulative[r, t] = previous
-    return per_object, cumulative
 
 
 def _random_grid(
