@@ -14,6 +14,7 @@ import argparse
 import logging
 import os
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -39,6 +40,7 @@ __all__ = [
     "ServiceContext",
     "StopSignals",
     "common_parser",
+    "exit_process",
     "limit_torch_threads",
     "run_service",
 ]
@@ -223,6 +225,20 @@ class _StatsReporter:
     def __exit__(self, *_exc: object) -> None:
         self._thread.join(timeout=2 * STATS_PERIOD_S)
         self.publish(final=True)
+
+
+def exit_process(code: int) -> None:
+    """Leave the process with ``code`` once ``main`` has closed everything it opened.
+
+    The bus, its sessions and tokens are closed and the last log line written by
+    then; what is left is the interpreter's own teardown, which with torch loaded
+    takes up to seconds on a busy machine. A service must exit within 2 s of a
+    signal, so it skips that teardown.
+    """
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        stream.flush()
+    os._exit(code)
 
 
 def limit_torch_threads(threads: int) -> None:

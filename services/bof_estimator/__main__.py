@@ -1,5 +1,4 @@
-import sys
-
 from services.bof_estimator.node import main
+from shared.service import exit_process
 
-sys.exit(main())
+exit_process(main())
