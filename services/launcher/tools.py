@@ -705,9 +705,14 @@ def send_estop(
     repeat_s: float = ESTOP_REPEAT_S,
     clock: Clock | None = None,
     stop: threading.Event | None = None,
+    signer: CommandSigner | None = None,
 ) -> EStopOutcome:
     """Publish ``EStop(engaged)`` every ``repeat_s`` until the supervisor's state confirms
-    it, ``timeout_s`` passes, or ``stop`` is set."""
+    it, ``timeout_s`` passes, or ``stop`` is set.
+
+    With ``signer`` each message is signed with the command key: anyone may engage
+    the e-stop, but the supervisor releases it only on a signed message.
+    """
     clock = clock or SystemClock()
     stop = stop or threading.Event()
     cond = threading.Condition()
@@ -741,7 +746,8 @@ def send_estop(
             with cond:
                 listening = True
             message = EStop(seq=sent, stamp_ns=clock.wall_ns(), engaged=engaged, source=source)
-            publisher.put(encode(message))
+            payload = encode(message)
+            publisher.put(signer.sign(payload) if signer is not None else payload)
             sent += 1
             next_ns = min(clock.now_ns() + repeat_ns, deadline_ns)
             with cond:
@@ -902,6 +908,14 @@ def add_tool_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
             help="who asks, for the supervisor's log (default pvonav-cli@<host>:<pid>)",
         )
         p.add_argument(
+            "--command-key-file",
+            type=Path,
+            required=not engaged,
+            help="the stack's command key (pvonav up writes it as command.key in its run "
+            "folder): the supervisor releases the e-stop only on a message signed with it"
+            + ("" if not engaged else "; optional to engage"),
+        )
+        p.add_argument(
             "--timeout-s",
             type=_positive_float,
             default=5.0,
@@ -1032,6 +1046,11 @@ def _estop_command(*, engaged: bool) -> Callable[[argparse.Namespace], int]:
                     source=source[:256],
                     timeout_s=args.timeout_s,
                     stop=stop,
+                    signer=(
+                        CommandSigner(load_key(args.command_key_file))
+                        if args.command_key_file is not None
+                        else None
+                    ),
                 )
             what = "e-stop engaged" if engaged else "e-stop released"
             if outcome.confirmed:

@@ -19,6 +19,7 @@ from services.pvo_planner.config import PlannerConfig
 from services.pvo_planner.planner import Planner
 from shared.clock import NS_PER_S, Clock
 from shared.config import load_config_file
+from shared.grid import DynamicGrid
 from shared.messages import CodecError, GridMsg, Proposal, decode, encode
 from shared.scenario import Scenario, load_scenario
 from shared.service import ServiceContext, common_parser, run_service
@@ -59,6 +60,31 @@ def propose(planner: Planner, message: GridMsg, *, seq: int, clock: Clock) -> Pr
     )
 
 
+def _warm_up(planner: Planner, scenario: Scenario) -> None:
+    """Build the PVO's search-region tables for the start velocity's window before the
+    first grid comes: a cold first plan takes ~0.1 s (more on a busy machine), enough to
+    make the first proposal, or the scan behind it, look stale to the supervisor."""
+    geometry = planner.geometry
+    x, y = geometry.size_cells
+    n = geometry.num_velocity_bins
+    unknown = DynamicGrid(
+        geometry=geometry,
+        origin_cell=(0, 0),
+        occupancy=torch.full((x, y), 0.5),
+        velocity_pdf=torch.full((n, x, y), 1.0 / n),
+        labels=torch.zeros((x, y), dtype=torch.int64),
+        num_objects=0,
+    )
+    start = scenario.robot.start_velocity_mps
+    started = time.perf_counter()
+    planner.decide(
+        unknown,
+        robot_position_m=scenario.robot.start_m,
+        current_cells_per_step=planner.to_cells_per_step(start),
+    )
+    logger.info("warmed up in %.0f ms", (time.perf_counter() - started) * 1e3)
+
+
 def plan(ctx: ServiceContext, *, scenario: Scenario, config: PlannerConfig) -> None:
     """The planner's loop (see the module doc)."""
     planner = Planner(scenario)
@@ -70,6 +96,7 @@ def plan(ctx: ServiceContext, *, scenario: Scenario, config: PlannerConfig) -> N
         ctx.bus.publisher(ctx.keys.proposal) as proposals,
         torch.inference_mode(),
     ):
+        _warm_up(planner, scenario)
         ctx.ready()
         while not ctx.stop.is_set():
             sample = grids.recv(timeout_s=0.1)

@@ -106,6 +106,12 @@ class CommandInbox:
                 self._by_step[twist.scan_seq] = command
             self._cond.notify_all()
 
+    def on_supervisor(self, _key: str, alive: bool) -> None:
+        """A new supervisor numbers its commands from 0 again: forget the old one's."""
+        if alive:
+            with self._cond:
+                self._last_seq = None
+
     def wait_for_step(self, step: int, *, timeout_s: float) -> ReceivedCommand | None:
         """The first command answering ``step``, or None after ``timeout_s`` (or on stop)."""
         deadline_ns = self._ctx.clock.now_ns() + round(timeout_s * NS_PER_S)
@@ -281,8 +287,16 @@ def simulate(
         ctx.bus.publisher(ctx.keys.scan) as scan_pub,
         ctx.bus.publisher(ctx.keys.odometry) as odom_pub,
         ctx.bus.publisher(ctx.keys.ground_truth) as truth_pub,
-        ctx.bus.publisher(ctx.keys.grid, block_when_congested=True) as grid_pub,
+        # Lockstep waits for each step's command anyway, so a congested oracle grid may
+        # block rather than be lost; in realtime the world must never stall on a slow
+        # consumer (a hung planner), so it is dropped like any sensor sample.
+        ctx.bus.publisher(
+            ctx.keys.grid, block_when_congested=config.clock == "lockstep"
+        ) as grid_pub,
         ctx.bus.subscribe(ctx.keys.cmd_vel, inbox.offer),
+        ctx.bus.watch_liveliness(
+            ctx.keys.liveliness("supervisor"), inbox.on_supervisor, history=False
+        ),
     ):
         ctx.ready()
         pubs = _Publishers(

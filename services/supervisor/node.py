@@ -24,7 +24,7 @@ from typing import cast
 
 from services.supervisor.config import SupervisorConfig
 from services.supervisor.supervisor import Command, State, Supervisor
-from shared.auth import CommandSigner, load_key
+from shared.auth import AuthError, CommandSigner, load_key
 from shared.bus import Sample
 from shared.clock import NS_PER_S
 from shared.config import load_config_file
@@ -61,6 +61,7 @@ class _Event:
     received_wall_ns: int
     service: str = ""
     alive: bool = False
+    verified: bool = False  # an e-stop message signed with the command key
 
 
 def supervise(ctx: ServiceContext, *, config: SupervisorConfig, key: bytes) -> None:
@@ -81,6 +82,27 @@ def supervise(ctx: ServiceContext, *, config: SupervisorConfig, key: bytes) -> N
 
         return on_sample
 
+    def on_estop(sample: Sample) -> None:
+        # Anyone may engage the e-stop (it only stops the robot); only a message signed
+        # with the command key may release it, so no stray process can undo the latch.
+        verified = False
+        try:
+            message = decode(EStop, sample.payload)
+        except CodecError as unsigned_error:
+            try:
+                message = decode(EStop, signer.verify(sample.payload))
+                verified = True
+            except AuthError as error:
+                ctx.counters.reject(sample.key, AuthError(f"e-stop {error}"))
+                return
+            except CodecError:
+                ctx.counters.reject(sample.key, unsigned_error)
+                return
+        if not message.engaged and not verified:
+            ctx.counters.reject(sample.key, AuthError("e-stop release not signed: refused"))
+            return
+        events.put(_Event("estop", message, clock.now_ns(), clock.wall_ns(), verified=verified))
+
     def on_liveliness(token_key: str, alive: bool) -> None:
         service = keys.service_of(token_key)
         events.put(_Event("liveliness", None, clock.now_ns(), clock.wall_ns(), service, alive))
@@ -100,7 +122,7 @@ def supervise(ctx: ServiceContext, *, config: SupervisorConfig, key: bytes) -> N
         ctx.bus.subscribe(keys.grid, decoder("grid", GridMsg)),
         ctx.bus.subscribe(keys.scan, decoder("scan", LaserScan)),
         ctx.bus.subscribe(keys.odometry, decoder("odometry", Odometry)),
-        ctx.bus.subscribe(keys.estop, decoder("estop", EStop)),
+        ctx.bus.subscribe(keys.estop, on_estop),
         ctx.bus.watch_liveliness(keys.liveliness_all, on_liveliness),
     ):
 

@@ -1,0 +1,475 @@
+"""Helpers for the system tests: the services as real processes over real Zenoh.
+
+Every stack here binds 127.0.0.1 only (the launcher's router session on a
+free port, the services' peers on ``tcp/127.0.0.1:0``), multicast scouting
+off, under a key prefix of its own, with its logs in the test's temporary
+folder; every wait is bounded by a deadline and every session is closed by
+a ``with`` block whatever the test does.
+
+What the tests observe, each on the launcher's own router session:
+
+* :class:`CommandLog`: every ``cmd_vel`` the supervisor sends, signature
+  checked with the stack's key, with the monotonic time it arrived.
+* :class:`StateLog`: the supervisor's ``supervisor/state`` messages.
+* :class:`ProposalLog`: every proposal on the bus (the planner's and the test's own).
+* ground truth through ``services.launcher.stack.monitored``.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import signal
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+
+from services.launcher.stack import Stack, StackOptions, StackRun, monitored
+from services.sensor_sim.config import SensorSimConfig
+from services.supervisor.config import SupervisorConfig
+from shared.auth import AuthError, CommandSigner, load_key
+from shared.bus import Publisher, Sample
+from shared.clock import NS_PER_S
+from shared.config import load_config_file
+from shared.messages import (
+    CodecError,
+    GroundTruth,
+    Proposal,
+    SupervisorState,
+    Twist,
+    decode,
+    encode,
+)
+from shared.scenario import Scenario, load_scenario, scenario_to_dict
+
+REPO = Path(__file__).resolve().parents[2]
+DEPLOY = REPO / "deploy"
+START_TIMEOUT_S = 60.0  # four Python processes importing torch on two shared cores
+# Scheduling and delivery on a loaded two-core machine: added to every deadline
+# that the services' configuration gives, never instead of it.
+SLACK_S = 0.3
+
+SUPERVISOR_CONFIG: SupervisorConfig = load_config_file(
+    SupervisorConfig, DEPLOY / "services" / "supervisor.toml"
+)
+SIM_CONFIG: SensorSimConfig = load_config_file(
+    SensorSimConfig, DEPLOY / "services" / "sensor_sim.toml"
+)
+TICK_S = SUPERVISOR_CONFIG.command_period_s
+_PEER_CONFIG = zenoh.Config.from_file(str(DEPLOY / "zenoh" / "peer.json5"))
+# A killed peer's liveliness tokens vanish at the latest after the Zenoh lease.
+LEASE_S = float(_PEER_CONFIG.get_json("transport/link/tx/lease")) / 1000.0
+# How long a publisher with congestion control "block" waits on a full queue
+# before Zenoh closes the link (microseconds in the config).
+BLOCK_WAIT_S = (
+    float(
+        _PEER_CONFIG.get_json("transport/link/tx/queue/congestion_control/block/wait_before_close")
+    )
+    / 1e6
+)
+
+_STOP_LINE = re.compile(
+    r"^(?P<time>\S+ \S+) WARNING supervisor\[(?P<pid>\d+)\] \S+: stop: state (?P<state>\w+), "
+    r"cause (?P<cause>\S+), wall (?P<wall_ns>\d+) ns, monotonic (?P<mono_ns>\d+) ns"
+)
+_FAULT_LINE = re.compile(
+    r"^(?P<time>\S+ \S+) WARNING (?P<service>\w+)\[(?P<pid>\d+)\] \S+: fault (?P<cause>[^:\s]+)"
+    r"(?:: (?P<detail>.*))?$"
+)
+
+
+def unique_prefix() -> str:
+    """A key prefix no other test (or engineer on this machine) uses."""
+    return f"t{uuid.uuid4().hex[:10]}"
+
+
+def wait_until(predicate: Callable[[], bool], *, timeout_s: float, poll_s: float = 0.01) -> bool:
+    """Poll ``predicate`` until it holds or ``timeout_s`` passed; its last value."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(poll_s)
+    return predicate()
+
+
+def speed_mps(velocity_mps: Sequence[float]) -> float:
+    return math.hypot(velocity_mps[0], velocity_mps[1])
+
+
+# --- scenarios -----------------------------------------------------------------------------
+
+
+def _toml_value(value: object) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"no TOML for {value!r}")
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"no TOML for {type(value).__name__}")
+
+
+def toml_text(data: Mapping[str, object]) -> str:
+    """The TOML of a scenario-shaped table (scalars, arrays, tables, arrays of tables)."""
+    lines: list[str] = []
+    tables: list[tuple[str, Mapping[str, object]]] = []
+    arrays: list[tuple[str, Sequence[Mapping[str, object]]]] = []
+    for key, value in data.items():
+        if isinstance(value, Mapping):
+            tables.append((key, value))
+        elif isinstance(value, list) and value and all(isinstance(v, Mapping) for v in value):
+            arrays.append((key, value))
+        elif isinstance(value, list) and not value:
+            continue  # an empty array of tables: the key is optional
+        else:
+            lines.append(f"{key} = {_toml_value(value)}")
+    for key, items in arrays:
+        for item in items:
+            lines += ["", f"[[{key}]]", *(f"{k} = {_toml_value(v)}" for k, v in item.items())]
+    for key, table in tables:
+        lines += ["", f"[{key}]", *(f"{k} = {_toml_value(v)}" for k, v in table.items())]
+    return "\n".join(lines) + "\n"
+
+
+def write_scenario(data: Mapping[str, object], path: Path) -> Scenario:
+    """Write a scenario table as TOML and load it back (validated as a file is)."""
+    path.write_text(toml_text(data))
+    return load_scenario(path)
+
+
+def long_crossroad(
+    path: Path, *, approach_m: float = 80.0, input_mode: str = "perfect", max_steps: int = 3000
+) -> Scenario:
+    """The shipped crossroad with its south corridor ``approach_m`` long.
+
+    The junction, its walls and its two discs are those of
+    ``deploy/scenarios/crossroad.toml``; only the corridor the robot starts in
+    is longer, so that it drives at full speed for tens of seconds before it
+    reaches the junction (by then the discs are long gone): a fault injected
+    on the way finds the robot moving, far from anything it could hit when it
+    stops.
+    """
+    data: dict[str, Any] = scenario_to_dict(load_scenario("crossroad"))
+    x_min, _, x_max, y_max = data["world"]["bounds_m"]
+    corridor_top_m = -1.5  # the junction's south edge (the walls' inner corners)
+    y_min = corridor_top_m - approach_m
+    data["name"] = "crossroad_long"
+    data["description"] = f"crossroad with a {approach_m:g} m south corridor"
+    data["input"] = input_mode
+    data["max_steps"] = max_steps
+    data["world"]["bounds_m"] = [x_min, y_min, x_max, y_max]
+    for wall in data["static_obstacles"]:
+        if wall["center_m"][1] < 0.0:  # the two south walls reach down the corridor
+            wall["center_m"] = [wall["center_m"][0], 0.5 * (y_min + corridor_top_m)]
+            wall["size_m"] = [wall["size_m"][0], approach_m]
+    data["robot"]["start_m"] = [0.0, y_min + 2.0]
+    return write_scenario(data, path)
+
+
+def sim_config_file(path: Path, **fields: object) -> Path:
+    """``deploy/services/sensor_sim.toml`` with some fields replaced (a TOML file)."""
+    import tomllib
+
+    with (DEPLOY / "services" / "sensor_sim.toml").open("rb") as f:
+        data: dict[str, object] = tomllib.load(f)
+    data.update(fields)
+    path.write_text(toml_text(data))
+    return path
+
+
+# --- observers -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Received:
+    """A message and when the test's session got it (monotonic and wall ns)."""
+
+    mono_ns: int
+    wall_ns: int
+    message: Any
+
+
+@dataclass(slots=True)
+class _Log:
+    items: list[Received] = field(default_factory=list)
+    rejected: list[str] = field(default_factory=list)
+    cond: threading.Condition = field(default_factory=threading.Condition)
+
+    def add(self, message: object) -> None:
+        item = Received(time.monotonic_ns(), time.time_ns(), message)
+        with self.cond:
+            self.items.append(item)
+            self.cond.notify_all()
+
+    def snapshot(self) -> list[Received]:
+        with self.cond:
+            return list(self.items)
+
+    def mark(self) -> int:
+        """Index of the next message: ``since(mark)`` gives what came after."""
+        with self.cond:
+            return len(self.items)
+
+    def index_of(self, item: Received) -> int:
+        with self.cond:
+            return next(i for i, x in enumerate(self.items) if x is item)
+
+    def since(self, mark: int) -> list[Received]:
+        with self.cond:
+            return self.items[mark:]
+
+    def wait_for(
+        self, predicate: Callable[[Received], bool], *, start: int = 0, timeout_s: float
+    ) -> Received | None:
+        """The first message from index ``start`` on that satisfies ``predicate``."""
+        deadline = time.monotonic() + timeout_s
+        index = start
+        with self.cond:
+            while True:
+                while index < len(self.items):
+                    if predicate(self.items[index]):
+                        return self.items[index]
+                    index += 1
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None
+                self.cond.wait(remaining)
+
+
+class CommandLog(_Log):
+    """Every ``cmd_vel``: the signature checked with the stack's key, then decoded."""
+
+    def __init__(self, key: bytes) -> None:
+        super().__init__()
+        self._signer = CommandSigner(key)
+
+    def on_sample(self, sample: Sample) -> None:
+        try:
+            self.add(decode(Twist, self._signer.verify(sample.payload)))
+        except (AuthError, CodecError) as error:
+            with self.cond:
+                self.rejected.append(str(error))
+
+
+class StateLog(_Log):
+    def on_sample(self, sample: Sample) -> None:
+        try:
+            self.add(decode(SupervisorState, sample.payload))
+        except CodecError as error:
+            with self.cond:
+                self.rejected.append(str(error))
+
+
+class ProposalLog(_Log):
+    def on_sample(self, sample: Sample) -> None:
+        try:
+            self.add(decode(Proposal, sample.payload))
+        except CodecError as error:
+            with self.cond:
+                self.rejected.append(str(error))
+
+
+@dataclass(slots=True)
+class Observed:
+    """A running stack and what the test hears of it."""
+
+    stack: Stack
+    run: StackRun
+    commands: CommandLog
+    states: StateLog
+    proposals: ProposalLog
+
+    # --- ground truth --------------------------------------------------------
+
+    def truths(self) -> list[GroundTruth]:
+        """Every ground truth so far, by step."""
+        return [self.run.truths[k] for k in sorted(dict(self.run.truths))]
+
+    def latest_truth(self) -> GroundTruth | None:
+        truths = dict(self.run.truths)
+        return truths[max(truths)] if truths else None
+
+    def truths_since(self, wall_ns: int) -> list[GroundTruth]:
+        return [t for t in self.truths() if t.stamp_ns >= wall_ns]
+
+    def collisions(self) -> list[int]:
+        return [t.step for t in self.truths() if t.collision]
+
+    def wait_moving(self, *, min_speed_mps: float = 0.5, timeout_s: float = 20.0) -> GroundTruth:
+        """Wait until the robot is driven (supervisor running) faster than ``min_speed_mps``."""
+
+        def moving() -> bool:
+            truth = self.latest_truth()
+            if truth is None or truth.done:
+                return False
+            last = self.commands.snapshot()[-1:] or None
+            running = last is not None and not last[0].message.braking
+            return running and speed_mps(truth.robot_velocity_mps) > min_speed_mps
+
+        if not wait_until(moving, timeout_s=timeout_s):
+            states = self.states.snapshot()
+            pytest.fail(
+                f"robot not moving faster than {min_speed_mps} m/s within {timeout_s} s; "
+                f"last truth {self.latest_truth()}, last supervisor state "
+                f"{states[-1].message if states else None}"
+            )
+        truth = self.latest_truth()
+        assert truth is not None and not truth.done, "the run ended before the fault"
+        return truth
+
+    def steps_seen(self) -> int:
+        """How many steps the simulator has published."""
+        return len(self.run.truths)
+
+    def at_rest_since(self, wall_ns: int) -> GroundTruth | None:
+        """The first ground truth stamped after ``wall_ns`` with the robot at rest."""
+        for truth in self.truths_since(wall_ns):
+            if speed_mps(truth.robot_velocity_mps) == 0.0:
+                return truth
+        return None
+
+    def wait_at_rest(self, *, since_wall_ns: int, timeout_s: float) -> GroundTruth | None:
+        """Wait for :meth:`at_rest_since`; None after ``timeout_s``."""
+        wait_until(lambda: self.at_rest_since(since_wall_ns) is not None, timeout_s=timeout_s)
+        return self.at_rest_since(since_wall_ns)
+
+    # --- the supervisor ------------------------------------------------------
+
+    def log_path(self, service: str) -> Path:
+        return self.stack.run_dir / f"{service}.log"
+
+
+def supervisor_stops(log_path: Path) -> list[dict[str, str]]:
+    """The supervisor's ``stop: state ..., cause ...`` lines, parsed, in order."""
+    if not log_path.exists():
+        return []
+    return [m.groupdict() for m in map(_STOP_LINE.match, log_path.read_text().splitlines()) if m]
+
+
+def fault_lines(log_path: Path, *, cause: str) -> list[dict[str, str | None]]:
+    """A service's ``fault <cause>: <detail>`` lines (``shared.service.Counters.fault``)."""
+    if not log_path.exists():
+        return []
+    matches = map(_FAULT_LINE.match, log_path.read_text().splitlines())
+    return [m.groupdict() for m in matches if m and m["cause"] == cause]
+
+
+def log_time_ns(stamp: str) -> int:
+    """``2026-12-14 17:28:54,994`` (``logging``'s asctime, local time) as wall ns."""
+    parsed = datetime.strptime(stamp, "%Y-%m-%d %H:%M:%S,%f")
+    return round(parsed.timestamp() * NS_PER_S)
+
+
+def wait_for_stop_log(
+    log_path: Path, *, cause: str, since_wall_ns: int, timeout_s: float = 3.0
+) -> dict[str, str] | None:
+    """The first supervisor stop line with ``cause`` whose wall time is after ``since_wall_ns``."""
+    found: list[dict[str, str]] = []
+
+    def logged() -> bool:
+        for stop in supervisor_stops(log_path):
+            if stop["cause"] == cause and int(stop["wall_ns"]) >= since_wall_ns:
+                found.append(stop)
+                return True
+        return False
+
+    wait_until(logged, timeout_s=timeout_s, poll_s=0.05)
+    return found[0] if found else None
+
+
+# --- stacks --------------------------------------------------------------------------------
+
+
+@contextmanager
+def observed_stack(
+    scenario: Scenario,
+    scenario_path: Path,
+    *,
+    run_dir: Path,
+    clock: str = "realtime",
+    services: Sequence[str] | None = None,
+    without: frozenset[str] = frozenset(),
+    extra_args: Mapping[str, tuple[str, ...]] | None = None,
+    wait_for: Sequence[str] | None = None,
+) -> Iterator[Observed]:
+    """A stack under a unique prefix, observed from its router session, stopped on exit.
+
+    Starts ``services`` (default: the stack's own list) and waits until
+    ``wait_for`` (default: the same) are alive.
+    """
+    options = StackOptions(
+        scenario=scenario,
+        scenario_arg=str(scenario_path),
+        clock=clock,
+        without=without,
+        prefix=unique_prefix(),
+        run_dir=run_dir,
+        extra_args=dict(extra_args or {}),
+    )
+    with ExitStack() as exits:
+        stack = exits.enter_context(Stack(options))
+        assert stack.bus is not None
+        commands = CommandLog(load_key(stack.key_file))
+        states = StateLog()
+        proposals = ProposalLog()
+        exits.enter_context(stack.bus.subscribe(stack.keys.cmd_vel, commands.on_sample))
+        exits.enter_context(stack.bus.subscribe(stack.keys.supervisor_state, states.on_sample))
+        exits.enter_context(stack.bus.subscribe(stack.keys.proposal, proposals.on_sample))
+        run = exits.enter_context(monitored(stack))
+        names = tuple(options.services if services is None else services)
+        for name in names:
+            stack.start(name)
+        alive = tuple(names if wait_for is None else wait_for)
+        assert stack.wait_alive(alive, timeout_s=START_TIMEOUT_S), (
+            f"not alive after {START_TIMEOUT_S} s: {sorted(set(alive) - stack.alive())}; "
+            f"logs in {run_dir}"
+        )
+        yield Observed(stack=stack, run=run, commands=commands, states=states, proposals=proposals)
+
+
+def kill(stack: Stack, name: str) -> None:
+    """SIGKILL a service and reap it."""
+    popen = stack.processes[name].popen
+    popen.send_signal(signal.SIGKILL)
+    popen.wait(timeout=10.0)
+
+
+def publish_proposal(
+    publisher: Publisher,
+    *,
+    seq: int,
+    stamp_ns: int,
+    velocity_mps: tuple[float, float],
+    braking: bool = False,
+) -> Proposal:
+    """Publish a well-formed proposal, as the planner would."""
+    proposal = Proposal(
+        seq=seq,
+        stamp_ns=stamp_ns,
+        velocity_mps=velocity_mps,
+        braking=braking,
+        t_coll_s=0.0 if braking else 1.0,
+        p_collision=1.0 if braking else 0.0,
+        num_safe=0 if braking else 1,
+        num_candidates=25,
+        compute_ms=1.0,
+        grid_seq=0,
+        scan_seq=-1,
+        scan_stamp_ns=stamp_ns,
+    )
+    publisher.put(encode(proposal))
+    return proposal
