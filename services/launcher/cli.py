@@ -10,6 +10,7 @@ import argparse
 import json
 import logging
 import sys
+import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -196,6 +197,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
     from services.launcher.stack import StackOptions, run_stack
 
     scenario = _scenario_from(args)
+    run_dir = args.out if args.out is not None else Path(tempfile.mkdtemp(prefix="pvonav-up-"))
     options = StackOptions(
         scenario=scenario,
         scenario_arg=args.scenario,
@@ -205,14 +207,18 @@ def _cmd_up(args: argparse.Namespace) -> int:
         prefix=args.prefix,
         robot=args.robot,
         threads=args.threads,
-        run_dir=args.out,
+        run_dir=run_dir,
         port=args.port or None,
     )
-    if options.port is not None:
-        print(f"pvonav up: router on tcp/127.0.0.1:{options.port}", file=sys.stderr)
+    where = f"tcp/127.0.0.1:{options.port}" if options.port is not None else "a free port"
+    print(
+        f"pvonav up: router on {where}; logs and the command key (for pvonav release "
+        f"--command-key-file) in {run_dir}",
+        file=sys.stderr,
+    )
     result, summary = run_stack(options, timeout_s=args.timeout_s)
-    if args.out is not None and result.steps:
-        paths = write_report(result, args.out)
+    if result.steps:
+        paths = write_report(result, run_dir)
         summary["outputs"] = {k: str(v) for k, v in paths.items()}
     if args.json:
         print(json.dumps(summary))
