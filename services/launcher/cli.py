@@ -132,15 +132,48 @@ def _add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
             "16 objects; each against the slow reference on a grid where it finishes."
         ),
     )
-    p.add_argument("--out", type=Path, default=Path("out/bench.json"), help="JSON output file")
+    p.add_argument(
+        "--out",
+        type=Path,
+        help="JSON output file (default out/bench.json; with --stack, out/bench_stack.json)",
+    )
     p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     p.add_argument("--repeats", type=int, default=30, help="timed repetitions per case")
+    p.add_argument(
+        "--stack",
+        action="store_true",
+        help="instead, the whole stack as processes in realtime (laser input, 128x128x81 grid): "
+        "scan-to-command latency, per-hop latency and CPU per service at each --rates-hz",
+    )
+    p.add_argument(
+        "--rates-hz",
+        type=float,
+        nargs="+",
+        metavar="HZ",
+        help="with --stack: scan rates, one run each (default 10 20)",
+    )
+    p.add_argument(
+        "--duration-s",
+        type=float,
+        default=10.0,
+        help="with --stack: measured seconds per rate (default 10)",
+    )
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
+    if args.stack:
+        from services.launcher.bench_stack import DEFAULT_RATES_HZ, run_stack_bench
+
+        return run_stack_bench(
+            out=args.out or Path("out/bench_stack.json"),
+            rates_hz=args.rates_hz or DEFAULT_RATES_HZ,
+            duration_s=args.duration_s,
+        )
     from services.launcher.bench import run_bench
 
-    return run_bench(out=args.out, threads=args.threads, repeats=args.repeats)
+    return run_bench(
+        out=args.out or Path("out/bench.json"), threads=args.threads, repeats=args.repeats
+    )
 
 
 def _add_up(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

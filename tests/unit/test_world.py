@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from services.sensor_sim.world import (
+    _ACCEL_SLACK,
     World,
     beam_angles,
     point_in_polygon,
@@ -260,7 +261,8 @@ def test_any_command_sequence_respects_bounds_and_acceleration(
         before_v, before_p = world.robot_velocity_mps, world.robot_position_m
         world.apply_command(command)
         v = world.robot_velocity_mps
-        assert np.all(np.abs(v - before_v) <= dv + 1e-9)
+        # The world allows _ACCEL_SLACK (relative) over accel * tau, for float rounding.
+        assert np.all(np.abs(v - before_v) <= dv * (1.0 + 2 * _ACCEL_SLACK))
         assert np.all((lo <= v) & (v <= hi))
         world.advance()
         np.testing.assert_allclose(world.robot_position_m, before_p + v * s.planner.step_s)
