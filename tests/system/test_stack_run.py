@@ -160,6 +160,8 @@ def start_up(tmp_path: Path) -> tuple[subprocess.Popen[bytes], str, dict[int, st
             "realtime",
             "--prefix",
             prefix,
+            "--port",
+            "0",  # a free port: never the default 7447 a person's stack may hold
             "--out",
             str(out),
         ],
