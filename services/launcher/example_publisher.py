@@ -48,9 +48,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
-from services.sensor_sim.world import Scan, World
+from services.sensor_sim.node import scan_message
+from services.sensor_sim.world import World
 from shared.auth import AuthError, CommandSigner, load_key
 from shared.bus import Sample, ZenohBus
 from shared.clock import NS_PER_S, Clock, Pacer, SystemClock
@@ -58,7 +57,6 @@ from shared.keys import DEFAULT_PREFIX, DEFAULT_ROBOT, Keys
 from shared.logs import init_logging
 from shared.messages import (
     CodecError,
-    LaserScan,
     Odometry,
     Twist,
     decode,
@@ -69,7 +67,7 @@ from shared.scenario import load_scenario
 from shared.service import StopSignals
 from shared.zenoh_config import ZenohOptions, build_zenoh_config
 
-__all__ = ["CommandGate", "laser_scan", "main", "odometry"]
+__all__ = ["CommandGate", "main", "odometry"]
 
 logger = logging.getLogger(__name__)
 
@@ -168,25 +166,6 @@ def odometry(world: World, *, seq: int, stamp_ns: int) -> Odometry:
     )
 
 
-def laser_scan(scan: Scan, *, seq: int, stamp_ns: int, scan_time_s: float) -> LaserScan:
-    """One scan as ``sensor_msgs/LaserScan``: float32 ranges, ``+inf`` where no return."""
-    beams = scan.ranges_m.shape[0]
-    return LaserScan(
-        seq=seq,
-        stamp_ns=stamp_ns,
-        frame_id="base_laser",
-        angle_min_rad=scan.angle_min_rad,
-        angle_max_rad=scan.angle_min_rad + scan.angle_increment_rad * (beams - 1),
-        angle_increment_rad=scan.angle_increment_rad if beams > 1 else 0.0,
-        time_increment_s=0.0,
-        scan_time_s=scan_time_s,
-        range_min_m=scan.range_min_m,
-        range_max_m=scan.range_max_m,
-        ranges_m=np.asarray(scan.ranges_m, dtype=np.float32),
-        intensities=np.zeros(0, dtype=np.float32),  # none: an empty array, not zeros per beam
-    )
-
-
 def drive(
     bus: ZenohBus,
     keys: Keys,
@@ -216,7 +195,7 @@ def drive(
         while not stop.is_set() and clock.now_ns() < end_ns:
             stamp_ns = clock.wall_ns()
             odometry_pub.put(encode(odometry(world, seq=seq, stamp_ns=stamp_ns)))
-            scan = laser_scan(world.scan(), seq=seq, stamp_ns=stamp_ns, scan_time_s=step_s)
+            scan = scan_message(world.scan(), seq=seq, stamp_ns=stamp_ns, scan_time_s=step_s)
             scan_pub.put(encode(scan))
             seq += 1
             if not pacer.wait_next(stop=stop):

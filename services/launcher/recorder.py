@@ -62,6 +62,7 @@ from mcap.exceptions import McapError
 from mcap.reader import McapReader, NonSeekingReader, make_reader
 from mcap.writer import CompressionType, Writer
 
+from services.launcher.tools import add_connection_arguments, positive_float, positive_int
 from shared.auth import TAG_BYTES
 from shared.bus import Bus, BusError, Publisher, Sample, ZenohBus
 from shared.clock import NS_PER_S, Clock, SystemClock
@@ -708,42 +709,6 @@ def replay_lockstep(
 # --- command line --------------------------------------------------------------------
 
 
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return value
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
-    return value
-
-
-def _add_connection(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help=f"Zenoh endpoint of the stack's router (default {DEFAULT_ENDPOINT}); repeatable",
-    )
-    p.add_argument(
-        "--mode",
-        choices=("client", "peer"),
-        default="client",
-        help="join as a Zenoh client of the router (default) or as a peer",
-    )
-    p.add_argument(
-        "--zenoh-config",
-        type=Path,
-        metavar="FILE",
-        help="Zenoh JSON5 config to start from (default deploy/zenoh/<mode>.json5)",
-    )
-
-
 def _steps(text: str) -> tuple[int, ...]:
     try:
         steps = tuple(int(t) for t in text.split(",") if t.strip())
@@ -791,24 +756,24 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         "after --duration-s; a progress line every second on stderr.",
     )
     p.add_argument("out", type=Path, metavar="OUT.mcap", help="file to write")
-    _add_connection(p)
+    add_connection_arguments(p)
     p.add_argument("--robot", default=DEFAULT_ROBOT, help=f"robot (default {DEFAULT_ROBOT})")
     p.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"prefix (default {DEFAULT_PREFIX})")
-    p.add_argument("--duration-s", type=_positive_float, help="stop after this long")
+    p.add_argument("--duration-s", type=positive_float, help="stop after this long")
     p.add_argument("--scenario", help="scenario name or path, stored in the file's metadata")
     p.add_argument(
         "--input", choices=("perfect", "gaussian", "sensor"), help="input mode, stored too"
     )
     p.add_argument(
         "--chunk-kib",
-        type=_positive_int,
+        type=positive_int,
         default=DEFAULT_CHUNK_BYTES // 1024,
         help="MCAP chunk size in KiB (default 64): a hard kill loses at most one chunk",
     )
     p.add_argument("--compression", choices=tuple(_COMPRESSIONS), default="zstd")
     p.add_argument(
         "--queue-mib",
-        type=_positive_int,
+        type=positive_int,
         default=DEFAULT_QUEUE_BYTES // _MIB,
         help="writer queue bound in MiB (default 256); messages beyond it are dropped",
     )
@@ -823,8 +788,8 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         "step's proposal.",
     )
     p.add_argument("file", type=Path, metavar="FILE.mcap")
-    _add_connection(p)
-    p.add_argument("--rate", type=_positive_float, default=1.0, help="speed factor (default 1)")
+    add_connection_arguments(p)
+    p.add_argument("--rate", type=positive_float, default=1.0, help="speed factor (default 1)")
     p.add_argument(
         "--only",
         help="comma-separated keys to replay: full keys, keys under the robot's root "
@@ -840,7 +805,7 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     )
     p.add_argument(
         "--step-timeout-s",
-        type=_positive_float,
+        type=positive_float,
         default=10.0,
         help="--lockstep: give up when a step's proposal takes longer (default 10)",
     )

@@ -773,7 +773,7 @@ def send_estop(
 # --- sub-commands ------------------------------------------------------------------------------
 
 
-def _positive_float(text: str) -> float:
+def positive_float(text: str) -> float:
     try:
         value = float(text)
     except ValueError:
@@ -783,7 +783,7 @@ def _positive_float(text: str) -> float:
     return value
 
 
-def _positive_int(text: str) -> int:
+def positive_int(text: str) -> int:
     try:
         value = int(text)
     except ValueError:
@@ -793,7 +793,8 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _add_common(p: argparse.ArgumentParser) -> None:
+def add_connection_arguments(p: argparse.ArgumentParser) -> None:
+    """``--connect``, ``--mode``, ``--zenoh-config``: how a tool joins the stack."""
     p.add_argument(
         "--connect",
         action="append",
@@ -815,6 +816,10 @@ def _add_common(p: argparse.ArgumentParser) -> None:
         help="Zenoh JSON5 config to start from (default deploy/zenoh/<mode>.json5); "
         "--connect and --mode override it",
     )
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    add_connection_arguments(p)
     p.add_argument(
         "--robot", default=DEFAULT_ROBOT, help=f"robot name in the keys (default {DEFAULT_ROBOT})"
     )
@@ -840,7 +845,7 @@ def add_tool_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
     )
     _add_common(p)
     p.add_argument(
-        "--duration-s", type=_positive_float, default=2.0, help="how long to listen (default 2)"
+        "--duration-s", type=positive_float, default=2.0, help="how long to listen (default 2)"
     )
     p.add_argument("--json", action="store_true", help="print one JSON object instead")
 
@@ -854,10 +859,10 @@ def add_tool_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
     )
     p.add_argument("key", metavar="KEY", help=_KEY_HELP + "; wildcards (stats/*) allowed")
     _add_common(p)
-    p.add_argument("--count", type=_positive_int, help="stop after this many messages")
+    p.add_argument("--count", type=positive_int, help="stop after this many messages")
     p.add_argument(
         "--duration-s",
-        type=_positive_float,
+        type=positive_float,
         default=10.0,
         help="stop after this long (default 10)",
     )
@@ -879,7 +884,7 @@ def add_tool_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
     p.add_argument("key", metavar="KEY", help=_KEY_HELP + "; wildcards (sensor/*, **) allowed")
     _add_common(p)
     p.add_argument(
-        "--duration-s", type=_positive_float, default=5.0, help="how long to listen (default 5)"
+        "--duration-s", type=positive_float, default=5.0, help="how long to listen (default 5)"
     )
     p.add_argument(
         "--json",
@@ -917,7 +922,7 @@ def add_tool_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
         )
         p.add_argument(
             "--timeout-s",
-            type=_positive_float,
+            type=positive_float,
             default=5.0,
             help="give up without confirmation after this long (default 5)",
         )
