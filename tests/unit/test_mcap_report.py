@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 from pathlib import Path
 
 import pytest
@@ -198,3 +199,36 @@ def test_report_from_recording(recording: tuple[Path, dict[int, Proposal]], tmp_
         # at the velocity it chose.
         assert not math.isnan(doc["recomputed_p_collision"])
         assert doc["recomputed_p_collision"] == pytest.approx(proposals[k].p_collision, abs=1e-5)
+
+
+def test_timed_replay_keeps_the_recorded_timing_scaled_by_rate_and_only_the_keys_asked(
+    recording: tuple[Path, dict[int, Proposal]],
+) -> None:
+    """``pvonav replay --rate 2 --only grid``: grids only, at half the recorded intervals."""
+    from services.launcher.recorder import iter_recording, replay_timed
+    from shared.bus import InMemoryBus
+
+    path, _ = recording
+    recorded = [m.log_time_ns for m in iter_recording(path, keys=[KEYS.grid])]
+    assert len(recorded) == STEPS
+    clock = FakeClock()
+    delivered: list[tuple[str, int]] = []
+    with (
+        InMemoryBus() as bus,
+        bus.subscribe(KEYS.all, lambda s: delivered.append((s.key, clock.now_ns()))),
+    ):
+        start_ns = clock.now_ns()
+        stats = replay_timed(
+            bus,
+            iter_recording(path, keys=[KEYS.grid]),
+            rate=2.0,
+            remap=lambda key: key,
+            stop=threading.Event(),
+            clock=clock,
+        )
+    assert stats.messages == STEPS
+    assert {key for key, _ in delivered} == {KEYS.grid}
+    offsets = [t - start_ns for _, t in delivered]
+    expected = [round((t - recorded[0]) / 2.0) for t in recorded]
+    assert offsets == expected
+    assert expected[1] == round(0.2e9 / 2.0)  # the recording's 0.2 s steps, replayed at 0.1 s
