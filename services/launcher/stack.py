@@ -349,7 +349,8 @@ class StackRun:
                     robot_position_m=truth.robot_position_m,
                     robot_velocity_mps=truth.robot_velocity_mps,
                     command_mps=after.robot_velocity_mps,
-                    braked=proposal.braking if proposal is not None else True,
+                    # No proposal answered this step (realtime): not an emergency brake.
+                    braked=proposal.braking if proposal is not None else False,
                     num_safe=proposal.num_safe if proposal is not None else 0,
                     num_candidates=proposal.num_candidates if proposal is not None else 0,
                     p_collision=proposal.p_collision if proposal is not None else math.nan,
