@@ -53,6 +53,11 @@ EXIT_OK = 0
 EXIT_BAD_CONFIG = 2
 STATS_PERIOD_S = 1.0
 REJECT_LOG_INTERVAL_S = 5.0
+# A service must be gone within 2 s of a signal. Zenoh's undeclare can block when a
+# callback is in flight (eclipse-zenoh/zenoh-python#434 and kin); seen here about once
+# in twenty shutdowns. Past this long in teardown the process leaves anyway: the OS
+# closes its sockets and the peers see the link go.
+TEARDOWN_LIMIT_S = 1.5
 
 
 class StopSignals:
@@ -290,6 +295,19 @@ def run_service(
             return bus_factory(options)
         return ZenohBus(build_zenoh_config(options))
 
+    torn_down = threading.Event()
+
+    def teardown_guard() -> None:
+        stop.wait()
+        if not torn_down.wait(TEARDOWN_LIMIT_S):
+            logger.warning(
+                "stopped after %.1f s (teardown cut short: still closing the bus after %.1f s)",
+                time.monotonic() - started,
+                TEARDOWN_LIMIT_S,
+            )
+            exit_process(EXIT_OK)
+
+    threading.Thread(target=teardown_guard, name="teardown-guard", daemon=True).start()
     with StopSignals(stop), open_bus() as bus:
         ctx = ServiceContext(
             service=service,
@@ -311,6 +329,7 @@ def run_service(
                 stop.set()
                 if ctx.liveliness is not None:
                     ctx.liveliness.close()
+    torn_down.set()
     logger.info(
         "stopped after %.1f s (in %d, out %d, rejected %d, faults %d)",
         time.monotonic() - started,

@@ -23,6 +23,10 @@ class EstimatorConfig:
     device: torch device of the filter (``cpu`` by default; ``cuda`` where there is one).
     odometry_wait_s: how long a scan waits for the odometry of the same ``seq``
         before the latest odometry is used instead.
+    block_grid_when_congested: wait for a congested link rather than drop the grid.
+        Right in lockstep (the world waits for each step anyway, and a dropped grid
+        would cost the step its command); wrong in realtime, where a slow or dead
+        subscriber would stall the estimator (``pvonav up`` sets it by clock mode).
     occupancy_transition, velocity_noise, birth_weight, p_occupied_hit,
     p_occupied_free, occupied_threshold, velocity_split_cells_per_step: the
         filter's parameters (see :class:`services.bof_estimator.filter.BofParams`).
@@ -30,6 +34,7 @@ class EstimatorConfig:
 
     device: str = "cpu"
     odometry_wait_s: float = 0.05
+    block_grid_when_congested: bool = False
     occupancy_transition: float = _DEFAULT.occupancy_transition
     velocity_noise: float = _DEFAULT.velocity_noise
     birth_weight: float = _DEFAULT.birth_weight

@@ -86,7 +86,9 @@ def estimate(ctx: ServiceContext, *, scenario: Scenario, config: EstimatorConfig
     with (
         ctx.bus.subscriber(ctx.keys.scan, latest_only=True) as scans,
         ctx.bus.subscribe(ctx.keys.odometry, odometry.offer),
-        ctx.bus.publisher(ctx.keys.grid, block_when_congested=True) as grid_pub,
+        ctx.bus.publisher(
+            ctx.keys.grid, block_when_congested=config.block_grid_when_congested
+        ) as grid_pub,
         torch.inference_mode(),
     ):
         ctx.ready()
@@ -141,9 +143,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="scenario (name or TOML path) giving the grid geometry and the robot's radius",
     )
     parser.add_argument("--device", help="override the torch device (e.g. cpu, cuda)")
+    parser.add_argument(
+        "--grid-congestion",
+        choices=("drop", "block"),
+        help="on a congested link, drop the grid (realtime) or wait (lockstep)",
+    )
 
     def prepare(args: argparse.Namespace) -> tuple[Scenario, EstimatorConfig]:
-        config = load_config_file(EstimatorConfig, args.config, overrides={"device": args.device})
+        block = None if args.grid_congestion is None else args.grid_congestion == "block"
+        config = load_config_file(
+            EstimatorConfig,
+            args.config,
+            overrides={"device": args.device, "block_grid_when_congested": block},
+        )
         return load_scenario(args.scenario), config
 
     def body(ctx: ServiceContext, prepared: tuple[Scenario, EstimatorConfig]) -> None:

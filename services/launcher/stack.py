@@ -160,6 +160,8 @@ class Stack:
             argv += ["--config", str(config)]
         if name in ("sensor_sim", "bof_estimator", "pvo_planner"):
             argv += ["--scenario", o.scenario_arg]
+        if name == "bof_estimator":
+            argv += ["--grid-congestion", "block" if o.clock == "lockstep" else "drop"]
         if name == "sensor_sim":
             argv += [
                 "--input",
