@@ -8,12 +8,13 @@ bad file is refused at start-up with the file, the field and what is allowed.
 from __future__ import annotations
 
 import dataclasses
+import json
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
-__all__ = ["ConfigError", "config_from_mapping", "load_config_file"]
+__all__ = ["ConfigError", "config_from_mapping", "load_config_file", "toml_text"]
 
 _T = TypeVar("_T")
 
@@ -64,3 +65,43 @@ def load_config_file(
         data.update({k: v for k, v in overrides.items() if v is not None})
         source += " (with command-line overrides)"
     return config_from_mapping(cls, data, source=source)
+
+
+def _toml_value(value: object) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)  # floats: 0.2, 1e-05, inf are all TOML
+    if isinstance(value, str):
+        return json.dumps(value)  # a TOML basic string for what scenarios hold
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"no TOML form for {type(value).__name__}")
+
+
+def toml_text(data: Mapping[str, object]) -> str:
+    """TOML for a table of scalars, arrays, sub-tables and arrays of tables.
+
+    Enough for :func:`shared.scenario.scenario_to_dict` and the flat service
+    configs; ``tomllib.loads`` of the text gives ``data`` back.
+    """
+    lines: list[str] = []
+    tables: list[tuple[str, Mapping[str, object]]] = []
+    arrays: list[tuple[str, Sequence[Mapping[str, object]]]] = []
+    for key, value in data.items():
+        if isinstance(value, Mapping):
+            tables.append((key, value))
+        elif isinstance(value, list) and value and all(isinstance(v, Mapping) for v in value):
+            arrays.append((key, value))
+        elif isinstance(value, list) and not value:
+            continue  # an empty array of tables is the same as none
+        else:
+            lines.append(f"{key} = {_toml_value(value)}")
+    for key, table in tables:
+        lines += ["", f"[{key}]"]
+        lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
+    for key, items in arrays:
+        for item in items:
+            lines += ["", f"[[{key}]]"]
+            lines += [f"{k} = {_toml_value(v)}" for k, v in item.items()]
+    return "\n".join(lines) + "\n"

@@ -65,6 +65,7 @@ import numpy as np
 from services.launcher.stack import DEPLOY_DIR, Stack, StackOptions
 from shared.auth import AuthError, CommandSigner, load_key
 from shared.bus import Sample
+from shared.config import toml_text
 from shared.messages import (
     CodecError,
     GridMsg,
@@ -88,7 +89,6 @@ __all__ = [
     "Target",
     "bench_scenario_dict",
     "run_stack_bench",
-    "toml_text",
 ]
 
 logger = logging.getLogger(__name__)
@@ -113,46 +113,6 @@ KEEP_UP_MAX_SKIPPED = 0.05  # share of scans with no proposal
 
 
 # --- the scenario and config files ---------------------------------------------------
-
-
-def _toml_value(value: object) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int | float):
-        return repr(value)  # floats: 0.2, 1e-05, inf are all TOML
-    if isinstance(value, str):
-        return json.dumps(value)  # a TOML basic string for what scenarios hold
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    raise TypeError(f"no TOML form for {type(value).__name__}")
-
-
-def toml_text(data: Mapping[str, object]) -> str:
-    """TOML for a table of scalars, arrays, sub-tables and arrays of tables.
-
-    Enough for :func:`shared.scenario.scenario_to_dict` and the flat service
-    configs; ``tomllib.loads`` of the text gives ``data`` back.
-    """
-    lines: list[str] = []
-    tables: list[tuple[str, Mapping[str, object]]] = []
-    arrays: list[tuple[str, Sequence[Mapping[str, object]]]] = []
-    for key, value in data.items():
-        if isinstance(value, Mapping):
-            tables.append((key, value))
-        elif isinstance(value, list) and value and all(isinstance(v, Mapping) for v in value):
-            arrays.append((key, value))
-        elif isinstance(value, list) and not value:
-            continue  # an empty array of tables is the same as none
-        else:
-            lines.append(f"{key} = {_toml_value(value)}")
-    for key, table in tables:
-        lines += ["", f"[{key}]"]
-        lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
-    for key, items in arrays:
-        for item in items:
-            lines += ["", f"[[{key}]]"]
-            lines += [f"{k} = {_toml_value(v)}" for k, v in item.items()]
-    return "\n".join(lines) + "\n"
 
 
 def bench_scenario_dict(

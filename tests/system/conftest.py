@@ -39,7 +39,7 @@ from services.supervisor.config import SupervisorConfig
 from shared.auth import AuthError, CommandSigner, load_key
 from shared.bus import Publisher, Sample
 from shared.clock import NS_PER_S
-from shared.config import load_config_file
+from shared.config import load_config_file, toml_text
 from shared.messages import (
     CodecError,
     GroundTruth,
@@ -107,42 +107,6 @@ def speed_mps(velocity_mps: Sequence[float]) -> float:
 
 
 # --- scenarios -----------------------------------------------------------------------------
-
-
-def _toml_value(value: object) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int | float):
-        if isinstance(value, float) and not math.isfinite(value):
-            raise ValueError(f"no TOML for {value!r}")
-        return repr(value)
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    raise TypeError(f"no TOML for {type(value).__name__}")
-
-
-def toml_text(data: Mapping[str, object]) -> str:
-    """The TOML of a scenario-shaped table (scalars, arrays, tables, arrays of tables)."""
-    lines: list[str] = []
-    tables: list[tuple[str, Mapping[str, object]]] = []
-    arrays: list[tuple[str, Sequence[Mapping[str, object]]]] = []
-    for key, value in data.items():
-        if isinstance(value, Mapping):
-            tables.append((key, value))
-        elif isinstance(value, list) and value and all(isinstance(v, Mapping) for v in value):
-            arrays.append((key, value))
-        elif isinstance(value, list) and not value:
-            continue  # an empty array of tables: the key is optional
-        else:
-            lines.append(f"{key} = {_toml_value(value)}")
-    for key, items in arrays:
-        for item in items:
-            lines += ["", f"[[{key}]]", *(f"{k} = {_toml_value(v)}" for k, v in item.items())]
-    for key, table in tables:
-        lines += ["", f"[{key}]", *(f"{k} = {_toml_value(v)}" for k, v in table.items())]
-    return "\n".join(lines) + "\n"
 
 
 def write_scenario(data: Mapping[str, object], path: Path) -> Scenario:

@@ -291,9 +291,9 @@ def cut_run(tmp_path_factory: pytest.TempPathFactory) -> CutRun:
     problem = _netns_problem()
     if problem is not None:
         pytest.skip(problem)
-    from services.launcher.bench_stack import toml_text
     from services.launcher.stack import free_port
     from services.supervisor.config import load_config
+    from shared.config import toml_text
 
     tmp_path = tmp_path_factory.mktemp("network")
     supervisor_config = load_config(DEPLOY_SERVICES / "supervisor.toml")

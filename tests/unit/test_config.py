@@ -49,3 +49,16 @@ def test_unreadable_and_malformed_files_are_refused(tmp_path: Path) -> None:
     bad.write_text("rate_hz = = 1\n")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_config_file(Example, bad)
+
+
+def test_toml_text_round_trips_a_scenario() -> None:
+    import tomllib
+
+    from shared.config import toml_text
+    from shared.scenario import load_scenario, parse_scenario, scenario_to_dict
+
+    data = scenario_to_dict(load_scenario("crossroad"))
+    text = toml_text(data)
+    assert tomllib.loads(text) == data
+    original = load_scenario("crossroad")
+    assert parse_scenario(tomllib.loads(text), source=original.source) == original
