@@ -51,6 +51,15 @@ def _scenario_from(args: argparse.Namespace) -> Scenario:
     )
 
 
+def _print_summary(summary: dict[str, object], *, as_json: bool) -> None:
+    """The run's summary: one JSON line (the last of stdout), or one field a line."""
+    if as_json:
+        print(json.dumps(summary))
+    else:
+        for key, value in summary.items():
+            print(f"{key:>18}: {value}")
+
+
 def _add_run(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "run",
@@ -81,11 +90,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.out is not None:
         paths = write_report(result, args.out)
         summary["outputs"] = {k: str(v) for k, v in paths.items()}
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        for key, value in summary.items():
-            print(f"{key:>18}: {value}")
+    _print_summary(summary, as_json=args.json)
     return 0
 
 
@@ -253,11 +258,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
     if result.steps:
         paths = write_report(result, run_dir)
         summary["outputs"] = {k: str(v) for k, v in paths.items()}
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        for key, value in summary.items():
-            print(f"{key:>18}: {value}")
+    _print_summary(summary, as_json=args.json)
     return 0 if summary["completed"] else 1
 
 
