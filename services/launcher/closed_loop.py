@@ -17,8 +17,7 @@ import numpy as np
 import torch
 
 from services.bof_estimator.filter import BayesianOccupancyFilter, BofParams
-from services.pvo_planner.control import Decision
-from services.pvo_planner.planner import Planner
+from services.pvo_planner.planner import Planner, applied_diagnostics
 from services.sensor_sim.oracle import oracle_grid
 from services.sensor_sim.world import World
 from shared.geometry import GridGeometry
@@ -193,16 +192,6 @@ class GridSource:
         )
 
 
-def _chosen_diagnostics(decision: Decision, *, step_s: float) -> tuple[float, float]:
-    """``(P_{0:T}, T_coll in s)`` of the applied velocity (of the best candidate when braking)."""
-    index = decision.chosen_index if decision.chosen_index is not None else 0
-    if decision.p_collision.numel() == 0:
-        return 0.0, 0.0
-    p = float(decision.p_collision[index, -1])
-    t_coll_s = float(decision.t_coll_steps[index]) * step_s
-    return p, t_coll_s
-
-
 def run_closed_loop(
     scenario: Scenario,
     *,
@@ -241,7 +230,7 @@ def run_closed_loop(
             )
             planner_ms = (time.perf_counter() - started) * 1e3
             command = planner.to_mps(decision.velocity_cells_per_step)
-            p_coll, t_coll_s = _chosen_diagnostics(decision, step_s=step_s)
+            p_coll, t_coll_s = applied_diagnostics(decision, step_s=step_s)
             obstacles = tuple(
                 ObstacleRecord(
                     name=o.name,

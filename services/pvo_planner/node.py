@@ -16,7 +16,7 @@ from collections.abc import Sequence
 import torch
 
 from services.pvo_planner.config import PlannerConfig
-from services.pvo_planner.planner import Planner
+from services.pvo_planner.planner import Planner, applied_diagnostics
 from shared.clock import NS_PER_S, Clock
 from shared.config import load_config_file
 from shared.grid import DynamicGrid
@@ -41,16 +41,14 @@ def propose(planner: Planner, message: GridMsg, *, seq: int, clock: Clock) -> Pr
         current_cells_per_step=planner.to_cells_per_step(message.robot_velocity_mps),
     )
     compute_ms = (time.perf_counter() - started) * 1e3
-    index = decision.chosen_index if decision.chosen_index is not None else 0
-    step_s = planner.geometry.step_s
-    has_candidates = decision.p_collision.numel() > 0
+    p_collision, t_coll_s = applied_diagnostics(decision, step_s=planner.geometry.step_s)
     return Proposal(
         seq=seq,
         stamp_ns=clock.wall_ns(),
         velocity_mps=planner.to_mps(decision.velocity_cells_per_step),
         braking=decision.braked,
-        t_coll_s=float(decision.t_coll_steps[index]) * step_s if has_candidates else 0.0,
-        p_collision=min(1.0, float(decision.p_collision[index, -1])) if has_candidates else 1.0,
+        t_coll_s=t_coll_s,
+        p_collision=p_collision,
         num_safe=decision.num_safe,
         num_candidates=int(decision.candidates.shape[0]),
         compute_ms=compute_ms,

@@ -11,7 +11,7 @@ from services.pvo_planner.control import Decision, VelocityLimits, choose_veloci
 from shared.grid import DynamicGrid
 from shared.scenario import Scenario
 
-__all__ = ["Planner"]
+__all__ = ["Planner", "applied_diagnostics"]
 
 
 class Planner:
@@ -65,3 +65,16 @@ class Planner:
             g.cells_per_step_to_mps(velocity_cells_per_step[0]),
             g.cells_per_step_to_mps(velocity_cells_per_step[1]),
         )
+
+
+def applied_diagnostics(decision: Decision, *, step_s: float) -> tuple[float, float]:
+    """``(P_{0:T}, T_coll in s)`` of the chosen velocity (of the first candidate when braking).
+
+    With no candidate at all (a current velocity outside every bound) nothing was
+    evaluated: collision probability 1, ``T_coll`` 0.
+    """
+    if decision.p_collision.numel() == 0:
+        return 1.0, 0.0
+    index = decision.chosen_index if decision.chosen_index is not None else 0
+    p_collision = min(1.0, float(decision.p_collision[index, -1]))
+    return p_collision, float(decision.t_coll_steps[index]) * step_s

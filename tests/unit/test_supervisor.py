@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from collections.abc import Callable
@@ -983,7 +984,7 @@ def test_a_new_proposal_may_change_by_one_planner_step_however_soon_it_comes() -
 
 
 def test_without_a_step_the_acceleration_is_bounded_by_wall_time() -> None:
-    rig = Rig(dataclasses_replace(STEP_CFG, step_s=0.0))
+    rig = Rig(dataclasses.replace(STEP_CFG, step_s=0.0))
     rig.start_running((0.0, 0.5))
     rig.clock.advance(30 * MS)
     assert rig.propose((0.0, 1.5)).reason == Cause.ACCELERATION
@@ -1011,9 +1012,3 @@ def test_a_proposal_reachable_from_the_measured_velocity_is_accepted() -> None:
     assert rig.propose((0.0, 0.0)).accepted  # 2 m/s below the command, 0.5 below the robot
     rig.clock.advance(30 * MS)
     assert rig.propose((0.0, -1.0)).reason == Cause.ACCELERATION  # from neither
-
-
-def dataclasses_replace(config: SupervisorConfig, **changes: float) -> SupervisorConfig:
-    import dataclasses
-
-    return dataclasses.replace(config, **changes)  # type: ignore[arg-type]
