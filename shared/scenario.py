@@ -18,14 +18,28 @@ Choices the schema leaves open, made here:
 
 * ``start_time_s``, ``description``, the ``static_obstacles`` and
   ``moving_obstacles`` arrays, a static obstacle's ``name`` and ``yaw_rad``,
-  a moving obstacle's ``start_jitter_m`` and the planner's
-  ``footprint_margin_m`` are optional; every other field is required.
+  a moving obstacle's ``start_jitter_m``, ``pauses_s`` and ``leave_at_end``,
+  the robot's ``speed_max_mps``, and the planner's ``footprint_margin_m``,
+  ``control_rule``, ``stall_timeout_s``, ``lookahead_m`` and
+  ``route_margin_m`` are optional; every other field is required.
 * A path obstacle moves from ``start_m`` through every point of
   ``waypoints_m`` in turn; ``speeds_mps[i]`` is the speed on the segment that
-  ends at ``waypoints_m[i]``, so both arrays have the same length.
+  ends at ``waypoints_m[i]`` and ``pauses_s[i]`` how long it waits there
+  before going on, so the three arrays have the same length. Without
+  ``pauses_s`` it never waits (stored as zeros).
 * Moving obstacles' start points and waypoints, the robot's start and the goal
   must lie inside ``world.bounds_m``; static obstacles may reach past them.
+  The one exception: the last waypoint of a path obstacle with
+  ``leave_at_end = true`` may lie outside (that is how a crowd agent exits).
+* No ``speed_max_mps`` means no limit on the speed's norm, stored as
+  ``math.inf`` (and left out of :func:`scenario_to_dict`'s table).
+* The acceleration is planned in whole cells per step squared, rounded down;
+  an acceleration below one cell per step squared (``q / tau**2``, 2.5 m/s^2
+  at q = 0.1 m, tau = 0.2 s) is refused rather than rounded up to more than
+  the robot can do.
 * Polygons are stored counter-clockwise whatever order the file gives.
+* ``load_scenario("suite/head_on_corridor")``: a name with ``/`` but no
+  ``.toml`` that is not an existing path resolves under ``deploy/scenarios/``.
 """
 
 from __future__ import annotations
@@ -40,10 +54,12 @@ from typing import Final, Literal, TypeAlias, cast
 from shared.geometry import GridGeometry
 
 __all__ = [
+    "CONTROL_RULES",
     "INPUT_MODES",
     "SCENARIO_DIR",
     "SCHEMA_VERSION",
     "BoxObstacle",
+    "ControlRule",
     "GoalSpec",
     "GridSpec",
     "InputMode",
@@ -61,6 +77,7 @@ __all__ = [
     "load_scenario",
     "parse_scenario",
     "scenario_to_dict",
+    "suite_scenarios",
     "with_overrides",
 ]
 
@@ -69,6 +86,11 @@ SCENARIO_DIR: Final = Path(__file__).resolve().parents[1] / "deploy" / "scenario
 
 InputMode: TypeAlias = Literal["perfect", "gaussian", "sensor"]
 INPUT_MODES: Final[tuple[InputMode, ...]] = ("perfect", "gaussian", "sensor")
+
+ControlRule: TypeAlias = Literal["pvonav", "paper"]
+CONTROL_RULES: Final[tuple[ControlRule, ...]] = ("pvonav", "paper")
+# The scene suite: deploy/scenarios/suite/<name>.toml, loaded as "suite/<name>".
+_SUITE: Final = "suite"
 
 Vec2: TypeAlias = tuple[float, float]
 
@@ -146,12 +168,16 @@ class MovingObstacle:
     """A disc or an axis-aligned box moving at constant velocity or along a path.
 
     Exactly one of the two motions is set: ``velocity_mps`` (constant velocity
-    forever), or ``waypoints_m`` with ``speeds_mps`` (``start_m`` then each
-    waypoint in turn, ``speeds_mps[i]`` on the segment ending at
-    ``waypoints_m[i]``; the obstacle stops at the last waypoint). Before
-    ``start_time_s`` the obstacle waits at its start, still an obstacle.
-    ``start_jitter_m`` is the half-width of a seeded uniform shift of the start
-    along the direction of motion (the world draws it).
+    forever), or ``waypoints_m`` with ``speeds_mps`` and ``pauses_s``
+    (``start_m`` then each waypoint in turn, ``speeds_mps[i]`` on the segment
+    ending at ``waypoints_m[i]``, then a wait of ``pauses_s[i]`` there; the
+    obstacle stops at the last waypoint). Before ``start_time_s`` the obstacle
+    waits at its start, still an obstacle. ``start_jitter_m`` is the
+    half-width of a seeded uniform shift of the start along the direction of
+    motion (the world draws it). With ``leave_at_end`` the obstacle is
+    removed from the world: a path obstacle once it has reached its last
+    waypoint (after its last pause), a constant-velocity one once its whole
+    shape is outside ``world.bounds_m`` for good.
     """
 
     name: str
@@ -163,7 +189,9 @@ class MovingObstacle:
     velocity_mps: Vec2 | None
     waypoints_m: tuple[Vec2, ...] = ()
     speeds_mps: tuple[float, ...] = ()
+    pauses_s: tuple[float, ...] = ()
     start_jitter_m: float = 0.0
+    leave_at_end: bool = False
 
     @property
     def follows_path(self) -> bool:
@@ -172,7 +200,11 @@ class MovingObstacle:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class RobotSpec:
-    """``[robot]``: a holonomic disc with per-axis velocity and acceleration limits."""
+    """``[robot]``: a holonomic disc with per-axis velocity and acceleration limits.
+
+    ``speed_max_mps`` limits the speed's norm beside the per-axis bounds;
+    ``math.inf`` (the file leaves it out) means no such limit.
+    """
 
     radius_m: float
     start_m: Vec2
@@ -180,6 +212,7 @@ class RobotSpec:
     velocity_min_mps: Vec2
     velocity_max_mps: Vec2
     accel_max_mps2: Vec2
+    speed_max_mps: float = math.inf
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -219,12 +252,25 @@ class GridSpec:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class PlannerSpec:
-    """``[planner]``: ``step_s`` is tau, ``horizon_steps`` T_pred (PAPER.md section 4)."""
+    """``[planner]``: ``step_s`` is tau, ``horizon_steps`` T_pred (PAPER.md section 4).
+
+    Attributes:
+        control_rule: which control rule the planner applies: ``"pvonav"``
+            (this project's) or ``"paper"`` (the paper's, as published).
+        stall_timeout_s: no progress along the route for this long is a stall.
+        lookahead_m: distance along the global route of the point aimed at.
+        route_margin_m: extra inflation of static obstacles for the global
+            route, beyond the robot's radius.
+    """
 
     step_s: float
     horizon_steps: int
     p_safe: float
     footprint_margin_m: float
+    control_rule: ControlRule = "pvonav"
+    stall_timeout_s: float = 5.0
+    lookahead_m: float = 1.0
+    route_margin_m: float = 0.1
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -241,12 +287,15 @@ class RobotLimitsCells:
     Attributes:
         min_cells_per_step: smallest integer velocity inside the bounds.
         max_cells_per_step: largest integer velocity inside the bounds.
-        accel_cells_per_step2: largest integer velocity change per step, at least 1.
+        accel_cells_per_step2: largest integer velocity change per step, rounded
+            down, never up (at least 1: :func:`parse_scenario` refuses less).
+        speed_max_cells_per_step: the limit on the speed's norm (``math.inf``: none).
     """
 
     min_cells_per_step: tuple[int, int]
     max_cells_per_step: tuple[int, int]
     accel_cells_per_step2: tuple[int, int]
+    speed_max_cells_per_step: float = math.inf
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -281,19 +330,30 @@ class Scenario:
 
         The bounds become the extreme integers inside them (for bounds around
         zero: ``floor(|v|)`` towards zero), so a grid velocity never breaks a
-        limit given in m/s; the acceleration is ``floor(a * tau**2 / q)``, at
-        least 1 so that the robot can always change its velocity.
+        limit given in m/s; the acceleration is ``floor(a * tau**2 / q)``,
+        rounded down so that nothing is planned past what the robot can do
+        (:func:`parse_scenario` refuses an acceleration below one cell per
+        step squared, so it is at least 1).
         """
         g = self.geometry
         r = self.robot
         lo = tuple(_ceil_cells(g.mps_to_cells_per_step(v)) for v in r.velocity_min_mps)
         hi = tuple(_floor_cells(g.mps_to_cells_per_step(v)) for v in r.velocity_max_mps)
-        acc = tuple(max(1, _floor_cells(g.mps2_to_cells_per_step2(a))) for a in r.accel_max_mps2)
+        acc = tuple(_floor_cells(g.mps2_to_cells_per_step2(a)) for a in r.accel_max_mps2)
+        speed = _snap_cells(g.mps_to_cells_per_step(r.speed_max_mps))
         return RobotLimitsCells(
             min_cells_per_step=(lo[0], lo[1]),
             max_cells_per_step=(hi[0], hi[1]),
             accel_cells_per_step2=(acc[0], acc[1]),
+            speed_max_cells_per_step=speed,
         )
+
+
+def _snap_cells(value: float) -> float:
+    """A value within the tolerance of a whole number of cells, made that number."""
+    if math.isfinite(value) and abs(value - round(value)) <= _CELLS_TOLERANCE:
+        return float(round(value))
+    return value
 
 
 def _floor_cells(value: float) -> int:
@@ -521,13 +581,25 @@ class _Table:
             return None
         return value
 
-    def choice(self, key: str, choices: Sequence[str]) -> str | None:
+    def choice(
+        self, key: str, choices: Sequence[str], *, default: str | _Unset = _UNSET
+    ) -> str | None:
         allowed = "one of " + ", ".join(_fmt(c) for c in choices)
-        value = self._get(key, required=True, expected=allowed)
+        value = self._get(key, required=isinstance(default, _Unset), expected=allowed)
         if isinstance(value, _Unset):
-            return None
+            return None if isinstance(default, _Unset) else default
         if not isinstance(value, str) or value not in choices:
             self.problems.add(self.field(key), f"must be {allowed}", value)
+            return None
+        return value
+
+    def boolean(self, key: str, *, default: bool) -> bool | None:
+        """An optional boolean (``true``/``false`` only, not 0/1)."""
+        value = self._get(key, required=False, expected="a boolean")
+        if isinstance(value, _Unset):
+            return default
+        if not isinstance(value, bool):
+            self.problems.add(self.field(key), f"must be a boolean, got {_type_name(value)}", value)
             return None
         return value
 
@@ -785,9 +857,11 @@ def _parse_moving(t: _Table) -> MovingObstacle | None:
     start_time = t.number("start_time_s", default=0.0, ge=0.0)
     start = t.vec2("start_m")
     jitter = t.number("start_jitter_m", default=0.0, ge=0.0)
+    leave = t.boolean("leave_at_end", default=False)
     velocity: Vec2 | None = None
     waypoints: tuple[Vec2, ...] | None = ()
     speeds: tuple[float, ...] | None = ()
+    pauses: tuple[float, ...] | None = ()
     motion_ok = True
     has_velocity = t.has("velocity_mps")
     has_path = t.has("waypoints_m") or t.has("speeds_mps")
@@ -797,11 +871,12 @@ def _parse_moving(t: _Table) -> MovingObstacle | None:
             "give either velocity_mps or waypoints_m with speeds_mps, not both",
             t.raw("velocity_mps"),
         )
-        t.skip("velocity_mps", "waypoints_m", "speeds_mps")
+        t.skip("velocity_mps", "waypoints_m", "speeds_mps", "pauses_s")
         motion_ok = False
     elif has_path:
         waypoints = t.points("waypoints_m", min_count=1)
         speeds = t.numbers("speeds_mps", length=None, gt=0.0)
+        pauses = t.numbers("pauses_s", length=None, default=(), ge=0.0)
         if waypoints is not None and speeds is not None:
             if len(speeds) != len(waypoints):
                 t.problems.add(
@@ -820,11 +895,29 @@ def _parse_moving(t: _Table) -> MovingObstacle | None:
                             list(waypoints[i]),
                         )
                         motion_ok = False
-        motion_ok = motion_ok and waypoints is not None and speeds is not None
+        if waypoints is not None and pauses is not None:
+            if not t.has("pauses_s"):
+                pauses = (0.0,) * len(waypoints)
+            elif len(pauses) != len(waypoints):
+                t.problems.add(
+                    t.field("pauses_s"),
+                    f"must hold one pause per waypoint ({len(waypoints)}, as waypoints_m)",
+                    list(pauses),
+                )
+                motion_ok = False
+        motion_ok = motion_ok and None not in (waypoints, speeds, pauses)
     else:
         velocity = t.vec2("velocity_mps")
         motion_ok = velocity is not None
-    t.finish(known=("radius_m", "size_m", "velocity_mps", "waypoints_m", "speeds_mps"))
+        if t.has("pauses_s"):
+            t.skip("pauses_s")
+            t.problems.add(
+                t.field("pauses_s"),
+                "only allowed with waypoints_m (a path), not with velocity_mps",
+                t.raw("pauses_s"),
+            )
+            motion_ok = False
+    t.finish(known=("radius_m", "size_m", "velocity_mps", "waypoints_m", "speeds_mps", "pauses_s"))
     if (
         name is None
         or shape is None
@@ -832,9 +925,11 @@ def _parse_moving(t: _Table) -> MovingObstacle | None:
         or start_time is None
         or start is None
         or jitter is None
+        or leave is None
         or not motion_ok
         or waypoints is None
         or speeds is None
+        or pauses is None
     ):
         return None
     return MovingObstacle(
@@ -847,7 +942,9 @@ def _parse_moving(t: _Table) -> MovingObstacle | None:
         velocity_mps=velocity,
         waypoints_m=waypoints,
         speeds_mps=speeds,
+        pauses_s=pauses,
         start_jitter_m=jitter,
+        leave_at_end=leave,
     )
 
 
@@ -860,8 +957,9 @@ def _parse_robot(t: _Table | None) -> RobotSpec | None:
     vmin = t.vec2("velocity_min_mps")
     vmax = t.vec2("velocity_max_mps")
     accel = t.vec2("accel_max_mps2", gt=0.0)
+    speed_max = t.number("speed_max_mps", default=math.inf, gt=0.0)
     t.finish()
-    ok = True
+    ok = speed_max is not None
     if vmin is not None and vmax is not None:
         for axis in (0, 1):
             if vmin[axis] > vmax[axis]:
@@ -882,7 +980,21 @@ def _parse_robot(t: _Table | None) -> RobotSpec | None:
                     )
                     ok = False
     if (
+        ok
+        and speed_max is not None
+        and start_velocity is not None
+        and math.hypot(*start_velocity) > speed_max
+    ):
+        t.problems.add(
+            t.field("start_velocity_mps"),
+            f"its norm {_fmt(math.hypot(*start_velocity))} must be <= speed_max_mps = "
+            f"{_fmt(speed_max)}",
+            list(start_velocity),
+        )
+        ok = False
+    if (
         not ok
+        or speed_max is None
         or radius is None
         or start is None
         or start_velocity is None
@@ -898,6 +1010,7 @@ def _parse_robot(t: _Table | None) -> RobotSpec | None:
         velocity_min_mps=vmin,
         velocity_max_mps=vmax,
         accel_max_mps2=accel,
+        speed_max_mps=speed_max,
     )
 
 
@@ -959,10 +1072,32 @@ def _parse_planner(t: _Table | None, *, cell_size_m: float | None) -> PlannerSpe
         t.skip("footprint_margin_m")
     else:
         margin = t.number("footprint_margin_m", default=default_margin, ge=0.0)
+    rule = t.choice("control_rule", CONTROL_RULES, default="pvonav")
+    stall = t.number("stall_timeout_s", default=5.0, gt=0.0)
+    lookahead = t.number("lookahead_m", default=1.0, gt=0.0)
+    route_margin = t.number("route_margin_m", default=0.1, ge=0.0)
     t.finish()
-    if step is None or horizon is None or p_safe is None or margin is None:
+    if (
+        step is None
+        or horizon is None
+        or p_safe is None
+        or margin is None
+        or rule is None
+        or stall is None
+        or lookahead is None
+        or route_margin is None
+    ):
         return None
-    return PlannerSpec(step_s=step, horizon_steps=horizon, p_safe=p_safe, footprint_margin_m=margin)
+    return PlannerSpec(
+        step_s=step,
+        horizon_steps=horizon,
+        p_safe=p_safe,
+        footprint_margin_m=margin,
+        control_rule=cast(ControlRule, rule),
+        stall_timeout_s=stall,
+        lookahead_m=lookahead,
+        route_margin_m=route_margin,
+    )
 
 
 def _parse_inputs(t: _Table | None) -> InputSpec | None:
@@ -1039,7 +1174,10 @@ def parse_scenario(data: Mapping[str, object], *, source: str) -> Scenario:
             _check_inside(
                 problems, world, field=f"moving_obstacles[{i}].start_m", point_m=mover.start_m
             )
+            last = len(mover.waypoints_m) - 1
             for j, point in enumerate(mover.waypoints_m):
+                if mover.leave_at_end and j == last:
+                    continue  # where a leaving obstacle exits: may lie outside
                 _check_inside(
                     problems, world, field=f"moving_obstacles[{i}].waypoints_m[{j}]", point_m=point
                 )
@@ -1056,6 +1194,18 @@ def parse_scenario(data: Mapping[str, object], *, source: str) -> Scenario:
                     f"{_fmt(robot.velocity_max_mps[axis])}] m/s must hold a whole number of "
                     f"cells per step ({_fmt(geometry.cells_per_step_to_mps(1.0))} m/s)",
                     robot.velocity_max_mps[axis],
+                )
+        # Rounding an acceleration up would plan more than the robot can do: refuse it.
+        one_cell_mps2 = geometry.cell_size_m / geometry.step_s**2
+        for axis in (0, 1):
+            if _floor_cells(geometry.mps2_to_cells_per_step2(robot.accel_max_mps2[axis])) < 1:
+                problems.add(
+                    f"robot.accel_max_mps2[{axis}]",
+                    f"must be >= {one_cell_mps2:.6g} m/s^2, one cell per step^2 "
+                    f"(grid.cell_size_m / planner.step_s^2 = {_fmt(geometry.cell_size_m)} / "
+                    f"{_fmt(geometry.step_s)}^2); planning a smaller one would round it up "
+                    "to more than the robot can do",
+                    robot.accel_max_mps2[axis],
                 )
 
     if problems.lines:
@@ -1104,14 +1254,21 @@ def load_scenario(path_or_name: str | Path) -> Scenario:
     """Load a scenario from a TOML file, or by name from ``deploy/scenarios/``.
 
     A plain name (no ``/``, no ``.toml``) such as ``"crossroad"`` resolves to
-    ``deploy/scenarios/crossroad.toml``; anything else is a path.
+    ``deploy/scenarios/crossroad.toml``; a name with ``/`` but no ``.toml``
+    that is not an existing path, such as ``"suite/head_on_corridor"``,
+    resolves to ``deploy/scenarios/suite/head_on_corridor.toml``; anything
+    else is a path.
 
     Raises:
         ScenarioError: the file is missing, is not valid TOML, or fails validation.
     """
     text = str(path_or_name)
-    if isinstance(path_or_name, Path) or "/" in text or "\\" in text or text.endswith(".toml"):
+    if isinstance(path_or_name, Path) or text.endswith(".toml"):
         path = Path(path_or_name)
+    elif "/" in text or "\\" in text:
+        path = Path(text)
+        if not path.exists():
+            path = SCENARIO_DIR / f"{text}.toml"
     else:
         path = SCENARIO_DIR / f"{text}.toml"
     source = str(path)
@@ -1119,7 +1276,7 @@ def load_scenario(path_or_name: str | Path) -> Scenario:
         with path.open("rb") as f:
             data = tomllib.load(f)
     except FileNotFoundError:
-        known = sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+        known = sorted(p.stem for p in SCENARIO_DIR.glob("*.toml")) + suite_scenarios()
         raise ScenarioError(
             [f"{source}: no such scenario file (shipped scenarios: {', '.join(known)})"]
         ) from None
@@ -1130,6 +1287,12 @@ def load_scenario(path_or_name: str | Path) -> Scenario:
     return parse_scenario(data, source=source)
 
 
+def suite_scenarios() -> list[str]:
+    """The scene suite's names, sorted: ``["suite/corridor_2m", ...]``, one per
+    ``deploy/scenarios/suite/*.toml``, each a name :func:`load_scenario` takes."""
+    return sorted(f"{_SUITE}/{p.stem}" for p in (SCENARIO_DIR / _SUITE).glob("*.toml"))
+
+
 def _vec(v: Sequence[float]) -> list[float]:
     return [float(x) for x in v]
 
@@ -1137,7 +1300,8 @@ def _vec(v: Sequence[float]) -> list[float]:
 def scenario_to_dict(scenario: Scenario) -> dict[str, object]:
     """The scenario as a TOML-shaped table; ``parse_scenario`` of it gives it back.
 
-    Defaults are written out (e.g. the resolved ``footprint_margin_m``).
+    Defaults are written out (e.g. the resolved ``footprint_margin_m``),
+    except ``speed_max_mps`` when there is no limit (TOML's ``inf`` is refused).
     """
     statics: list[dict[str, object]] = []
     for o in scenario.static_obstacles:
@@ -1169,9 +1333,22 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, object]:
         else:
             d["waypoints_m"] = [_vec(p) for p in m.waypoints_m]
             d["speeds_mps"] = list(m.speeds_mps)
+            d["pauses_s"] = list(m.pauses_s)
         d["start_jitter_m"] = m.start_jitter_m
+        d["leave_at_end"] = m.leave_at_end
         movers.append(d)
     r = scenario.robot
+    robot: dict[str, object] = {
+        "radius_m": r.radius_m,
+        "start_m": _vec(r.start_m),
+        "start_velocity_mps": _vec(r.start_velocity_mps),
+        "velocity_min_mps": _vec(r.velocity_min_mps),
+        "velocity_max_mps": _vec(r.velocity_max_mps),
+        "accel_max_mps2": _vec(r.accel_max_mps2),
+    }
+    if math.isfinite(r.speed_max_mps):
+        robot["speed_max_mps"] = r.speed_max_mps
+    plan = scenario.planner
     return {
         "schema_version": scenario.schema_version,
         "name": scenario.name,
@@ -1182,14 +1359,7 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, object]:
         "world": {"bounds_m": _vec(scenario.world.bounds_m)},
         "static_obstacles": statics,
         "moving_obstacles": movers,
-        "robot": {
-            "radius_m": r.radius_m,
-            "start_m": _vec(r.start_m),
-            "start_velocity_mps": _vec(r.start_velocity_mps),
-            "velocity_min_mps": _vec(r.velocity_min_mps),
-            "velocity_max_mps": _vec(r.velocity_max_mps),
-            "accel_max_mps2": _vec(r.accel_max_mps2),
-        },
+        "robot": robot,
         "goal": {
             "position_m": _vec(scenario.goal.position_m),
             "tolerance_m": scenario.goal.tolerance_m,
@@ -1206,10 +1376,14 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, object]:
             "max_velocity_cells_per_step": scenario.grid.max_velocity_cells_per_step,
         },
         "planner": {
-            "step_s": scenario.planner.step_s,
-            "horizon_steps": scenario.planner.horizon_steps,
-            "p_safe": scenario.planner.p_safe,
-            "footprint_margin_m": scenario.planner.footprint_margin_m,
+            "step_s": plan.step_s,
+            "horizon_steps": plan.horizon_steps,
+            "p_safe": plan.p_safe,
+            "footprint_margin_m": plan.footprint_margin_m,
+            "control_rule": plan.control_rule,
+            "stall_timeout_s": plan.stall_timeout_s,
+            "lookahead_m": plan.lookahead_m,
+            "route_margin_m": plan.route_margin_m,
         },
         "inputs": {
             "gaussian_sigma_cells_per_step": scenario.inputs.gaussian_sigma_cells_per_step,
@@ -1223,6 +1397,8 @@ def with_overrides(
     input: str | None = None,
     sensor_range_m: float | None = None,
     seed: int | None = None,
+    control_rule: str | None = None,
+    horizon_steps: int | None = None,
 ) -> Scenario:
     """A copy with command-line overrides applied, validated like a file.
 
@@ -1241,6 +1417,13 @@ def with_overrides(
         sensor = dict(cast(Mapping[str, object], data["sensor"]))
         sensor["range_m"] = sensor_range_m
         data["sensor"] = sensor
+    if control_rule is not None or horizon_steps is not None:
+        planner = dict(cast(Mapping[str, object], data["planner"]))
+        if control_rule is not None:
+            planner["control_rule"] = control_rule
+        if horizon_steps is not None:
+            planner["horizon_steps"] = horizon_steps
+        data["planner"] = planner
     result = parse_scenario(data, source=f"{scenario.source} (overrides)")
     # Keep the original source: the overrides are validated, the file is the origin.
     return replace(result, source=scenario.source)

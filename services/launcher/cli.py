@@ -262,6 +262,76 @@ def _cmd_up(args: argparse.Namespace) -> int:
     return 0 if summary["completed"] else 1
 
 
+def _add_eval(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "eval",
+        help="run a suite of scenarios x inputs x seeds x planners and write a table, JSON, plot",
+        description=(
+            "Runs every scenario of the suite with every input mode, seed and planner, in "
+            "parallel worker processes, and writes eval.json (every run and the aggregates per "
+            "scene, input and planner), eval.md (the tables, also printed) and eval.png to "
+            "--out. A run that fails is an error row; the exit status is then 1."
+        ),
+    )
+    p.add_argument(
+        "--suite",
+        nargs="+",
+        metavar="DIR_OR_NAME",
+        help="scenario files, directories of them, or names (suite/head_on_corridor); "
+        "default: every scenario in deploy/scenarios/suite/",
+    )
+    p.add_argument(
+        "--inputs",
+        metavar="LIST",
+        help="comma-separated input modes: perfect, gaussian, sensor (default all three); "
+        "the navground planners always run on perfect information",
+    )
+    seeds = p.add_mutually_exclusive_group()
+    seeds.add_argument("--seeds", type=int, metavar="N", help="seeds 0 .. N-1 (default 3)")
+    seeds.add_argument("--seed-list", metavar="LIST", help="comma-separated seeds, e.g. 0,1,2")
+    p.add_argument(
+        "--planner",
+        action="append",
+        metavar="NAME",
+        help="pvonav, paper, navground-hl, navground-orca; repeat or comma-separate "
+        "(default pvonav; navground ones need pip install 'pvonav[eval]')",
+    )
+    p.add_argument(
+        "--jobs",
+        type=int,
+        metavar="N",
+        help="worker processes (default: the CPU count; 1: in this process)",
+    )
+    p.add_argument(
+        "--out", type=Path, metavar="DIR", help="output directory (default runs/eval-<timestamp>)"
+    )
+    p.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
+    p.add_argument(
+        "--quiet", action="store_true", help="no progress bar: a line per 10 %% of the runs"
+    )
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from services.launcher.eval import EvalError, parse_options, run_eval
+
+    try:
+        options = parse_options(
+            suite=args.suite,
+            inputs=args.inputs,
+            seeds=args.seeds,
+            seed_list=args.seed_list,
+            planners=args.planner,
+            jobs=args.jobs,
+            out=args.out,
+            as_json=args.json,
+            quiet=args.quiet,
+        )
+        return run_eval(options)
+    except EvalError as error:
+        print(f"pvonav eval: {error}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="pvonav",
@@ -274,6 +344,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_figure4(sub)
     _add_bench(sub)
     _add_up(sub)
+    _add_eval(sub)
     from services.launcher.recorder import add_parsers as _add_record_parsers
     from services.launcher.tools import add_tool_parsers
     from services.viewer.node import add_parser as _add_view
@@ -295,6 +366,7 @@ COMMANDS = {
     "figure4": _cmd_figure4,
     "bench": _cmd_bench,
     "up": _cmd_up,
+    "eval": _cmd_eval,
     "view": _cmd_view,
 }
 

@@ -63,6 +63,9 @@ class StepRecord:
     clearance_m: float
     collision: bool
     obstacles: tuple[ObstacleRecord, ...]
+    evasive: bool = False
+    stalled: bool = False
+    out_of_bounds: bool = False
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -86,6 +89,11 @@ class RunResult:
     steps: list[StepRecord] = field(default_factory=list)
     reached_goal: bool = False
     time_to_goal_s: float | None = None
+    # "goal", "max_steps" or "out_of_bounds" (leaving the world is a fault: the run ends).
+    end_reason: str = "max_steps"
+    # The planner's first global route (None: the paper's rule, or no route found).
+    route_length_m: float | None = None
+    num_stalls: int = 0
     # Moving obstacles' tracks over the run and a tail after it, so that an
     # obstacle that reaches the robot's path after the robot is done is seen there.
     obstacle_tracks: dict[str, list[tuple[float, float, float]]] = field(default_factory=dict)
@@ -107,12 +115,18 @@ class RunResult:
             "input": self.input_mode,
             "seed": self.seed,
             "reached_goal": self.reached_goal,
+            "end_reason": self.end_reason,
             "collisions": sum(1 for s in self.steps if s.collision),
+            "stalls": self.num_stalls,
+            "route_length_m": None
+            if self.route_length_m is None
+            else round(self.route_length_m, 4),
             "steps": len(self.steps),
             "time_to_goal_s": self.time_to_goal_s,
             "path_length_m": round(path_length_m, 4),
             "min_clearance_m": round(min((s.clearance_m for s in self.steps), default=math.inf), 4),
             "emergency_brakes": sum(1 for s in self.steps if s.braked),
+            "evasive_moves": sum(1 for s in self.steps if s.evasive),
             "max_speed_mps": round(max(speeds, default=0.0), 4),
             "planner_ms_median": round(statistics.median(planner_ms), 3) if planner_ms else None,
             "sensor_range_m": self.scenario.sensor.range_m,
@@ -219,6 +233,7 @@ def run_closed_loop(
             if world.reached_goal():
                 result.reached_goal = True
                 result.time_to_goal_s = round(world.time_s, 6)
+                result.end_reason = "goal"
                 break
             # The planner reads the robot's velocity as odometry reports it, as the
             # distributed planner does, not the velocity it asked for.
@@ -226,9 +241,12 @@ def run_closed_loop(
             grid = source.grid(world)
             started = time.perf_counter()
             decision = planner.decide(
-                grid, robot_position_m=position, current_cells_per_step=current
+                grid, robot_position_m=position, current_cells_per_step=current, time_s=world.time_s
             )
             planner_ms = (time.perf_counter() - started) * 1e3
+            progress = planner.progress
+            if result.route_length_m is None and planner.route is not None:
+                result.route_length_m = planner.route.length_m
             command = planner.to_mps(decision.velocity_cells_per_step)
             p_coll, t_coll_s = applied_diagnostics(decision, step_s=step_s)
             obstacles = tuple(
@@ -255,15 +273,24 @@ def run_closed_loop(
                     p_collision=p_coll,
                     t_coll_s=t_coll_s,
                     planner_ms=planner_ms,
-                    clearance_m=float(world.clearance_m()),
-                    collision=bool(world.collision()),
+                    clearance_m=float(world.last_step_min_clearance_m),
+                    # Swept over the step, not only at its end.
+                    collision=bool(world.collision_during_last_step()),
                     obstacles=obstacles,
+                    evasive=decision.evasive,
+                    stalled=progress.stalled,
+                    out_of_bounds=not world.robot_in_bounds(),
                 )
             )
+            result.num_stalls = progress.num_stalls
+            if not world.robot_in_bounds():
+                result.end_reason = "out_of_bounds"
+                break
         else:
             if world.reached_goal():
                 result.reached_goal = True
                 result.time_to_goal_s = round(world.time_s, 6)
+                result.end_reason = "goal"
     for record in result.steps:
         for o in record.obstacles:
             result.obstacle_tracks.setdefault(o.name, []).append((record.time_s, *o.position_m))

@@ -1,4 +1,4 @@
-"""Choosing the control (PAPER.md section 4, eqs. (10)-(12)).
+"""Choosing the control: the paper's rule (PAPER.md section 4, eqs. (10)-(12)) and pvonav's.
 
 * The candidates are the dynamic window: every integer velocity within the
   maximum acceleration of the current one on each axis and within the
@@ -18,21 +18,59 @@
   lexicographic ``(vx, vy)``, so the choice is deterministic); the first safe
   one is applied. If none is safe the robot brakes: each axis moves towards
   zero by at most the acceleration bound.
+
+That is ``rule = "paper"``. The paper's rule guarantees that the robot can
+stop before the predicted collision; it says nothing of the stopped robot,
+which may stand in an obstacle's path and be run into. ``rule = "pvonav"``
+(the default) keeps the window, eqs. (10)-(12) and the order, and changes
+what "safe" means and what happens when nothing is:
+
+* Each candidate ``v`` has a *brake-and-wait* continuation: ``v`` for one
+  step, then maximum deceleration on each axis, then standing still at the
+  stopping point ``s(v)`` (integer cells: the braking sequence is integer)
+  until the horizon. Its collision probability is
+  ``P_stop(v) = 1 - prod_k (1 - min(1, P^k_{0:T_safe}(v) + P^k_{T_safe+1:T}(stand at s(v))))``:
+  the moving part over-approximated, as in the paper, by ``v`` held for
+  ``T_safe`` steps, and the standing part evaluated by the PVO for a robot at
+  ``s(v)`` with velocity 0 over the rest of the horizon; per object ``k`` the
+  two parts add (a union bound), objects are independent (eq. (8)).
+* Over steps, each (object, velocity) hypothesis counts once:
+  ``P^k_{0:t} = min(1, sum_n max_{s <= t} P_coll(v, k, v_n, s))``, where eq. (9)
+  compounds the same hypothesis at every step as if independent (a hidden
+  obstacle would hit at step 3 independently of step 4), which makes unknown
+  space near-certain danger within a few steps. ``P_{0:t}`` (the diagnostics,
+  ``T_coll`` and the evasive choice) is ``1 - prod_k (1 - P^k_{0:t})``.
+* ``v`` is safe iff ``T_safe(v) < T`` (the robot stops within the horizon,
+  as the paper's rule requires) and ``P_stop(v) <= P_safe``: the robot can
+  stop in time **and** the stopped robot is not predicted hit.
+* When no candidate is safe there is no emergency brake by default: the
+  robot takes the candidate of least risk, ``min(P_{0:T}(v), P_stop(v))``
+  (keeping ``v`` or braking from it, whichever is safer), ties by utility. It
+  brakes when braking is that candidate (``braked``), else the move is
+  ``evasive``.
+
+What pvonav's rule does not guarantee: the risk is a prediction over
+``T`` steps under the constant-velocity hypothesis and the grid's beliefs;
+an obstacle that accelerates, one the grid has not seen, or one that comes
+after the horizon can still reach a standing robot.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal, TypeAlias
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from services.pvo_planner.pvo import collision_probability
+from services.pvo_planner.pvo import CollisionTerms, collision_terms
 from shared.grid import DynamicGrid
 
 __all__ = [
+    "CONTROL_RULES",
+    "ControlRule",
     "Decision",
     "VelocityLimits",
     "braking_steps",
@@ -41,8 +79,12 @@ __all__ = [
     "dynamic_window",
     "emergency_brake",
     "preference_order",
+    "stopping_offsets",
     "utility",
 ]
+
+ControlRule: TypeAlias = Literal["pvonav", "paper"]
+CONTROL_RULES: tuple[ControlRule, ...] = ("pvonav", "paper")
 
 
 def _is_int(value: object) -> bool:
@@ -58,11 +100,13 @@ class VelocityLimits:
         max_cells_per_step: highest ``(vx, vy)``.
         accel_cells_per_step2: largest ``|dv|`` per step on each axis, speeding up
             or braking alike; at least 1, or the robot could never stop.
+        speed_max_cells_per_step: largest speed norm (``inf``: per-axis bounds only).
     """
 
     min_cells_per_step: tuple[int, int]
     max_cells_per_step: tuple[int, int]
     accel_cells_per_step2: tuple[int, int]
+    speed_max_cells_per_step: float = math.inf
 
     def __post_init__(self) -> None:
         for name in ("min_cells_per_step", "max_cells_per_step", "accel_cells_per_step2"):
@@ -80,12 +124,17 @@ class VelocityLimits:
                     f"accel_cells_per_step2 must be >= 1 on each axis, "
                     f"got {self.accel_cells_per_step2}"
                 )
+        if not self.speed_max_cells_per_step > 0.0:  # also refuses NaN
+            raise ValueError(
+                f"speed_max_cells_per_step must be > 0, got {self.speed_max_cells_per_step}"
+            )
 
 
 def dynamic_window(current_cells_per_step: tuple[int, int], *, limits: VelocityLimits) -> Tensor:
     """The velocities reachable in one step, ``(Tensor[R, 2], int64)``, vx-major.
 
-    Each axis spans ``[v - a, v + a]`` clipped to ``[min, max]``. Empty (``R = 0``)
+    Each axis spans ``[v - a, v + a]`` clipped to ``[min, max]``, and velocities
+    whose norm exceeds the speed limit are dropped (0 never is). Empty (``R = 0``)
     when the current velocity lies further than one step of acceleration
     outside the bounds (the caller then brakes towards them).
     """
@@ -97,7 +146,32 @@ def dynamic_window(current_cells_per_step: tuple[int, int], *, limits: VelocityL
         hi = min(v + a, limits.max_cells_per_step[axis])
         axes.append(torch.arange(lo, max(lo, hi + 1), dtype=torch.int64))  # empty if lo > hi
     vx, vy = torch.meshgrid(axes[0], axes[1], indexing="ij")
-    return torch.stack([vx.reshape(-1), vy.reshape(-1)], dim=1)
+    window = torch.stack([vx.reshape(-1), vy.reshape(-1)], dim=1)
+    if math.isfinite(limits.speed_max_cells_per_step):
+        speed2 = (window * window).sum(dim=1).to(torch.float64)
+        window = window[speed2 <= limits.speed_max_cells_per_step**2 + 1e-9]
+    return window
+
+
+def stopping_offsets(velocities: Tensor, *, limits: VelocityLimits) -> Tensor:
+    """Where the robot stands after one step at ``v`` and braking at full deceleration.
+
+    Per axis ``sum_{k >= 0} sign(v) max(|v| - k a, 0)`` cells: the step at ``v``,
+    then ``v - a``, ``v - 2a``, ... down to 0 (each axis brakes on its own, as
+    :func:`emergency_brake` does).
+
+    Args:
+        velocities: ``(Tensor[R, 2], int64)`` cells per step.
+
+    Returns:
+        ``(Tensor[R, 2], int64)`` offsets from the robot's cell.
+    """
+    accel = torch.tensor(limits.accel_cells_per_step2, dtype=torch.int64)  # [2]
+    speed = velocities.to(torch.int64).abs()  # [R, 2]
+    moving_steps = torch.div(speed + accel - 1, accel, rounding_mode="floor")  # ceil(|v| / a)
+    # sum_{k < m} (|v| - k a) = m |v| - a m (m - 1) / 2, with m = ceil(|v| / a).
+    distance = moving_steps * speed - accel * moving_steps * (moving_steps - 1) // 2
+    return torch.sign(velocities.to(torch.int64)) * distance
 
 
 def braking_steps(velocities: Tensor, *, limits: VelocityLimits) -> Tensor:
@@ -183,8 +257,14 @@ class Decision:
         t_safe_steps: ``(Tensor[R], int64)`` eq. (10).
         safe: ``(Tensor[R], bool)`` ``t_coll > t_safe``.
         utility: ``(Tensor[R], float64)`` eq. (12).
-        chosen_index: row of ``candidates`` applied; None when braked.
+        chosen_index: row of ``candidates`` applied; None when the paper's
+            rule braked (pvonav's rule always picks a candidate, braking included).
         num_safe: how many candidates were safe.
+        rule: the control rule that decided.
+        risk: ``(Tensor[R], float32)`` what "safe" was judged on: ``P_{0:T_safe}``
+            for the paper's rule, ``P_stop`` for pvonav's (see the module doc).
+        evasive: no candidate was safe and pvonav's rule took the least risky move
+            instead of braking.
     """
 
     velocity_cells_per_step: tuple[int, int]
@@ -197,6 +277,9 @@ class Decision:
     utility: Tensor
     chosen_index: int | None
     num_safe: int
+    rule: ControlRule = "paper"
+    risk: Tensor | None = None
+    evasive: bool = False
 
 
 def preference_order(candidates: Tensor, utilities: Tensor) -> Tensor:
@@ -221,22 +304,27 @@ def choose_velocity(
     horizon_steps: int,
     p_safe: float,
     robot_radius_cells: float,
+    rule: ControlRule = "paper",
 ) -> Decision:
-    """The paper's control rule: the most useful safe velocity of the window, else brake.
+    """The control rule: the most useful safe velocity of the window (see the module doc).
 
     Args:
         grid: the dynamic grid around the robot (its centre cell holds the robot).
         current_cells_per_step: the velocity applied during the last step.
         limits: the robot's bounds.
-        goal_offset_cells: goal relative to the centre cell's centre.
+        goal_offset_cells: where to go (the goal, or a point on the route) relative
+            to the centre cell's centre.
         robot_offset_cells: the robot's sub-cell position relative to that centre.
         horizon_steps: ``T_pred``, also the PVO horizon.
         p_safe: ``P_safe`` in ``[0, 1]``.
         robot_radius_cells: radius handed to the PVO, already inflated to cover
             the sub-cell offset (see ``pvo.inflated_radius_cells``).
+        rule: ``"paper"`` or ``"pvonav"``.
     """
     if not (0.0 <= p_safe <= 1.0):
         raise ValueError(f"p_safe must be in [0, 1], got {p_safe}")
+    if rule not in CONTROL_RULES:
+        raise ValueError(f"rule must be one of {CONTROL_RULES}, got {rule!r}")
     for name, pair in (
         ("goal_offset_cells", goal_offset_cells),
         ("robot_offset_cells", robot_offset_cells),
@@ -244,34 +332,81 @@ def choose_velocity(
         if not all(math.isfinite(float(x)) for x in pair):
             raise ValueError(f"{name} must be finite, got {pair}")
     candidates = dynamic_window(current_cells_per_step, limits=limits)  # [R, 2]
-    p_collision = collision_probability(
-        grid.occupancy,
-        grid.velocity_pdf,
-        grid.labels,
-        num_objects=grid.num_objects,
-        geometry=grid.geometry,
-        robot_velocities=candidates,
-        horizon_steps=horizon_steps,
-        robot_radius_cells=robot_radius_cells,
-    )  # [R, T]
+    num_r = candidates.shape[0]
+    t_safe = 1 + braking_steps(candidates, limits=limits)  # [R]
+    horizon = horizon_steps
+
+    def pvo(motions: Tensor, offsets: Tensor | None, *, exclusive: bool) -> CollisionTerms:
+        return collision_terms(
+            grid.occupancy,
+            grid.velocity_pdf,
+            grid.labels,
+            num_objects=grid.num_objects,
+            geometry=grid.geometry,
+            robot_velocities=motions,
+            robot_offsets_cells=offsets,
+            horizon_steps=horizon,
+            robot_radius_cells=robot_radius_cells,
+            exclusive_over_steps=exclusive,
+        )
+
+    if rule == "paper":
+        p_collision = pvo(candidates, None, exclusive=False).cumulative  # [R, T]
+    else:
+        # One PVO call for the moving candidates and the standing robots at their
+        # stopping points (velocity 0, offset s(v)); stopping points repeat, so
+        # each distinct one is evaluated once.
+        stops, stand_of = torch.unique(
+            stopping_offsets(candidates, limits=limits), dim=0, return_inverse=True
+        )  # [S, 2], [R]
+        motions = torch.cat([candidates, torch.zeros_like(stops)])  # [R + S, 2]
+        offsets = torch.cat([torch.zeros_like(candidates), stops])
+        terms = pvo(motions, offsets, exclusive=True)
+        assert terms.per_object_prefix is not None and terms.per_object_suffix is not None
+        stand_suffix = terms.per_object_suffix[num_r:]  # [S, T, K+1] P_{t:T}(k) standing
+        prefix = terms.per_object_prefix[:num_r]  # [R, T, K+1] P_{0:t}(k)
+        # P_{0:t}: objects independent (eq. 8), each (object, velocity) counted once.
+        p_collision = -torch.expm1(torch.log1p(-prefix).sum(dim=-1))  # [R, T]
     t_coll = collision_time_steps(p_collision, p_safe=p_safe)
-    t_safe = 1 + braking_steps(candidates, limits=limits)
-    safe = t_coll > t_safe
     utilities = utility(
         candidates, goal_offset_cells=goal_offset_cells, robot_offset_cells=robot_offset_cells
     )
+    index_t_safe = (t_safe.clamp(max=horizon) - 1).unsqueeze(1)  # [R, 1]
+    if rule == "paper":
+        safe = t_coll > t_safe
+        risk = p_collision.gather(1, index_t_safe).squeeze(1) if num_r else t_safe.float()
+    else:
+        # Per object: moving for T_safe steps, then standing at s(v) until T (union bound).
+        k1 = prefix.shape[2]
+        moving = prefix.gather(1, index_t_safe[:, :, None].expand(-1, 1, k1)).squeeze(1)  # [R, K+1]
+        # [S, T + 1, K+1]: step T + 1 holds nothing (a robot that stops at T).
+        suffix = torch.cat([stand_suffix, torch.zeros_like(stand_suffix[:, :1])], dim=1)
+        standing = suffix[stand_of, t_safe.clamp(max=horizon)]  # [R, K+1] steps > T_safe
+        per_object = (moving + standing).clamp(max=1.0)
+        risk = -torch.expm1(torch.log1p(-per_object).sum(dim=-1))  # [R] P_stop
+        safe = (t_safe < horizon) & (risk <= p_safe)
     num_safe = int(safe.sum())
     chosen_index: int | None = None
+    evasive = False
+    order = preference_order(candidates, utilities) if num_r else torch.zeros(0, dtype=torch.int64)
     if num_safe:
-        order = preference_order(candidates, utilities)
         chosen_index = int(order[torch.nonzero(safe[order])[0, 0]])
+    elif rule == "pvonav" and num_r:
+        # Least risk; among equal risks the first in preference order.
+        least = torch.minimum(p_collision[:, -1], risk)[order]
+        chosen_index = int(order[int(torch.argmin(least))])  # argmin: first minimum
+    if chosen_index is not None:
         chosen = candidates[chosen_index]
         velocity = (int(chosen[0]), int(chosen[1]))
     else:
         velocity = emergency_brake(current_cells_per_step, limits=limits)
+    braked = chosen_index is None or (
+        num_safe == 0 and velocity == emergency_brake(current_cells_per_step, limits=limits)
+    )
+    evasive = num_safe == 0 and not braked
     return Decision(
         velocity_cells_per_step=velocity,
-        braked=chosen_index is None,
+        braked=braked,
         candidates=candidates,
         p_collision=p_collision,
         t_coll_steps=t_coll,
@@ -280,4 +415,7 @@ def choose_velocity(
         utility=utilities,
         chosen_index=chosen_index,
         num_safe=num_safe,
+        rule=rule,
+        risk=risk,
+        evasive=evasive,
     )

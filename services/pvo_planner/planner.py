@@ -1,35 +1,113 @@
-"""The PVO control rule in SI units, around one scenario's robot and goal.
+"""The control rule in SI units, around one scenario's robot and goal.
 
 Shared by the planner service and the one-process closed loop, so both
 decide exactly alike: velocities in m/s at the interface, integer cells per
 step inside, the goal and the robot's sub-cell offset relative to the grid.
+
+With ``control_rule = "paper"`` this is the paper's planner: the grid as the
+estimator gives it, the utility aimed at the goal in a straight line. With
+``"pvonav"`` (the default) the planner also uses what it knows of the static
+world (the scenario's static obstacles, or a ``map_server`` map):
+
+* a global route over the inflated map (:mod:`services.pvo_planner.route`),
+  and the utility aimed at a point ``lookahead_m`` along it;
+* the map folded into the grid (:mod:`services.pvo_planner.static_prior`);
+* stall detection: no progress along the route for ``stall_timeout_s`` sets
+  ``stalled`` and replans the route from where the robot stands.
 """
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
 from services.pvo_planner.control import Decision, VelocityLimits, choose_velocity
+from services.pvo_planner.route import Route, RoutePlanner, lookahead_point, progress_along_m
+from services.pvo_planner.static_prior import with_static_map
 from shared.grid import DynamicGrid
 from shared.scenario import Scenario
+from shared.static_map import StaticMap, static_map_from_scenario
 
-__all__ = ["Planner", "applied_diagnostics"]
+__all__ = ["MIN_PROGRESS_M", "Planner", "Progress", "applied_diagnostics"]
+
+MIN_PROGRESS_M = 0.1
+"""Progress along the route smaller than this does not reset the stall timer."""
+
+_OFF_ROUTE_M = 1.0
+"""A robot this far from its route gets a new one from where it is."""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Progress:
+    """Where the robot stands on its way, after a decision.
+
+    Attributes:
+        remaining_m: along the route to the goal (straight line without a route).
+        stalled: no progress for ``stall_timeout_s``.
+        num_stalls: stalls since the start (each onset counts once).
+        target_m: the point the utility aimed at.
+    """
+
+    remaining_m: float
+    stalled: bool
+    num_stalls: int
+    target_m: tuple[float, float]
 
 
 class Planner:
-    """The PVO control rule in SI units around one scenario's robot and goal."""
+    """The control rule in SI units around one scenario's robot and goal.
 
-    def __init__(self, scenario: Scenario) -> None:
+    Args:
+        scenario: the robot, the goal and the planner's parameters.
+        static_map: what the robot knows of the static world; default (pvonav's
+            rule) the scenario's static obstacles. The paper's rule uses none.
+    """
+
+    def __init__(self, scenario: Scenario, *, static_map: StaticMap | None = None) -> None:
         self._scenario = scenario
         self.geometry = scenario.geometry
+        self.rule = scenario.planner.control_rule
         cells = scenario.velocity_limits_cells_per_step()
         self.limits = VelocityLimits(
             min_cells_per_step=cells.min_cells_per_step,
             max_cells_per_step=cells.max_cells_per_step,
             accel_cells_per_step2=cells.accel_cells_per_step2,
+            speed_max_cells_per_step=cells.speed_max_cells_per_step,
         )
         q = self.geometry.cell_size_m
         self.robot_radius_cells = (
             scenario.robot.radius_m + scenario.planner.footprint_margin_m
         ) / q
+        self.goal_m = scenario.goal.position_m
+        self._routes: RoutePlanner | None = None
+        if self.rule == "pvonav":
+            if static_map is None:
+                static_map = static_map_from_scenario(scenario)
+            self._routes = RoutePlanner(
+                static_map,
+                inflation_m=scenario.robot.radius_m + scenario.planner.route_margin_m,
+            )
+        self.static_map = static_map
+        top_speed = max(abs(v) for v in (*cells.min_cells_per_step, *cells.max_cells_per_step))
+        # How far unknown space can matter (static_prior.with_static_map).
+        horizon = scenario.planner.horizon_steps
+        self._reach_cells = (
+            (self.geometry.max_velocity_cells_per_step + top_speed) * horizon
+            + math.ceil(self.robot_radius_cells)
+            + 1
+        )
+        self.route: Route | None = None
+        self._progress_m = 0.0
+        self._best_remaining_m = math.inf
+        self._best_time_s: float | None = None
+        self._stalled = False
+        self._num_stalls = 0
+        self._target_m = self.goal_m
+
+    # --- units ---------------------------------------------------------------
 
     def to_cells_per_step(self, velocity_mps: tuple[float, float]) -> tuple[int, int]:
         g = self.geometry
@@ -38,32 +116,147 @@ class Planner:
             round(g.mps_to_cells_per_step(velocity_mps[1])),
         )
 
+    def to_mps(self, velocity_cells_per_step: tuple[int, int]) -> tuple[float, float]:
+        g = self.geometry
+        return (
+            g.cells_per_step_to_mps(velocity_cells_per_step[0]),
+            g.cells_per_step_to_mps(velocity_cells_per_step[1]),
+        )
+
+    # --- the route -----------------------------------------------------------
+
+    def set_goal(self, goal_m: tuple[float, float]) -> None:
+        """Go somewhere else from now on (the route is planned at the next decision)."""
+        self.goal_m = (float(goal_m[0]), float(goal_m[1]))
+        self.route = None
+        self._best_remaining_m = math.inf
+        self._best_time_s = None
+        self._stalled = False
+
+    def _replan(self, position_m: tuple[float, float]) -> None:
+        if self._routes is None:
+            return
+        self.route = self._routes.plan(position_m, self.goal_m)
+        self._progress_m = 0.0
+
+    def _remaining_m(self, position_m: tuple[float, float]) -> float:
+        if self.route is None:
+            return math.hypot(position_m[0] - self.goal_m[0], position_m[1] - self.goal_m[1])
+        return self.route.length_m - self._progress_m
+
+    def _aim(self, position_m: tuple[float, float]) -> tuple[float, float]:
+        """The utility's target: a look-ahead point on the route, or the goal."""
+        if self._routes is None:
+            return self.goal_m
+        if self.route is None:
+            self._replan(position_m)
+        route = self.route
+        if route is None:
+            return self.goal_m
+        lookahead = self._scenario.planner.lookahead_m
+        self._progress_m = progress_along_m(
+            route, position_m, progress_m=self._progress_m, search_ahead_m=2.0 * lookahead
+        )
+        here = np.asarray(position_m)
+        nearest = lookahead_point(route, position_m, lookahead_m=0.0, progress_m=self._progress_m)
+        if float(np.hypot(*(here - np.asarray(nearest)))) > _OFF_ROUTE_M:
+            self._replan(position_m)
+            if self.route is None:
+                return self.goal_m
+            route = self.route
+        return lookahead_point(
+            route, position_m, lookahead_m=lookahead, progress_m=self._progress_m
+        )
+
+    def _watch_progress(self, position_m: tuple[float, float], time_s: float) -> None:
+        remaining = self._remaining_m(position_m)
+        if self._best_time_s is None or remaining < self._best_remaining_m - MIN_PROGRESS_M:
+            self._best_remaining_m = remaining
+            self._best_time_s = time_s
+            self._stalled = False
+            return
+        if time_s - self._best_time_s >= self._scenario.planner.stall_timeout_s:
+            if not self._stalled:
+                self._num_stalls += 1
+            self._stalled = True
+            # Try another way from here; the timer starts again.
+            self._replan(position_m)
+            self._best_remaining_m = self._remaining_m(position_m)
+            self._best_time_s = time_s
+
+    @property
+    def progress(self) -> Progress:
+        """Where the robot stood at the last decision (see :class:`Progress`)."""
+        remaining = self._best_remaining_m if math.isfinite(self._best_remaining_m) else math.nan
+        return Progress(
+            remaining_m=remaining,
+            stalled=self._stalled,
+            num_stalls=self._num_stalls,
+            target_m=self._target_m,
+        )
+
+    # --- deciding ------------------------------------------------------------
+
+    def static_cells(self, grid: DynamicGrid) -> torch.Tensor:
+        """``(Tensor[X, Y], bool)`` the grid's cells that the static map holds occupied
+        (off the map counts as occupied)."""
+        static_map = self.static_map
+        if static_map is None:
+            return torch.zeros(grid.geometry.size_cells, dtype=torch.bool)
+        nx, ny = grid.geometry.size_cells
+        cx, cy = grid.geometry.center_index
+        q = grid.geometry.cell_size_m
+        ix = np.arange(nx) - cx + grid.origin_cell[0]  # world cells
+        iy = np.arange(ny) - cy + grid.origin_cell[1]
+        centers = np.stack(np.meshgrid(ix * q, iy * q, indexing="ij"), axis=-1)  # [X, Y, 2]
+        cells = static_map.cells_of(centers)
+        mx, my = static_map.size_cells
+        inside = (cells[..., 0] >= 0) & (cells[..., 0] < mx) & (cells[..., 1] >= 0)
+        inside &= cells[..., 1] < my
+        occupied = np.ones((nx, ny), dtype=np.bool_)
+        occupied[inside] = static_map.occupied[cells[..., 0][inside], cells[..., 1][inside]]
+        return torch.from_numpy(occupied)
+
     def decide(
         self,
         grid: DynamicGrid,
         *,
         robot_position_m: tuple[float, float],
         current_cells_per_step: tuple[int, int],
+        time_s: float = 0.0,
     ) -> Decision:
+        """Choose the next velocity.
+
+        Args:
+            grid: the dynamic grid around the robot.
+            robot_position_m: where the robot is (odom frame).
+            current_cells_per_step: its velocity, on the grid's lattice.
+            time_s: when (the simulation's time, or the grid's stamp): the stall
+                timer runs on it.
+        """
         q = self.geometry.cell_size_m
         ox, oy = grid.origin_cell
-        goal = self._scenario.goal.position_m
+        position = (float(robot_position_m[0]), float(robot_position_m[1]))
+        target = self._aim(position)
+        self._watch_progress(position, time_s)
+        if self._stalled:
+            target = self._aim(position)
+        self._target_m = target
+        planned_on = grid
+        if self.static_map is not None:
+            planned_on = with_static_map(
+                grid, self.static_cells(grid), reach_cells=self._reach_cells
+            )
         return choose_velocity(
-            grid,
+            planned_on,
             current_cells_per_step=current_cells_per_step,
             limits=self.limits,
-            goal_offset_cells=(goal[0] / q - ox, goal[1] / q - oy),
-            robot_offset_cells=(robot_position_m[0] / q - ox, robot_position_m[1] / q - oy),
+            goal_offset_cells=(target[0] / q - ox, target[1] / q - oy),
+            robot_offset_cells=(position[0] / q - ox, position[1] / q - oy),
             horizon_steps=self._scenario.planner.horizon_steps,
             p_safe=self._scenario.planner.p_safe,
             robot_radius_cells=self.robot_radius_cells,
-        )
-
-    def to_mps(self, velocity_cells_per_step: tuple[int, int]) -> tuple[float, float]:
-        g = self.geometry
-        return (
-            g.cells_per_step_to_mps(velocity_cells_per_step[0]),
-            g.cells_per_step_to_mps(velocity_cells_per_step[1]),
+            rule=self.rule,
         )
 
 

@@ -238,6 +238,7 @@ class _PlanKey:
     robot_radius_cells: float
     horizon_steps: int
     robot_velocities_bytes: bytes  # [R, 2] int64, C order
+    robot_offsets_bytes: bytes  # [R, 2] int64, C order; b"" when every offset is 0
 
 
 @functools.lru_cache(maxsize=PLAN_CACHE_SIZE)
@@ -250,6 +251,10 @@ def _plan_for(key: _PlanKey) -> _Plan:
     horizon = key.horizon_steps
     robot_v = np.frombuffer(key.robot_velocities_bytes, dtype=np.int64).reshape(-1, 2)
     num_r = robot_v.shape[0]
+    if key.robot_offsets_bytes:
+        robot_off = np.frombuffer(key.robot_offsets_bytes, dtype=np.int64).reshape(-1, 2)
+    else:
+        robot_off = np.zeros((num_r, 2), dtype=np.int64)
     span = np.arange(-max_velocity, max_velocity + 1, dtype=np.int64)
     bx, by = np.meshgrid(span, span, indexing="ij")
     bins = np.stack([bx.ravel(), by.ravel()], axis=1)  # [N, 2], vx-major as GridGeometry
@@ -280,8 +285,9 @@ def _plan_for(key: _PlanKey) -> _Plan:
     u_e = row_u[elem_row]
     st_e = st_off[u_e] + local
     t_e = row_t[elem_row]
-    ix = st_dx[st_e] + t_e * uniq_x[u_e] + cx  # centre + (t-1) v' + d
-    iy = st_dy[st_e] + t_e * uniq_y[u_e] + cy
+    r_e = elem_row // (num_n * horizon)
+    ix = st_dx[st_e] + t_e * uniq_x[u_e] + robot_off[r_e, 0] + cx  # centre + s + (t-1) v' + d
+    iy = st_dy[st_e] + t_e * uniq_y[u_e] + robot_off[r_e, 1] + cy
     on_grid = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
     elem_row = elem_row[on_grid]
     elem_n = (elem_row // horizon) % num_n
@@ -352,14 +358,26 @@ def _plan_key(
     robot_velocities: Tensor,
     horizon_steps: int,
     robot_radius_cells: float,
+    robot_offsets_cells: Tensor | None = None,
 ) -> _PlanKey:
     rv = np.ascontiguousarray(robot_velocities.detach().cpu().numpy().astype(np.int64))
+    offsets = b""
+    if robot_offsets_cells is not None:
+        if tuple(robot_offsets_cells.shape) != tuple(robot_velocities.shape):
+            raise ValueError(
+                f"robot_offsets_cells must be [R, 2] like robot_velocities "
+                f"{tuple(robot_velocities.shape)}, got {tuple(robot_offsets_cells.shape)}"
+            )
+        off = np.ascontiguousarray(robot_offsets_cells.detach().cpu().numpy().astype(np.int64))
+        if off.any():
+            offsets = off.tobytes()
     return _PlanKey(
         size_cells=geometry.size_cells,
         max_velocity_cells_per_step=geometry.max_velocity_cells_per_step,
         robot_radius_cells=float(robot_radius_cells),
         horizon_steps=horizon_steps,
         robot_velocities_bytes=rv.tobytes(),
+        robot_offsets_bytes=offsets,
     )
 
 
@@ -369,6 +387,7 @@ def prepare_plan(
     robot_velocities: Tensor,
     horizon_steps: int,
     robot_radius_cells: float,
+    robot_offsets_cells: Tensor | None = None,
 ) -> None:
     """Build and cache the plan that a later call with these arguments will use.
 
@@ -385,6 +404,7 @@ def prepare_plan(
                 robot_velocities=robot_velocities,
                 horizon_steps=horizon_steps,
                 robot_radius_cells=robot_radius_cells,
+                robot_offsets_cells=robot_offsets_cells,
             )
         )
 
@@ -401,11 +421,17 @@ class CollisionTerms:
             ``k = 0`` is unknown space, ``[:, t-1]`` is step ``t``.
         step: ``(Tensor[R, T], float32)`` ``P_t(v_r)``, eq. (8).
         cumulative: ``(Tensor[R, T], float32)`` ``P_{0:t}(v_r)``, eq. (9).
+        per_object_prefix: with ``exclusive_over_steps`` only, ``(Tensor[R, T, K+1])``
+            ``P_{0:t}(k) = min(1, sum_n max_{s <= t} P_coll(v_r, k, v_n, s))``: one object
+            with one velocity hits at one step or another, not independently at each.
+        per_object_suffix: likewise ``(Tensor[R, T, K+1])`` over the steps ``s >= t``.
     """
 
     per_object: Tensor
     step: Tensor
     cumulative: Tensor
+    per_object_prefix: Tensor | None = None
+    per_object_suffix: Tensor | None = None
 
 
 def collision_terms(
@@ -418,6 +444,8 @@ def collision_terms(
     robot_velocities: Tensor,
     horizon_steps: int,
     robot_radius_cells: float,
+    robot_offsets_cells: Tensor | None = None,
+    exclusive_over_steps: bool = False,
 ) -> CollisionTerms:
     """Per-object, per-step and cumulative collision probabilities, eqs. (5)-(9).
 
@@ -433,6 +461,14 @@ def collision_terms(
             cells per step, world frame.
         horizon_steps: ``T >= 1``.
         robot_radius_cells: ``rho``, already inflated by the caller.
+        robot_offsets_cells: ``(Tensor[R, 2], int64)`` where each motion starts,
+            relative to the centre cell (default: all at the centre). Motion ``r``
+            sweeps ``s_r + [(t-1) v_r, t v_r]``: a robot standing at ``s_r`` is
+            ``v_r = 0`` with offset ``s_r`` (the control rule's stopping points).
+        exclusive_over_steps: also return the per-object terms over step ranges
+            in which an (object, velocity) hypothesis counts once (see
+            :class:`CollisionTerms`); eq. (9) compounds it at every step, as if a
+            hidden obstacle could hit at step 3 independently of step 4.
 
     Returns:
         The terms for ``t = 1..T``.
@@ -461,7 +497,8 @@ def collision_terms(
     num_r = robot_velocities.shape[0]
     horizon = horizon_steps
     nxy = nx * ny
-    per_object = torch.zeros(num_r, horizon, num_objects + 1, dtype=torch.float32)
+    shape = (num_r, horizon, num_objects + 1)
+    reduced = {name: torch.zeros(shape, dtype=torch.float32) for name in _REDUCTIONS}
     if num_r > 0:
         plan = _plan_for(
             _plan_key(
@@ -469,15 +506,17 @@ def collision_terms(
                 robot_velocities=robot_velocities,
                 horizon_steps=horizon,
                 robot_radius_cells=robot_radius_cells,
+                robot_offsets_cells=robot_offsets_cells,
             )
         )
         occ = occupancy.detach().to(torch.float32).reshape(nxy)  # [XY]
         vel = velocity_pdf.detach().to(torch.float32).reshape(num_n, nxy)  # [N, XY]
         lab = labels.detach().to(torch.int64).reshape(nxy)  # [XY]
-        per_object[:, :, 0] = _unknown_terms(
-            occ, vel, lab, plan=plan, num_r=num_r, num_n=num_n, horizon=horizon
+        names = _REDUCTIONS if exclusive_over_steps else _REDUCTIONS[:1]
+        unknown = _unknown_terms(
+            occ, vel, lab, plan=plan, num_r=num_r, num_n=num_n, horizon=horizon, names=names
         )
-        per_object[:, :, 1:] = _object_terms(
+        objects = _object_terms(
             occ,
             vel,
             lab,
@@ -486,14 +525,28 @@ def collision_terms(
             num_r=num_r,
             num_n=num_n,
             horizon=horizon,
+            names=names,
         )
-    per_object.clamp_(max=1.0)
+        for name in names:
+            reduced[name][:, :, 0] = unknown[name]
+            reduced[name][:, :, 1:] = objects[name]
+    for value in reduced.values():
+        value.clamp_(max=1.0)
+    per_object = reduced["step"]
     # log-space products keep small probabilities exact-ish in float32 and make
     # P_{0:t} non-decreasing by construction (a cumulative sum of terms <= 0).
     # (+ 0.0 turns the -0.0 of -expm1(0) into 0.0.)
     log_free = torch.log1p(-per_object).sum(dim=-1)  # [R, T] log(1 - P_t)
     step = torch.expm1(log_free).neg_().add_(0.0)
     cumulative = torch.expm1(torch.cumsum(log_free, dim=1)).neg_().add_(0.0)
+    if exclusive_over_steps:
+        return CollisionTerms(
+            per_object=per_object,
+            step=step,
+            cumulative=cumulative,
+            per_object_prefix=reduced["prefix"],
+            per_object_suffix=reduced["suffix"],
+        )
     return CollisionTerms(per_object=per_object, step=step, cumulative=cumulative)
 
 
@@ -507,6 +560,7 @@ def collision_probability(
     robot_velocities: Tensor,
     horizon_steps: int,
     robot_radius_cells: float,
+    robot_offsets_cells: Tensor | None = None,
 ) -> Tensor:
     """``P_{0:t}(v_r)`` for ``t = 1..T``, ``(Tensor[R, T], float32)``.
 
@@ -521,16 +575,46 @@ def collision_probability(
         robot_velocities=robot_velocities,
         horizon_steps=horizon_steps,
         robot_radius_cells=robot_radius_cells,
+        robot_offsets_cells=robot_offsets_cells,
     ).cumulative
 
 
+_REDUCTIONS = ("step", "prefix", "suffix")
+
+
+def _reduce_bins(maxima: Tensor, *, bin_dim: int, names: tuple[str, ...]) -> dict[str, Tensor]:
+    """Eq. (7) over the bins of per-(bin, step) maxima (step on the last axis).
+
+    ``step`` sums each step's maxima; ``prefix`` / ``suffix`` first take, per bin,
+    the running maximum over steps ``<= t`` / ``>= t``.
+    """
+    out = {}
+    for name in names:
+        if name == "step":
+            values = maxima
+        elif name == "prefix":
+            values = torch.cummax(maxima, dim=-1).values
+        else:
+            values = torch.cummax(maxima.flip(-1), dim=-1).values.flip(-1)
+        out[name] = values.sum(dim=bin_dim)
+    return out
+
+
 def _unknown_terms(
-    occ: Tensor, vel: Tensor, lab: Tensor, *, plan: _Plan, num_r: int, num_n: int, horizon: int
-) -> Tensor:
-    """``P_t(0)``, ``(Tensor[R, T])``: dense stencil maxima over unknown cells."""
+    occ: Tensor,
+    vel: Tensor,
+    lab: Tensor,
+    *,
+    plan: _Plan,
+    num_r: int,
+    num_n: int,
+    horizon: int,
+    names: tuple[str, ...],
+) -> dict[str, Tensor]:
+    """``P_t(0)``, ``(Tensor[R, T])`` per reduction: dense stencil maxima over unknown cells."""
     unknown = lab == LABEL_UNKNOWN  # [XY]
     if not bool(unknown.any()) or not plan.dense_rows:
-        return torch.zeros(num_r, horizon, dtype=torch.float32)
+        return {name: torch.zeros(num_r, horizon, dtype=torch.float32) for name in names}
     nxy = occ.shape[0]
     j0 = torch.empty(num_n * nxy + 1, dtype=torch.float32)
     j0[-1] = 0.0  # padding and off-grid cells read this
@@ -538,7 +622,7 @@ def _unknown_terms(
     maxima = torch.zeros(plan.num_rows, dtype=torch.float32)  # [R * N * T]
     for rows, index, width in zip(plan.dense_rows, plan.dense_index, plan.dense_width, strict=True):
         maxima[rows] = j0.index_select(0, index).view(-1, width).amax(dim=1)  # eq. (6)
-    return maxima.view(num_r, num_n, horizon).sum(dim=1)  # eq. (7)
+    return _reduce_bins(maxima.view(num_r, num_n, horizon), bin_dim=1, names=names)  # eq. (7)
 
 
 def _object_terms(
@@ -551,9 +635,10 @@ def _object_terms(
     num_r: int,
     num_n: int,
     horizon: int,
-) -> Tensor:
-    """``P_t(k)`` for ``k = 1..K``, ``(Tensor[R, T, K])``, from the object cells' side."""
-    out = torch.zeros(num_r, horizon, num_objects, dtype=torch.float32)
+    names: tuple[str, ...],
+) -> dict[str, Tensor]:
+    """``P_t(k)`` for ``k = 1..K``, ``(Tensor[R, T, K])`` per reduction, from the object cells."""
+    out = {name: torch.zeros(num_r, horizon, num_objects, dtype=torch.float32) for name in names}
     if num_objects == 0 or plan.csr_rt.numel() == 0:
         return out
     cells = torch.nonzero((lab >= 1) & (lab <= num_objects) & plan.reached).squeeze(1)  # [m]
@@ -588,6 +673,9 @@ def _object_terms(
     target = base.index_select(0, active) + plan.csr_rt.index_select(0, entry)  # (n, k, rt)
     maxima = torch.zeros(num_n * num_present * num_rt, dtype=torch.float32)
     maxima.scatter_reduce_(0, target, j_obj.index_select(0, active), reduce="amax")  # eq. (6)
-    summed = maxima.view(num_n, num_present, num_r, horizon).sum(dim=0)  # eq. (7): [Kp, R, T]
-    out[:, :, present - 1] = summed.permute(1, 2, 0)
+    reduced = _reduce_bins(
+        maxima.view(num_n, num_present, num_r, horizon), bin_dim=0, names=names
+    )  # eq. (7): [Kp, R, T]
+    for name, summed in reduced.items():
+        out[name][:, :, present - 1] = summed.permute(1, 2, 0)
     return out

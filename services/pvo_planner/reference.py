@@ -23,7 +23,12 @@ import numpy.typing as npt
 from services.pvo_planner.pvo import TOUCH_TOLERANCE_CELLS
 from shared.geometry import GridGeometry
 
-__all__ = ["reference_bin_maxima", "reference_collision_terms", "reference_segment_square"]
+__all__ = [
+    "reference_bin_maxima",
+    "reference_collision_terms",
+    "reference_exclusive_terms",
+    "reference_segment_square",
+]
 
 Point = tuple[float, float]
 Segment = tuple[Point, Point]
@@ -102,6 +107,7 @@ def reference_bin_maxima(
     step: int,
     bin_index: int,
     robot_radius_cells: float,
+    robot_offset: tuple[int, int] = (0, 0),
 ) -> list[float]:
     """Eqs. (5)-(6) for one ``(v_r, t, n)``: ``max_o J_n(o)`` per object, over every cell.
 
@@ -115,6 +121,7 @@ def reference_bin_maxima(
         step: ``t >= 1``.
         bin_index: ``n``.
         robot_radius_cells: ``rho``.
+        robot_offset: where the robot starts, cells from the centre cell.
 
     Returns:
         ``K + 1`` maxima, index ``k`` for label ``k`` (0 = unknown space).
@@ -124,8 +131,9 @@ def reference_bin_maxima(
     vbx, vby = (int(c) for c in geometry.velocity_bins()[bin_index])
     vpx = float(robot_velocity[0] - vbx)
     vpy = float(robot_velocity[1] - vby)
-    a = ((step - 1) * vpx, (step - 1) * vpy)
-    b = (step * vpx, step * vpy)
+    sx, sy = float(robot_offset[0]), float(robot_offset[1])
+    a = (sx + (step - 1) * vpx, sy + (step - 1) * vpy)
+    b = (sx + step * vpx, sy + step * vpy)
     best = [0.0] * (num_objects + 1)
     for ix in range(nx):
         for iy in range(ny):
@@ -149,6 +157,7 @@ def reference_collision_terms(
     robot_velocities: _IntArray,
     horizon_steps: int,
     robot_radius_cells: float,
+    robot_offsets: _IntArray | None = None,
 ) -> tuple[_FloatArray, _FloatArray]:
     """Slow PVO: loops over r, t, n and every cell.
 
@@ -157,6 +166,7 @@ def reference_collision_terms(
             as :func:`reference_bin_maxima`.
         robot_velocities: ``[R, 2]`` int64 candidate ``(vx, vy)``.
         horizon_steps: ``T``.
+        robot_offsets: ``[R, 2]`` int64 start of each motion (default all 0).
 
     Returns:
         ``(P_t(k) [R, T, K+1], P_{0:t} [R, T])``, float64.
@@ -166,6 +176,11 @@ def reference_collision_terms(
     per_object = np.zeros((num_r, horizon_steps, num_objects + 1))
     for r in range(num_r):
         v_r = (int(robot_velocities[r, 0]), int(robot_velocities[r, 1]))
+        s_r = (
+            (0, 0)
+            if robot_offsets is None
+            else (int(robot_offsets[r, 0]), int(robot_offsets[r, 1]))
+        )
         for t in range(1, horizon_steps + 1):
             for n in range(num_n):
                 best = reference_bin_maxima(
@@ -178,6 +193,7 @@ def reference_collision_terms(
                     step=t,
                     bin_index=n,
                     robot_radius_cells=robot_radius_cells,
+                    robot_offset=s_r,
                 )
                 for k in range(num_objects + 1):
                     per_object[r, t - 1, k] += best[k]  # eq. (7)
@@ -190,3 +206,54 @@ def reference_collision_terms(
             previous = previous + (1.0 - previous) * p_t  # eq. (9)
             cumulative[r, t] = previous
     return per_object, cumulative
+
+
+def reference_exclusive_terms(
+    occupancy: _FloatArray,
+    velocity_pdf: _FloatArray,
+    labels: _IntArray,
+    *,
+    num_objects: int,
+    geometry: GridGeometry,
+    robot_velocities: _IntArray,
+    horizon_steps: int,
+    robot_radius_cells: float,
+    robot_offsets: _IntArray | None = None,
+) -> tuple[_FloatArray, _FloatArray]:
+    """Slow ``P_{0:t}(k)`` and ``P_{t:T}(k)`` counting each (object, velocity) once over steps.
+
+    ``prefix[r, t, k] = min(1, sum_n max_{s <= t} max_o J_n(o))`` and ``suffix``
+    over ``s >= t``, by loops over every ``(r, n)``, step and cell.
+    """
+    num_r = robot_velocities.shape[0]
+    num_n = geometry.num_velocity_bins
+    prefix = np.zeros((num_r, horizon_steps, num_objects + 1))
+    suffix = np.zeros((num_r, horizon_steps, num_objects + 1))
+    for r in range(num_r):
+        v_r = (int(robot_velocities[r, 0]), int(robot_velocities[r, 1]))
+        s_r = (
+            (0, 0)
+            if robot_offsets is None
+            else (int(robot_offsets[r, 0]), int(robot_offsets[r, 1]))
+        )
+        for n in range(num_n):
+            best = [
+                reference_bin_maxima(
+                    occupancy,
+                    velocity_pdf,
+                    labels,
+                    num_objects=num_objects,
+                    geometry=geometry,
+                    robot_velocity=v_r,
+                    step=t,
+                    bin_index=n,
+                    robot_radius_cells=robot_radius_cells,
+                    robot_offset=s_r,
+                )
+                for t in range(1, horizon_steps + 1)
+            ]  # [T][K+1]
+            for t in range(horizon_steps):
+                for k in range(num_objects + 1):
+                    prefix[r, t, k] += max(best[s][k] for s in range(t + 1))
+                    suffix[r, t, k] += max(best[s][k] for s in range(t, horizon_steps))
+    return np.minimum(prefix, 1.0), np.minimum(suffix, 1.0)

@@ -26,7 +26,13 @@ Conventions and choices:
   clipped into ``[0, range_m]`` so that it stays a return.
 * Moving obstacles follow their motion regardless of anything else (they
   may overlap each other or walls). Before ``start_time_s`` an obstacle
-  waits, velocity zero; a path obstacle stops at its last waypoint.
+  waits, velocity zero; a path obstacle waits ``pauses_s[i]`` at
+  ``waypoints_m[i]`` and stops at its last waypoint. With ``leave_at_end`` it
+  is removed instead: a path obstacle from the instant it has reached its
+  last waypoint and waited its last pause, a constant-velocity one from the
+  instant its whole shape has left ``world.bounds_m`` for good (one that
+  starts outside them and never enters is gone from the start). A removed
+  obstacle is in no scan, no ``obstacle_states()`` and no clearance.
 * The start jitter ``U(-j, j)`` shifts an obstacle along its motion, as if it
   had started that far ahead (or behind) on its path: a constant-velocity
   obstacle's start moves along its velocity; a path obstacle starts that far
@@ -34,13 +40,21 @@ Conventions and choices:
   rest of its path is unchanged. One draw per moving obstacle, in file
   order, even where ``j = 0``, so one obstacle's jitter does not change
   another's.
+* The command is clamped per axis (velocity bounds, acceleration), then its
+  norm to ``robot.speed_max_mps``.
 * ``clearance_m`` is the signed distance from the robot's disc to the
   nearest obstacle (negative when they overlap); ``collision`` is
-  ``clearance_m() <= 0``, touching included.
+  ``clearance_m() <= 0``, touching included. Both look at one instant; a
+  fast obstacle can pass through the robot between two. ``advance`` also
+  records the least clearance over the whole step it covers
+  (``last_step_min_clearance_m``, ``collision_during_last_step()``): exact
+  for discs and for a centre that stays outside boxes and polygons, sampled
+  every 1 cm of relative motion (error <= 5 mm) for the depth once inside.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -83,6 +97,12 @@ _ACCEL_SLACK: Final = 1e-9
 # Time is step_index * tau, which misses a start time on paper by rounding
 # (3 * 0.2 = 0.6000000000000001): a start within this is on time.
 _TIME_EPS_S: Final = 1e-9
+# Swept clearance: the relative displacement between two samples of a centre
+# that has met a box or polygon (the error bound is half of it).
+_SWEEP_SAMPLE_M: Final = 0.01
+# Golden-section and bisection steps for when a constant-velocity shape leaves
+# the bounds: 0.618**100 and 2**-100 of the interval, far below float rounding.
+_SEARCH_ITERATIONS: Final = 100
 
 
 # eq=False: the fields hold arrays, whose ``==`` is element-wise; identity is
@@ -270,9 +290,12 @@ class _Motion:
     """A moving obstacle's motion, jitter applied.
 
     Constant velocity: ``points_m`` is ``[1, 2]`` (the jittered start) and
-    ``velocity_mps`` is set. Path: ``points_m`` ``[P, 2]`` with arrival times
-    ``times_s`` ``[P]`` measured on the path's own clock, and the obstacle
-    is at path time ``path_start_s`` when it starts moving.
+    ``velocity_mps`` is set. Path: ``points_m`` ``[P, 2]`` with times
+    ``times_s`` ``[P]`` (strictly increasing) measured on the path's own
+    clock, a pause being a knot repeated at a later time, and the obstacle is
+    at path time ``path_start_s`` when it starts moving. Between knots the
+    motion is linear in time. ``leave_time_s`` is the world time from which
+    the obstacle is gone (``inf``: never).
     """
 
     spec: MovingObstacle
@@ -280,39 +303,71 @@ class _Motion:
     times_s: FloatArray
     path_start_s: float
     velocity_mps: FloatArray | None
+    leave_time_s: float
 
     @staticmethod
-    def build(spec: MovingObstacle, *, offset_m: float) -> _Motion:
+    def build(
+        spec: MovingObstacle, *, offset_m: float, bounds_m: tuple[float, float, float, float]
+    ) -> _Motion:
         start = np.array(spec.start_m, dtype=np.float64)
         if spec.velocity_mps is not None:
             v = np.array(spec.velocity_mps, dtype=np.float64)
             speed = float(np.hypot(v[0], v[1]))
             shift = v / speed * offset_m if speed > 0.0 else np.zeros(2)
+            start = start + shift
+            leave_s = math.inf
+            if spec.leave_at_end:
+                leave_s = spec.start_time_s + _exit_elapsed_s(spec, start, v, bounds_m=bounds_m)
             return _Motion(
                 spec=spec,
-                points_m=(start + shift)[None, :],
+                points_m=start[None, :],
                 times_s=np.zeros(1),
                 path_start_s=0.0,
                 velocity_mps=v,
+                leave_time_s=leave_s,
             )
         points = np.array([spec.start_m, *spec.waypoints_m], dtype=np.float64)  # [P, 2]
         speeds = np.array(spec.speeds_mps, dtype=np.float64)  # [P-1]
+        pauses = np.array(spec.pauses_s or (0.0,) * len(spec.waypoints_m), dtype=np.float64)
         if offset_m < 0.0:
             # Extend the path backwards along its first segment.
             first = points[1] - points[0]
             points = np.concatenate([points[:1] + first / np.hypot(*first) * offset_m, points])
             speeds = np.concatenate([speeds[:1], speeds])
-        lengths = np.hypot(*np.diff(points, axis=0).T)  # [P-1]
-        times = np.concatenate([[0.0], np.cumsum(lengths / speeds)])
-        arc = np.concatenate([[0.0], np.cumsum(lengths)])
-        start_arc = max(offset_m, 0.0)
+            pauses = np.concatenate([[0.0], pauses])
+        knots, times, arcs = [points[0]], [0.0], [0.0]
+        for i in range(len(speeds)):
+            length = float(np.hypot(*(points[i + 1] - points[i])))
+            knots.append(points[i + 1])
+            times.append(times[-1] + length / float(speeds[i]))
+            arcs.append(arcs[-1] + length)
+            if pauses[i] > 0.0:
+                knots.append(points[i + 1])
+                times.append(times[-1] + float(pauses[i]))
+                arcs.append(arcs[-1])
+        times_s = np.array(times)
+        path_start_s = _time_at_arc(max(offset_m, 0.0), arcs=arcs, times=times)
+        leave_s = math.inf
+        if spec.leave_at_end:
+            leave_s = spec.start_time_s + max(float(times_s[-1]) - path_start_s, 0.0)
         return _Motion(
             spec=spec,
-            points_m=points,
-            times_s=times,
-            path_start_s=float(np.interp(start_arc, arc, times)),
+            points_m=np.array(knots),
+            times_s=times_s,
+            path_start_s=path_start_s,
             velocity_mps=None,
+            leave_time_s=leave_s,
         )
+
+    def present(self, time_s: float) -> bool:
+        """Whether the obstacle is still in the world at ``time_s``."""
+        return time_s < self.leave_time_s - _TIME_EPS_S
+
+    def breaks_s(self) -> FloatArray:
+        """``[K]`` world times where the motion changes (it is linear between them)."""
+        start = self.spec.start_time_s
+        knots = start + self.times_s[self.times_s > self.path_start_s] - self.path_start_s
+        return np.array([start, *knots.tolist(), self.leave_time_s])
 
     def at(self, time_s: float) -> tuple[FloatArray, FloatArray]:
         """Position and velocity ``([2], [2])`` at ``time_s``."""
@@ -337,6 +392,145 @@ class _Motion:
         return position, velocity
 
 
+def _time_at_arc(arc_m: float, *, arcs: Sequence[float], times: Sequence[float]) -> float:
+    """Path time at which the path first reaches arc length ``arc_m``: a start that
+    far along skips the pauses before it, and still takes one at the point itself."""
+    if arc_m <= 0.0:
+        return 0.0
+    for k in range(len(arcs) - 1):
+        if arcs[k + 1] > arcs[k] and arcs[k + 1] >= arc_m:
+            fraction = (arc_m - arcs[k]) / (arcs[k + 1] - arcs[k])
+            return times[k] + max(fraction, 0.0) * (times[k + 1] - times[k])
+    return times[-1]
+
+
+def _half_extent_m(spec: MovingObstacle) -> FloatArray:
+    """``[2]`` half the extent of a moving obstacle's shape along x and y."""
+    if spec.shape == "disc":
+        assert spec.radius_m is not None
+        return np.array([spec.radius_m, spec.radius_m], dtype=np.float64)
+    assert spec.size_m is not None
+    return np.array(spec.size_m, dtype=np.float64) / 2.0
+
+
+def _shape_gap_to_bounds_m(
+    spec: MovingObstacle, center_m: FloatArray, *, bounds_m: tuple[float, float, float, float]
+) -> float:
+    """Distance from a moving obstacle's shape to the bounds' rectangle (0: they meet)."""
+    xmin, ymin, xmax, ymax = bounds_m
+    half = _half_extent_m(spec)
+    lo, hi = np.array([xmin, ymin]), np.array([xmax, ymax])
+    if spec.shape == "box":
+        gaps = np.maximum(np.maximum(lo - (center_m + half), (center_m - half) - hi), 0.0)
+        return float(np.hypot(*gaps))
+    outside = np.maximum(np.maximum(lo - center_m, center_m - hi), 0.0)
+    return max(float(np.hypot(*outside)) - float(half[0]), 0.0)
+
+
+def _exit_elapsed_s(
+    spec: MovingObstacle,
+    start_m: FloatArray,
+    velocity_mps: FloatArray,
+    *,
+    bounds_m: tuple[float, float, float, float],
+) -> float:
+    """Time after its start at which a constant-velocity shape leaves the bounds for good.
+
+    The shape meets the bounds over one interval of time (the gap is convex in
+    time: a convex set moving on a line against a convex set); this is its end,
+    ``0`` where the shape never meets them, ``inf`` where it never leaves.
+    """
+    xmin, ymin, xmax, ymax = bounds_m
+    half = _half_extent_m(spec)
+    # The interval on each axis where the shape's extent overlaps the bounds' (an
+    # outer bound of the true interval for a disc, exact for a box).
+    t_in, t_out = 0.0, math.inf
+    for axis, (lo, hi) in enumerate(((xmin, xmax), (ymin, ymax))):
+        c, v, h = float(start_m[axis]), float(velocity_mps[axis]), float(half[axis])
+        if v == 0.0:
+            if not lo - h <= c <= hi + h:
+                return 0.0
+            continue
+        a, b = sorted(((lo - h - c) / v, (hi + h - c) / v))
+        t_in, t_out = max(t_in, a), min(t_out, b)
+    if t_in > t_out:
+        return 0.0
+    if math.isinf(t_out) or spec.shape == "box":
+        return t_out
+
+    def gap(t: float) -> float:
+        return _shape_gap_to_bounds_m(spec, start_m + velocity_mps * t, bounds_m=bounds_m)
+
+    # Convex gap: golden-section for where it is least, then bisection for its end.
+    a, b = t_in, t_out
+    for _ in range(_SEARCH_ITERATIONS):
+        m1, m2 = a + (b - a) * 0.382, a + (b - a) * 0.618
+        a, b = (a, m2) if gap(m1) <= gap(m2) else (m1, b)
+    t_min = 0.5 * (a + b)
+    if gap(t_min) > 0.0:
+        return 0.0
+    a, b = t_min, t_out
+    for _ in range(_SEARCH_ITERATIONS):
+        mid = 0.5 * (a + b)
+        a, b = (mid, b) if gap(mid) <= 0.0 else (a, mid)
+    return b
+
+
+# --- swept clearance -------------------------------------------------------------
+
+
+def _point_segment_distances_m(points_m: FloatArray, a: FloatArray, b: FloatArray) -> FloatArray:
+    """Distance from ``[M, 2]`` points to the segment ``a``-``b`` -> ``[M]``."""
+    d = b - a
+    dd = float(d @ d)
+    s = np.zeros(len(points_m)) if dd == 0.0 else np.clip((points_m - a) @ d / dd, 0.0, 1.0)
+    gap = points_m - (a + s[:, None] * d)  # [M, 2]
+    return np.hypot(gap[:, 0], gap[:, 1])
+
+
+def _segment_meets_edges(a: FloatArray, b: FloatArray, vertices_m: FloatArray) -> bool:
+    """Whether the closed segment ``a``-``b`` meets any edge of a ``[V, 2]`` outline."""
+    c, e = vertices_m, np.roll(vertices_m, -1, axis=0)  # [V, 2]
+    d = b - a
+    o1 = _cross(d, c - a)  # [V]
+    o2 = _cross(d, e - a)
+    o3 = _cross(e - c, a - c)
+    o4 = _cross(e - c, b - c)
+    proper = (o1 * o2 <= 0.0) & (o3 * o4 <= 0.0)
+    # Collinear overlaps pass the test above only if the extents overlap too.
+    collinear = (o1 == 0.0) & (o2 == 0.0) & (o3 == 0.0) & (o4 == 0.0)
+    if np.any(collinear):
+        lo = np.minimum(a, b)
+        hi = np.maximum(a, b)
+        seg_lo, seg_hi = np.minimum(c, e), np.maximum(c, e)
+        overlap = np.all((seg_lo <= hi) & (lo <= seg_hi), axis=1)
+        proper = np.where(collinear, overlap, proper)
+    return bool(np.any(proper))
+
+
+def _segment_polygon_signed_m(a: FloatArray, b: FloatArray, vertices_m: FloatArray) -> float:
+    """Least signed distance from a point moving along ``a``-``b`` to a polygon.
+
+    Positive outside (exact: the segment-to-outline distance), negative inside
+    (minus the depth below the outline). Where the point meets or enters the
+    polygon the depth is sampled every ``_SWEEP_SAMPLE_M`` along the segment,
+    endpoints included, so it is within half of that of the true least value;
+    the result is then ``<= 0`` in any case.
+    """
+    ends = np.stack([a, b])  # [2, 2]
+    inside = point_in_polygon(ends, vertices_m)
+    if not inside.any() and not _segment_meets_edges(a, b, vertices_m):
+        return min(
+            float(polygon_boundary_distance_m(ends, vertices_m).min()),
+            float(_point_segment_distances_m(vertices_m, a, b).min()),
+        )
+    n = max(2, math.ceil(float(np.hypot(*(b - a))) / _SWEEP_SAMPLE_M) + 1)
+    points = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)  # [n, 2]
+    depth = polygon_boundary_distance_m(points, vertices_m)
+    signed = np.where(point_in_polygon(points, vertices_m), -depth, depth)
+    return min(0.0, float(signed.min()))
+
+
 # --- the world -----------------------------------------------------------------
 
 
@@ -347,6 +541,9 @@ class World:
         scenario: the scenario simulated.
         step_index: steps advanced since the start.
         start_offsets_m: the drawn start jitter of each moving obstacle (file order).
+        last_step_min_clearance_m: the least signed clearance over the last
+            step, every instant of it (see :meth:`advance`); before the first
+            step, the clearance at the start.
     """
 
     def __init__(self, scenario: Scenario, *, seed: int) -> None:
@@ -360,7 +557,7 @@ class World:
             for u, m in zip(jitter, scenario.moving_obstacles, strict=True)
         )
         self._motions = tuple(
-            _Motion.build(m, offset_m=o)
+            _Motion.build(m, offset_m=o, bounds_m=scenario.world.bounds_m)
             for m, o in zip(scenario.moving_obstacles, self.start_offsets_m, strict=True)
         )
         self._statics = tuple(_static_state(o) for o in scenario.static_obstacles)
@@ -384,6 +581,8 @@ class World:
         self._dv_max_mps = (
             np.array(r.accel_max_mps2, dtype=np.float64) * self._step_s * (1.0 + _ACCEL_SLACK)
         )
+        self._speed_max_mps = r.speed_max_mps
+        self.last_step_min_clearance_m = self.clearance_m()
 
     # --- state ---------------------------------------------------------------
 
@@ -410,30 +609,122 @@ class World:
     def apply_command(self, velocity_mps: tuple[float, float] | Sequence[float]) -> None:
         """Set the velocity for the current step, clamped per axis to the velocity
         bounds and to ``accel_max * tau`` away from the velocity the step began with
-        (so several commands in one step cannot add up past the acceleration)."""
+        (so several commands in one step cannot add up past the acceleration),
+        then scaled down to ``speed_max_mps`` in norm.
+
+        The scaling is towards zero; where that would leave the per-axis window
+        (bounds that exclude zero, or the acceleration window far from zero) the
+        velocity is pulled back towards the step's starting velocity instead, so
+        that neither limit is ever exceeded.
+        """
         command = np.asarray(velocity_mps, dtype=np.float64)
         if command.shape != (2,) or not np.all(np.isfinite(command)):
             raise ValueError(f"velocity_mps must be 2 finite numbers, got {velocity_mps!r}")
         v0 = self._step_start_velocity_mps
+        lo = np.maximum(v0 - self._dv_max_mps, self._velocity_min_mps)
+        hi = np.minimum(v0 + self._dv_max_mps, self._velocity_max_mps)
         reachable = np.clip(command, v0 - self._dv_max_mps, v0 + self._dv_max_mps)
-        self._velocity_mps = np.clip(reachable, self._velocity_min_mps, self._velocity_max_mps)
+        velocity = np.clip(reachable, self._velocity_min_mps, self._velocity_max_mps)
+        speed = float(np.hypot(*velocity))
+        s_max = self._speed_max_mps
+        if speed > s_max:
+            scaled = velocity * (s_max / speed)
+            if np.all((lo <= scaled) & (scaled <= hi)):
+                velocity = scaled
+            else:
+                # v0 is inside both limits: the point of v0 -> velocity at speed s_max.
+                d = velocity - v0
+                a, b, c = float(d @ d), 2.0 * float(v0 @ d), float(v0 @ v0) - s_max * s_max
+                u = (-b + math.sqrt(max(b * b - 4.0 * a * c, 0.0))) / (2.0 * a) if a else 0.0
+                velocity = v0 + min(max(u, 0.0), 1.0) * d
+        self._velocity_mps = velocity
 
     def advance(self) -> None:
-        """One step ``tau``: the robot moves at its velocity, obstacles follow their motion."""
+        """One step ``tau``: the robot moves at its velocity, obstacles follow their motion.
+
+        Also records ``last_step_min_clearance_m``, the least signed clearance
+        over the whole step (not only at its two instants): the robot moves
+        linearly at its velocity and every obstacle follows its motion, which is
+        linear between the instants where it changes (a waypoint, a pause, its
+        start, its leaving). Exact for discs and, while the robot's centre
+        stays outside a box or polygon, for those too; once the centre meets
+        one, its depth is sampled every 1 cm of the relative motion, so the
+        value is then within 5 mm of the true one (and below ``-radius``).
+        """
+        self.last_step_min_clearance_m = self.min_clearance_over_step_m()
         self._position_m = self._position_m + self._velocity_mps * self._step_s
         self.step_index += 1
         self._step_start_velocity_mps = self._velocity_mps.copy()
 
+    def min_clearance_over_step_m(
+        self,
+        *,
+        time_s: float | None = None,
+        start_m: Sequence[float] | None = None,
+        velocity_mps: Sequence[float] | None = None,
+    ) -> float:
+        """Least signed clearance over one step ``[time_s, time_s + tau]`` (see :meth:`advance`).
+
+        Args:
+            time_s: when the step begins; default now.
+            start_m: the robot's centre then; default where it is now.
+            velocity_mps: its velocity over the step (not clamped); default the
+                velocity set for the current step.
+        """
+        t0_s = self.time_s if time_s is None else time_s
+        t1_s = t0_s + self._step_s
+        start = self._position_m if start_m is None else np.asarray(start_m, dtype=np.float64)
+        velocity = (
+            self._velocity_mps
+            if velocity_mps is None
+            else np.asarray(velocity_mps, dtype=np.float64)
+        )
+        return self._swept_clearance_m(t0_s=t0_s, t1_s=t1_s, start_m=start, velocity_mps=velocity)
+
+    def _swept_clearance_m(
+        self, *, t0_s: float, t1_s: float, start_m: FloatArray, velocity_mps: FloatArray
+    ) -> float:
+        radius = self.scenario.robot.radius_m
+        end_m = start_m + velocity_mps * (t1_s - t0_s)
+        gap = math.inf
+        for s in self._statics:
+            assert s.vertices_m is not None
+            gap = min(gap, _segment_polygon_signed_m(start_m, end_m, s.vertices_m) - radius)
+        for m in self._motions:
+            if not m.present(t0_s):
+                continue
+            t_end = min(t1_s, m.leave_time_s)
+            breaks = m.breaks_s()
+            times = np.unique(
+                np.concatenate([[t0_s, t_end], breaks[(breaks > t0_s) & (breaks < t_end)]])
+            )
+            half = _half_extent_m(m.spec)
+            for ta, tb in itertools.pairwise(times.tolist()):
+                # The robot's centre relative to the obstacle's, linear over [ta, tb].
+                a = start_m + velocity_mps * (ta - t0_s) - m.at(ta)[0]
+                b = start_m + velocity_mps * (tb - t0_s) - m.at(tb)[0]
+                if m.spec.shape == "disc":
+                    d = float(_point_segment_distances_m(np.zeros((1, 2)), a, b)[0])
+                    gap = min(gap, d - float(half[0]) - radius)
+                else:
+                    outline = _box_vertices(np.zeros(2), (float(half[0]) * 2, float(half[1]) * 2))
+                    gap = min(gap, _segment_polygon_signed_m(a, b, outline) - radius)
+        return gap
+
     # --- obstacles -----------------------------------------------------------
 
     def obstacle_states(self, *, time_s: float | None = None) -> list[ObstacleState]:
-        """Every obstacle, static ones first (file order), then the moving ones.
+        """Every obstacle, static ones first (file order), then the moving ones that
+        have not left the world (``leave_at_end``), in file order.
 
         Args:
             time_s: when; default now (``time_s``).
         """
         t = self.time_s if time_s is None else time_s
-        return [*self._statics, *(_moving_state(m, time_s=t) for m in self._motions)]
+        return [
+            *self._statics,
+            *(_moving_state(m, time_s=t) for m in self._motions if m.present(t)),
+        ]
 
     # --- sensing -------------------------------------------------------------
 
@@ -442,7 +733,9 @@ class World:
         sensor = self.scenario.sensor
         origin = self._position_m
         ranges = np.full(sensor.beams, np.inf)
-        states = [_moving_state(m, time_s=self.time_s) for m in self._motions]
+        states = [
+            _moving_state(m, time_s=self.time_s) for m in self._motions if m.present(self.time_s)
+        ]
         segments = [self._static_segments_m]
         segments += [_edges(s.vertices_m) for s in states if s.vertices_m is not None]
         all_segments = np.concatenate(segments)
@@ -496,8 +789,13 @@ class World:
         return gap
 
     def collision(self) -> bool:
-        """Whether the robot's disc overlaps or touches any obstacle."""
+        """Whether the robot's disc overlaps or touches any obstacle now."""
         return self.clearance_m() <= 0.0
+
+    def collision_during_last_step(self) -> bool:
+        """Whether the robot's disc overlapped or touched any obstacle at any
+        instant of the last step (``last_step_min_clearance_m <= 0``)."""
+        return self.last_step_min_clearance_m <= 0.0
 
     def reached_goal(self) -> bool:
         goal = self.scenario.goal

@@ -20,7 +20,11 @@ from services.pvo_planner.pvo import (
     search_stencil,
     segment_square_distance,
 )
-from services.pvo_planner.reference import reference_collision_terms, reference_segment_square
+from services.pvo_planner.reference import (
+    reference_collision_terms,
+    reference_exclusive_terms,
+    reference_segment_square,
+)
 from shared.geometry import GridGeometry
 
 pytestmark = pytest.mark.reference
@@ -52,6 +56,7 @@ def _assert_matches_reference(
     robot_velocities: np.ndarray,
     horizon_steps: int,
     robot_radius_cells: float,
+    robot_offsets: np.ndarray | None = None,
 ) -> torch.Tensor:
     """Run the kernel (float32) and the reference (float64); return the kernel's P_{0:t}."""
     terms = collision_terms(
@@ -63,6 +68,7 @@ def _assert_matches_reference(
         robot_velocities=torch.from_numpy(robot_velocities),
         horizon_steps=horizon_steps,
         robot_radius_cells=robot_radius_cells,
+        robot_offsets_cells=None if robot_offsets is None else torch.from_numpy(robot_offsets),
     )
     ref_per_object, ref_cumulative = reference_collision_terms(
         occupancy.astype(np.float64),
@@ -73,6 +79,7 @@ def _assert_matches_reference(
         robot_velocities=robot_velocities,
         horizon_steps=horizon_steps,
         robot_radius_cells=robot_radius_cells,
+        robot_offsets=robot_offsets,
     )
     # float32 kernel against a float64 loop: sums of up to N terms in float32.
     torch.testing.assert_close(
@@ -101,6 +108,75 @@ def test_collision_terms_match_reference_on_random_grids(seed: int) -> None:
         robot_radius_cells=float(rng.uniform(0.3, 1.6)),
     )
     assert float(cumulative.max()) > 0.0  # the test must exercise something
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_collision_terms_match_reference_for_motions_that_start_off_centre(seed: int) -> None:
+    # The control rule's stopping points: motions that start away from the centre
+    # cell, standing ones (v = 0) among them, some reaching off the grid.
+    rng = np.random.default_rng(200 + seed)
+    geometry, occupancy, velocity_pdf, labels = _random_grid(
+        seed + 7, size=(15, 13), max_v=2, num_objects=2
+    )
+    velocities = rng.integers(-2, 3, size=(5, 2)).astype(np.int64)
+    velocities[:2] = 0
+    offsets = rng.integers(-6, 7, size=(5, 2)).astype(np.int64)
+    cumulative = _assert_matches_reference(
+        geometry,
+        occupancy,
+        velocity_pdf,
+        labels,
+        num_objects=2,
+        robot_velocities=velocities,
+        horizon_steps=3,
+        robot_radius_cells=float(rng.uniform(0.3, 1.6)),
+        robot_offsets=offsets,
+    )
+    assert float(cumulative.max()) > 0.0
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_terms_exclusive_over_steps_match_reference(seed: int) -> None:
+    rng = np.random.default_rng(300 + seed)
+    geometry, occupancy, velocity_pdf, labels = _random_grid(
+        seed + 11, size=(13, 15), max_v=2, num_objects=2
+    )
+    velocities = rng.integers(-2, 3, size=(4, 2)).astype(np.int64)
+    offsets = rng.integers(-4, 5, size=(4, 2)).astype(np.int64)
+    radius = float(rng.uniform(0.3, 1.6))
+    terms = collision_terms(
+        torch.from_numpy(occupancy),
+        torch.from_numpy(velocity_pdf),
+        torch.from_numpy(labels),
+        num_objects=2,
+        geometry=geometry,
+        robot_velocities=torch.from_numpy(velocities),
+        robot_offsets_cells=torch.from_numpy(offsets),
+        horizon_steps=4,
+        robot_radius_cells=radius,
+        exclusive_over_steps=True,
+    )
+    prefix, suffix = reference_exclusive_terms(
+        occupancy.astype(np.float64),
+        velocity_pdf.astype(np.float64),
+        labels,
+        num_objects=2,
+        geometry=geometry,
+        robot_velocities=velocities,
+        horizon_steps=4,
+        robot_radius_cells=radius,
+        robot_offsets=offsets,
+    )
+    assert terms.per_object_prefix is not None and terms.per_object_suffix is not None
+    torch.testing.assert_close(
+        terms.per_object_prefix, torch.from_numpy(prefix).float(), rtol=1e-5, atol=1e-6
+    )
+    torch.testing.assert_close(
+        terms.per_object_suffix, torch.from_numpy(suffix).float(), rtol=1e-5, atol=1e-6
+    )
+    assert float(terms.per_object_prefix.max()) > 0.0
+    # Both count each hypothesis once over the whole horizon at the ends.
+    torch.testing.assert_close(terms.per_object_prefix[:, -1], terms.per_object_suffix[:, 0])
 
 
 def test_collision_terms_match_reference_when_most_cells_are_out_of_reach() -> None:

@@ -6,8 +6,10 @@ import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
+from services.sensor_sim.world import World, point_in_polygon, polygon_boundary_distance_m
 from shared.scenario import (
     SCENARIO_DIR,
     BoxObstacle,
@@ -17,6 +19,7 @@ from shared.scenario import (
     load_scenario,
     parse_scenario,
     scenario_to_dict,
+    suite_scenarios,
     with_overrides,
 )
 
@@ -114,9 +117,25 @@ def test_crossroad_matches_the_paper_in_cells_and_steps() -> None:
 
 
 def test_round_trip_through_dict() -> None:
-    for name in ("occlusion", "crossroad"):
+    for name in ("occlusion", "crossroad", *suite_scenarios()):
         s = load_scenario(name)
         assert parse_scenario(scenario_to_dict(s), source=s.source) == s
+
+
+def test_round_trip_keeps_every_new_field() -> None:
+    data = path_data(pauses_s=[0.5, 0.0], leave_at_end=True)
+    data["moving_obstacles"][0]["waypoints_m"][-1] = [0.0, 9.0]  # exits past the bounds
+    data["robot"].update(speed_max_mps=2.0)
+    data["planner"].update(
+        control_rule="paper", stall_timeout_s=3.0, lookahead_m=1.5, route_margin_m=0.0
+    )
+    s = parse_scenario(data, source="test.toml")
+    again = scenario_to_dict(s)
+    assert again["robot"]["speed_max_mps"] == 2.0  # type: ignore[index]
+    assert parse_scenario(again, source="test.toml") == s
+    # No limit: left out of the table (TOML's inf would be refused), restored as inf.
+    plain = scenario_to_dict(load_scenario("crossroad"))
+    assert "speed_max_mps" not in plain["robot"]  # type: ignore[operator]
 
 
 # --- bad files -----------------------------------------------------------------
@@ -135,6 +154,14 @@ def test_round_trip_through_dict() -> None:
         ("bad_length.toml", ["robot.start_m = [0.0, 0.0, 0.0]", "2 numbers", "got 3"]),
         ("start_outside_bounds.toml", ["robot.start_m = [0.0, -7.0]", "inside world.bounds_m"]),
         ("not_toml.toml", ["not valid TOML", "line 8"]),
+        (
+            "accel_below_one_cell.toml",
+            ["robot.accel_max_mps2[0] = 2.0", "must be >= 2.5 m/s^2, one cell per step^2"],
+        ),
+        (
+            "exit_without_leave.toml",
+            ["moving_obstacles[0].waypoints_m[1] = [6.0, 2.0]", "must lie inside"],
+        ),
     ],
 )
 def test_bad_file_is_refused_naming_file_field_value_and_range(
@@ -170,6 +197,8 @@ def test_several_errors_are_all_reported_at_once() -> None:
 
 def test_missing_file_and_unknown_name_are_scenario_errors() -> None:
     with pytest.raises(ScenarioError, match=r"no such scenario file.*crossroad"):
+        load_scenario("no_such_scenario")
+    with pytest.raises(ScenarioError, match=r"no such scenario file.*suite/head_on_corridor"):
         load_scenario("no_such_scenario")
     with pytest.raises(ScenarioError, match=r"does_not_exist\.toml"):
         load_scenario(BAD_DIR / "does_not_exist.toml")
@@ -219,6 +248,17 @@ def test_missing_file_and_unknown_name_are_scenario_errors() -> None:
         ("planner.p_safe", 0.0, "planner.p_safe = 0.0: must be in (0, 1)"),
         ("planner.p_safe", 1.0, "planner.p_safe = 1.0: must be in (0, 1)"),
         ("planner.footprint_margin_m", -0.1, "planner.footprint_margin_m = -0.1: must be >= 0"),
+        ("planner.control_rule", "dwa", 'control_rule = "dwa": must be one of "pvonav", "paper"'),
+        ("planner.control_rule", 1, 'planner.control_rule = 1: must be one of "pvonav"'),
+        ("planner.stall_timeout_s", 0.0, "planner.stall_timeout_s = 0.0: must be > 0"),
+        ("planner.lookahead_m", -1.0, "planner.lookahead_m = -1.0: must be > 0"),
+        ("planner.route_margin_m", -0.1, "planner.route_margin_m = -0.1: must be >= 0"),
+        ("moving_obstacles[1].leave_at_end", 1, "leave_at_end = 1: must be a boolean, got an"),
+        (
+            "moving_obstacles[1].pauses_s",
+            [1.0],
+            "pauses_s = [1.0]: only allowed with waypoints_m (a path), not with velocity_mps",
+        ),
         ("inputs.gaussian_sigma_cells_per_step", 0.0, "must be > 0"),
         ("static_obstacles[0].shape", "circle", '= "circle": must be one of "box", "polygon"'),
         ("static_obstacles[0].size_m", [1.0, -1.0], "static_obstacles[0].size_m[1] = -1.0"),
@@ -305,6 +345,7 @@ def test_optional_fields_take_their_defaults() -> None:
         "moving_obstacles[0].start_time_s",
         "moving_obstacles[0].start_jitter_m",
         "planner.footprint_margin_m",
+        "planner.control_rule",
     ):
         set_path(data, path, DELETE)
     data["grid"]["cell_size_m"] = 0.2
@@ -317,6 +358,12 @@ def test_optional_fields_take_their_defaults() -> None:
     assert s.moving_obstacles[0].start_time_s == 0.0
     assert s.moving_obstacles[0].start_jitter_m == 0.0
     assert s.planner.footprint_margin_m == pytest.approx(0.1)  # half a cell
+    assert s.planner.control_rule == "pvonav"
+    assert s.planner.stall_timeout_s == 5.0
+    assert s.planner.lookahead_m == 1.0
+    assert s.planner.route_margin_m == 0.1
+    assert s.robot.speed_max_mps == math.inf
+    assert s.moving_obstacles[0].leave_at_end is False
 
 
 def test_integers_are_accepted_for_floats() -> None:
@@ -406,6 +453,30 @@ def test_waypoint_box_obstacle_loads() -> None:
     assert m.shape == "box" and m.size_m == (0.4, 0.6) and m.radius_m is None
     assert m.waypoints_m == ((0.0, 0.0), (0.0, 1.0))
     assert m.speeds_mps == (1.0, 0.5)
+    assert m.pauses_s == (0.0, 0.0)  # no pauses_s: never waits
+    assert m.leave_at_end is False
+
+
+def test_pauses_and_leave_at_end_load() -> None:
+    s = parse_scenario(path_data(pauses_s=[2, 0.5], leave_at_end=True), source="test.toml")
+    (m,) = s.moving_obstacles
+    assert m.pauses_s == (2.0, 0.5) and all(isinstance(p, float) for p in m.pauses_s)
+    assert m.leave_at_end is True
+    crossroad = load_scenario("crossroad")
+    assert all(m.pauses_s == () and not m.leave_at_end for m in crossroad.moving_obstacles)
+
+
+def test_only_a_leaving_obstacle_may_end_outside_the_bounds() -> None:
+    outside = [[0.0, 0.0], [0.0, 9.0]]  # the crossroad's bounds end at y = 6
+    s = parse_scenario(path_data(waypoints_m=outside, leave_at_end=True), source="t")
+    assert s.moving_obstacles[0].waypoints_m[-1] == (0.0, 9.0)
+    (problem,) = problems_of(path_data(waypoints_m=outside))
+    assert "moving_obstacles[0].waypoints_m[1] = [0.0, 9.0]: must lie inside" in problem
+    # Only the last waypoint, and never the start.
+    (problem,) = problems_of(path_data(waypoints_m=[[0.0, 9.0], [0.0, 1.0]], leave_at_end=True))
+    assert "moving_obstacles[0].waypoints_m[0] = [0.0, 9.0]: must lie inside" in problem
+    (problem,) = problems_of(path_data(start_m=[-9.0, 0.0], leave_at_end=True))
+    assert "moving_obstacles[0].start_m = [-9.0, 0.0]: must lie inside" in problem
 
 
 @pytest.mark.parametrize(
@@ -417,6 +488,10 @@ def test_waypoint_box_obstacle_loads() -> None:
         ({"waypoints_m": [[0.0, 0.0], [0.0, 9.0]]}, "waypoints_m[1] = [0.0, 9.0]: must lie inside"),
         ({"velocity_mps": [1.0, 0.0]}, "give either velocity_mps or waypoints_m"),
         ({"radius_m": 0.3}, 'radius_m = 0.3: only allowed with shape = "disc"'),
+        ({"pauses_s": [1.0]}, "pauses_s = [1.0]: must hold one pause per waypoint (2"),
+        ({"pauses_s": [1.0, -0.5]}, "pauses_s[1] = -0.5: must be >= 0"),
+        ({"pauses_s": 1.0}, "pauses_s = 1.0: must be an array of numbers, got a float"),
+        ({"leave_at_end": "yes"}, 'leave_at_end = "yes": must be a boolean, got a string'),
     ],
 )
 def test_bad_paths_are_refused(fields: dict[str, object], expected: str) -> None:
@@ -439,13 +514,61 @@ def test_velocity_limits_are_the_integers_inside_the_bounds() -> None:
     s = limits_for(
         velocity_min_mps=[-1.2, -0.2],
         velocity_max_mps=[2.4, 0.2],
-        accel_max_mps2=[2.0, 7.6],
+        accel_max_mps2=[4.9, 7.6],
         start_velocity_mps=[0.0, 0.0],
     )
     limits = s.velocity_limits_cells_per_step()
     assert limits.min_cells_per_step == (-2, 0)  # -2.4 -> -2, -0.4 -> 0: towards zero
     assert limits.max_cells_per_step == (4, 0)  # 4.8 -> 4, 0.4 -> 0
-    assert limits.accel_cells_per_step2 == (1, 3)  # 0.8 -> at least 1; 3.04 -> 3
+    assert limits.accel_cells_per_step2 == (1, 3)  # 1.96 -> 1, 3.04 -> 3: never rounded up
+    assert limits.speed_max_cells_per_step == math.inf  # no norm limit given
+
+
+def test_acceleration_below_one_cell_per_step2_is_refused_not_rounded_up() -> None:
+    # 1 cell/step^2 = 2.5 m/s^2: 2.0 m/s^2 would be planned as 2.5, more than the robot can do.
+    data = base()
+    data["robot"]["accel_max_mps2"] = [2.0, 2.4999]
+    problems = problems_of(data)
+    assert len(problems) == 2, problems
+    assert problems[0].startswith("test.toml: robot.accel_max_mps2[0] = 2.0: must be >= 2.5 m/s^2")
+    assert "one cell per step^2" in problems[0]
+    assert "grid.cell_size_m / planner.step_s^2 = 0.1 / 0.2^2" in problems[0]
+    assert problems[1].startswith("test.toml: robot.accel_max_mps2[1] = 2.4999: must be >= 2.5")
+    # Exactly one cell per step^2 on paper survives the float rounding of q / tau^2.
+    s = limits_for(accel_max_mps2=[2.5, 2.5])
+    assert s.velocity_limits_cells_per_step().accel_cells_per_step2 == (1, 1)
+    # The minimum follows the grid and the step: q = 0.2 m makes it 5 m/s^2.
+    data = base()
+    data["grid"]["cell_size_m"] = 0.2
+    data["planner"]["step_s"] = 0.4  # keep the velocity bounds whole cells per step
+    data["robot"]["accel_max_mps2"] = [1.0, 1.25]
+    (problem,) = problems_of(data)
+    assert "robot.accel_max_mps2[0] = 1.0: must be >= 1.25 m/s^2" in problem
+
+
+def test_speed_limit_is_optional_positive_and_in_cells_per_step() -> None:
+    s = limits_for(speed_max_mps=1.5)
+    assert s.robot.speed_max_mps == 1.5
+    assert s.velocity_limits_cells_per_step().speed_max_cells_per_step == 3.0  # exactly
+    assert load_scenario("crossroad").robot.speed_max_mps == math.inf
+    for bad, expected in (
+        (0.0, "robot.speed_max_mps = 0.0: must be > 0"),
+        (-1.0, "robot.speed_max_mps = -1.0: must be > 0"),
+        (math.inf, "robot.speed_max_mps = inf: must be finite"),
+        ("fast", 'robot.speed_max_mps = "fast": must be a number, got a string'),
+    ):
+        data = base()
+        data["robot"]["speed_max_mps"] = bad
+        (problem,) = problems_of(data)
+        assert expected in problem
+
+
+def test_start_velocity_faster_than_the_speed_limit_is_refused() -> None:
+    data = base()
+    data["robot"].update(speed_max_mps=1.0, start_velocity_mps=[0.8, 0.8])
+    (problem,) = problems_of(data)
+    assert "robot.start_velocity_mps = [0.8, 0.8]: its norm" in problem
+    assert "must be <= speed_max_mps = 1.0" in problem
 
 
 def test_velocity_bounds_without_a_whole_cell_velocity_are_refused() -> None:
@@ -472,10 +595,20 @@ def test_velocity_limits_exact_on_paper_survive_float_rounding() -> None:
 
 def test_overrides_apply_and_keep_everything_else() -> None:
     s = load_scenario("crossroad")
-    o = with_overrides(s, input="sensor", sensor_range_m=1.5, seed=7)
+    o = with_overrides(
+        s, input="sensor", sensor_range_m=1.5, seed=7, control_rule="paper", horizon_steps=8
+    )
     assert (o.input, o.sensor.range_m, o.seed) == ("sensor", 1.5, 7)
+    assert (o.planner.control_rule, o.planner.horizon_steps) == ("paper", 8)
     assert o.source == s.source
-    restored = with_overrides(o, input=s.input, sensor_range_m=s.sensor.range_m, seed=s.seed)
+    restored = with_overrides(
+        o,
+        input=s.input,
+        sensor_range_m=s.sensor.range_m,
+        seed=s.seed,
+        control_rule=s.planner.control_rule,
+        horizon_steps=s.planner.horizon_steps,
+    )
     assert restored == s
     assert with_overrides(s) == s
 
@@ -487,6 +620,10 @@ def test_overrides_apply_and_keep_everything_else() -> None:
         ({"sensor_range_m": -1.0}, "sensor.range_m = -1.0: must be > 0"),
         ({"sensor_range_m": math.inf}, "sensor.range_m = inf: must be finite"),
         ({"seed": -3}, "seed = -3: must be >= 0"),
+        ({"control_rule": "dwa"}, 'planner.control_rule = "dwa": must be one of "pvonav"'),
+        ({"horizon_steps": 0}, "planner.horizon_steps = 0: must be in [1, 20]"),
+        ({"horizon_steps": 21}, "planner.horizon_steps = 21: must be in [1, 20]"),
+        ({"horizon_steps": 2.5}, "planner.horizon_steps = 2.5: must be an integer, got a float"),
     ],
 )
 def test_overrides_are_validated(overrides: dict[str, Any], expected: str) -> None:
@@ -496,3 +633,109 @@ def test_overrides_are_validated(overrides: dict[str, Any], expected: str) -> No
     (problem,) = info.value.problems
     assert problem.startswith(f"{s.source} (overrides): ")
     assert expected in problem
+
+
+# --- loading by name: the suite ------------------------------------------------------
+
+
+def test_suite_names_resolve_under_the_scenario_dir(tmp_path: Path, monkeypatch: Any) -> None:
+    s = load_scenario("suite/head_on_corridor")
+    path = SCENARIO_DIR / "suite" / "head_on_corridor.toml"
+    assert s.source == str(path)
+    assert s == load_scenario(path) == load_scenario(str(path))
+    # A name with "/" that exists as a path (here relative, without .toml) stays a path.
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "scene").write_bytes(path.read_bytes())
+    assert load_scenario("mine/scene").source == "mine/scene"
+    # A name that resolves nowhere names the file it looked for and the shipped ones.
+    with pytest.raises(ScenarioError) as info:
+        load_scenario("suite/no_such_scene")
+    (problem,) = info.value.problems
+    assert problem.startswith(f"{SCENARIO_DIR / 'suite' / 'no_such_scene.toml'}: no such")
+    assert "suite/crowd_30" in problem
+
+
+SUITE_SCENES = {
+    "head_on_corridor",
+    "overtaking",
+    "crossing_90_slow",
+    "crossing_90_fast",
+    "crossing_45",
+    "doorway_emerging",
+    "hidden_behind_box",
+    "gap_on_line",
+    "gap_off_line",
+    "u_dead_end",
+    "corridor_2m",
+    "cluttered_room",
+    "crowd_8",
+    "crowd_16",
+    "crowd_30",
+}
+
+
+def test_suite_lists_every_scene_sorted() -> None:
+    names = suite_scenarios()
+    assert names == sorted(names)
+    assert {n.removeprefix("suite/") for n in names} == SUITE_SCENES
+    assert names == sorted(f"suite/{p.stem}" for p in (SCENARIO_DIR / "suite").glob("*.toml"))
+
+
+@pytest.mark.parametrize("name", suite_scenarios())
+def test_suite_scene_uses_the_suite_settings(name: str) -> None:
+    s = load_scenario(name)
+    assert s.name == name.removeprefix("suite/")
+    assert s.input == "perfect"
+    assert (s.grid.size_cells, s.grid.cell_size_m, s.grid.max_velocity_cells_per_step) == (
+        (128, 128),
+        0.1,
+        4,
+    )
+    assert (s.planner.step_s, s.planner.horizon_steps, s.planner.p_safe) == (0.2, 5, 0.1)
+    r = s.robot
+    assert r.radius_m == 0.25
+    assert (r.velocity_min_mps, r.velocity_max_mps) == ((-1.5, -1.5), (1.5, 1.5))
+    assert (r.speed_max_mps, r.accel_max_mps2) == (1.5, (2.5, 2.5))
+    limits = s.velocity_limits_cells_per_step()
+    assert limits.min_cells_per_step == (-3, -3) and limits.max_cells_per_step == (3, 3)
+    assert limits.accel_cells_per_step2 == (1, 1)
+    assert limits.speed_max_cells_per_step == 3.0
+    assert (s.sensor.range_m, s.sensor.beams, s.sensor.fov_rad) == (4.0, 360, 2 * math.pi)
+    assert s.goal.tolerance_m == 0.3
+    # About 3x the straight-line time at full speed, plus 20 s.
+    line_s = math.dist(r.start_m, s.goal.position_m) / r.speed_max_mps
+    assert s.max_steps == math.ceil(round((3 * line_s + 20.0) / s.planner.step_s, 6))
+    assert all(0.2 <= m.start_jitter_m <= 0.5 for m in s.moving_obstacles)
+    assert all(m.leave_at_end for m in s.moving_obstacles)
+
+
+def _static_outlines(s: Scenario) -> list[np.ndarray]:
+    return [
+        np.array(o.vertices_m() if isinstance(o, BoxObstacle) else o.vertices_m)
+        for o in s.static_obstacles
+    ]
+
+
+@pytest.mark.parametrize("name", suite_scenarios())
+def test_suite_scene_fits_its_bounds_and_keeps_start_and_goal_clear(name: str) -> None:
+    s = load_scenario(name)
+    xmin, ymin, xmax, ymax = s.world.bounds_m
+    points = [s.robot.start_m, s.goal.position_m]
+    for outline in _static_outlines(s):
+        points += [(float(x), float(y)) for x, y in outline]
+    for m in s.moving_obstacles:
+        # The last waypoint of a leaving obstacle is where it exits: outside on purpose.
+        points += [m.start_m, *(m.waypoints_m[:-1] if m.leave_at_end else m.waypoints_m)]
+    spare = min(min(x - xmin, xmax - x, y - ymin, ymax - y) for x, y in points)
+    assert spare >= 1.0 - 1e-9, f"{name}: only {spare:.2f} m inside the bounds"
+    # No static obstacle on the robot's start disc, nor on its disc at the goal.
+    for outline in _static_outlines(s):
+        for where in (s.robot.start_m, s.goal.position_m):
+            p = np.array([where])
+            assert not point_in_polygon(p, outline)[0]
+            gap = float(polygon_boundary_distance_m(p, outline)[0])
+            assert gap > s.robot.radius_m + s.goal.tolerance_m, (name, where, gap)
+    # Nor a moving one at the start, whatever the seed moves.
+    for seed in range(5):
+        assert World(s, seed=seed).clearance_m() > 0.1

@@ -506,3 +506,306 @@ def test_polygon_kernels_match_per_point_loops() -> None:
         dist = polygon_boundary_distance_m(points, vertices)
         want = [ref_boundary_distance(p, vertices) for p in points]
         np.testing.assert_allclose(dist, want, atol=2e-3)
+
+
+# --- pauses and leaving ----------------------------------------------------------------------
+
+
+def path_mover(name: str, **fields: Any) -> dict[str, Any]:
+    return {"name": name, "shape": "disc", "radius_m": 0.2, "start_m": [0.0, 0.0], **fields}
+
+
+def test_path_obstacle_waits_its_pause_at_each_waypoint() -> None:
+    walker = path_mover(
+        "w",
+        waypoints_m=[[1.0, 0.0], [1.0, 2.0]],
+        speeds_mps=[1.0, 2.0],
+        pauses_s=[0.5, 1.0],
+        start_time_s=0.2,
+    )
+    world = World(make(movers=[walker]), seed=0)
+    cases = [
+        (0.1, [0.0, 0.0], [0.0, 0.0]),  # before its start
+        (0.7, [0.5, 0.0], [1.0, 0.0]),  # first segment
+        (1.3, [1.0, 0.0], [0.0, 0.0]),  # arrived at 1.2 s: waits until 1.7 s
+        (1.6, [1.0, 0.0], [0.0, 0.0]),
+        (2.2, [1.0, 1.0], [0.0, 2.0]),  # second segment from 1.7 s, 2 m/s
+        (2.8, [1.0, 2.0], [0.0, 0.0]),  # arrived at 2.7 s; stays (it does not leave)
+        (50.0, [1.0, 2.0], [0.0, 0.0]),
+    ]
+    for t, position, velocity in cases:
+        (state,) = world.obstacle_states(time_s=t)
+        np.testing.assert_allclose(state.position_m, position, atol=1e-12, err_msg=str(t))
+        np.testing.assert_allclose(state.velocity_mps, velocity, atol=1e-12, err_msg=str(t))
+
+
+def test_jitter_ahead_starts_further_on_and_skips_the_pauses_behind_it() -> None:
+    walker = path_mover(
+        "w",
+        waypoints_m=[[1.0, 0.0], [1.0, 3.0]],
+        speeds_mps=[1.0, 1.0],
+        pauses_s=[1.0, 0.0],
+        start_jitter_m=1.5,
+    )
+    s = make(movers=[walker])
+    kinds = set()
+    for seed in range(40):
+        world = World(s, seed=seed)
+        (offset,) = world.start_offsets_m
+        if offset > 1.0:  # starts past the waypoint: no pause left
+            (state,) = world.obstacle_states(time_s=0.1)
+            np.testing.assert_allclose(state.position_m, [1.0, offset - 1.0 + 0.1], atol=1e-12)
+            kinds.add("past")
+        elif offset > 0.0:  # reaches the waypoint at 1 - offset, waits 1 s there
+            for t in (1.0 - offset + 0.05, 2.0 - offset - 0.05):
+                (state,) = world.obstacle_states(time_s=t)
+                np.testing.assert_allclose(state.position_m, [1.0, 0.0], atol=1e-12)
+                np.testing.assert_allclose(state.velocity_mps, [0.0, 0.0])
+            (state,) = world.obstacle_states(time_s=2.0 - offset + 0.5)
+            np.testing.assert_allclose(state.position_m, [1.0, 0.5], atol=1e-12)
+            kinds.add("before")
+    assert kinds == {"past", "before"}
+
+
+def test_leaving_path_obstacle_is_removed_after_its_last_pause() -> None:
+    leaver = path_mover(
+        "leaver",
+        start_m=[-2.0, 2.0],
+        waypoints_m=[[0.0, 2.0]],
+        speeds_mps=[1.0],
+        pauses_s=[0.6],
+        leave_at_end=True,
+    )
+    stayer = disc("stayer", (3.0, 0.0), 0.3)
+    s = make(statics=[box((0.0, -3.0), (1.0, 1.0))], movers=[leaver, stayer], sensor={"beams": 4})
+    world = World(s, seed=0)
+    # Arrives at 2.0 s, waits 0.6 s, is gone from 2.6 s on.
+    names = [o.name for o in world.obstacle_states(time_s=2.4)]
+    assert names == ["static_0", "leaver", "stayer"]
+    assert [o.name for o in world.obstacle_states(time_s=2.6)] == ["static_0", "stayer"]
+    assert [o.name for o in world.obstacle_states(time_s=99.0)] == ["static_0", "stayer"]
+    for _ in range(12):  # t = 2.4 s: the beam up meets it at (0, 2) - r...
+        world.advance()
+    assert world.time_s == pytest.approx(2.4)
+    assert world.scan().ranges_m[UP] == pytest.approx(1.8)
+    assert world.clearance_m() == pytest.approx(2.0 - 0.2 - 0.25)
+    world.advance()
+    world.advance()  # ...and at 2.8 s it is gone: no return, no clearance.
+    assert world.scan().ranges_m[UP] == np.inf
+    assert world.clearance_m() == pytest.approx(2.5 - 0.25)  # the box, 2.5 m below
+
+
+def test_leaving_constant_velocity_obstacle_goes_once_wholly_outside_the_bounds() -> None:
+    # The crossroad's bounds: [-6, 6]^2.
+    movers = [
+        disc("east", (0.0, 0.0), 0.3, velocity_mps=[1.0, 0.0], leave_at_end=True),
+        {
+            "name": "box_north",
+            "shape": "box",
+            "size_m": [0.4, 0.2],
+            "start_m": [0.0, 0.0],
+            "velocity_mps": [0.0, 1.0],
+            "leave_at_end": True,
+        },
+        # Out past the corner (6, 6): gone once 0.3 m from it, at t = 6 + 0.3 / sqrt(2).
+        disc("corner", (0.0, 0.0), 0.3, velocity_mps=[1.0, 1.0], leave_at_end=True),
+        disc("late", (5.9, 0.0), 0.3, velocity_mps=[1.0, 0.0], start_time_s=2.0, leave_at_end=True),
+        disc("still", (5.9, 0.0), 0.3, velocity_mps=[0.0, 0.0], leave_at_end=True),
+        disc("stays", (0.0, 0.0), 0.3, velocity_mps=[-1.0, 0.0]),
+    ]
+    world = World(make(movers=movers), seed=0)
+
+    def present(t: float) -> set[str]:
+        return {o.name for o in world.obstacle_states(time_s=t)}
+
+    assert present(0.0) == {"east", "box_north", "corner", "late", "still", "stays"}
+    assert {"east", "box_north", "corner"} <= present(6.09)
+    assert "box_north" not in present(6.11)  # its top edge leaves at y = 6.1
+    assert "corner" in present(6.2) and "corner" not in present(6.22)
+    assert "east" in present(6.29) and "east" not in present(6.31)
+    assert "late" in present(2.39) and "late" not in present(2.41)  # waits, then goes
+    assert {"still", "stays"} <= present(1000.0)
+
+
+# --- the speed limit -----------------------------------------------------------------------
+
+
+def limited(**robot: Any) -> World:
+    fields = {
+        "velocity_min_mps": [-2.0, -2.0],
+        "velocity_max_mps": [2.0, 2.0],
+        "accel_max_mps2": [5.0, 5.0],
+        "speed_max_mps": 1.5,
+    } | robot
+    return World(make(robot=fields), seed=0)
+
+
+def test_speed_limit_scales_the_command_down_in_its_direction() -> None:
+    world = limited()
+    world.apply_command((5.0, 5.0))  # per axis: +1 m/s from rest; norm 1.41 is allowed
+    np.testing.assert_allclose(world.robot_velocity_mps, [1.0, 1.0])
+    world.advance()
+    world.apply_command((2.0, 1.0))  # per axis (2.0, 1.0): norm 2.24, scaled to 1.5
+    v = world.robot_velocity_mps
+    assert math.hypot(*v) == pytest.approx(1.5)
+    np.testing.assert_allclose(v / math.hypot(*v), np.array([2.0, 1.0]) / math.sqrt(5.0))
+
+
+def test_speed_limit_pulls_back_towards_the_step_start_where_scaling_leaves_the_bounds() -> None:
+    # vy may not drop below 1.2 m/s: scaling (1.0, 1.2) down to 1.5 m/s would.
+    world = limited(velocity_min_mps=[-2.0, 1.2], start_velocity_mps=[0.0, 1.2], speed_max_mps=1.5)
+    world.apply_command((3.0, 1.2))
+    np.testing.assert_allclose(world.robot_velocity_mps, [0.9, 1.2], atol=1e-12)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.floats(0.3, 3.0),
+    st.floats(-1.0, 1.0),
+    st.lists(st.tuples(st.floats(-10.0, 10.0), st.floats(-10.0, 10.0)), min_size=1, max_size=12),
+)
+def test_any_command_sequence_respects_every_limit(
+    speed_max: float, vy_min: float, commands: list[tuple[float, float]]
+) -> None:
+    start_vy = max(vy_min, 0.0)
+    if math.hypot(0.0, start_vy) > speed_max:
+        return
+    world = limited(
+        velocity_min_mps=[-2.0, vy_min],
+        start_velocity_mps=[0.0, start_vy],
+        speed_max_mps=speed_max,
+    )
+    s = world.scenario
+    dv = np.array(s.robot.accel_max_mps2) * s.planner.step_s * (1.0 + 2 * _ACCEL_SLACK)
+    lo, hi = np.array(s.robot.velocity_min_mps), np.array(s.robot.velocity_max_mps)
+    for command in commands:
+        before = world.robot_velocity_mps
+        world.apply_command(command)
+        v = world.robot_velocity_mps
+        assert np.all(np.abs(v - before) <= dv + 1e-12)
+        assert np.all((lo - 1e-12 <= v) & (v <= hi + 1e-12))
+        assert math.hypot(*v) <= speed_max * (1.0 + 1e-12)
+        world.advance()
+
+
+# --- swept collision -----------------------------------------------------------------------
+
+
+def test_a_fast_disc_passing_through_between_two_instants_is_a_collision() -> None:
+    # 5 m/s: from 0.5 m left of the robot to 0.5 m right of it in one step, through it.
+    s = make(movers=[disc("bullet", (-0.5, 0.0), 0.1, velocity_mps=[5.0, 0.0])])
+    world = World(s, seed=0)
+    assert world.last_step_min_clearance_m == pytest.approx(0.5 - 0.1 - 0.25)  # the start
+    assert not world.collision_during_last_step()
+    before = world.collision()
+    world.advance()
+    after = world.collision()
+    assert not before and not after  # the instant checks see nothing...
+    assert world.clearance_m() == pytest.approx(0.15)
+    assert world.collision_during_last_step()  # ...the swept one sees it go through
+    assert world.last_step_min_clearance_m == pytest.approx(-0.1 - 0.25)
+    world.advance()
+    assert not world.collision_during_last_step()  # and it has gone by
+
+
+def test_swept_clearance_of_a_robot_passing_a_corner_is_the_closest_approach() -> None:
+    # The robot moves 0.5 m along y = 0 past a box corner at (0.1, 0.4): closest 0.4 m at x = 0.1.
+    s = make(statics=[box((0.6, 0.9), (1.0, 1.0))], robot={"velocity_min_mps": [-2.5, -2.5]})
+    world = World(s, seed=0)
+    world.apply_command((-1.0, 0.0))  # start from x = -0.2 moving +x is the same as below
+    gap = world.min_clearance_over_step_m(start_m=(-0.2, 0.0), velocity_mps=(2.5, 0.0))
+    assert gap == pytest.approx(0.4 - 0.25)
+    # Instants at x = -0.2 and x = 0.3 are both further from the corner.
+    assert math.hypot(0.3, 0.4) - 0.25 > gap and math.hypot(0.2, 0.4) - 0.25 > gap
+    # A robot whose centre crosses into the box: negative, about the depth reached.
+    inside = world.min_clearance_over_step_m(start_m=(0.8, 0.0), velocity_mps=(0.0, 2.5))
+    assert inside == pytest.approx(-0.1 - 0.25, abs=0.005)
+
+
+def ref_clearance(world: World, position: np.ndarray, t: float) -> float:
+    """The robot's signed clearance at ``position`` and time ``t``, one obstacle at a time."""
+    gap = math.inf
+    for s in world.obstacle_states(time_s=t):
+        if s.radius_m is not None:
+            d = float(np.hypot(*(position - s.position_m))) - s.radius_m
+        else:
+            assert s.vertices_m is not None
+            # The kernels, held against per-point loops above, at one point.
+            point = position[None, :]
+            d = float(polygon_boundary_distance_m(point, s.vertices_m)[0])
+            if point_in_polygon(point, s.vertices_m)[0]:
+                d = -d
+        gap = min(gap, d - world.scenario.robot.radius_m)
+    return gap
+
+
+@pytest.mark.reference
+def test_swept_clearance_matches_a_dense_sampling_of_the_step() -> None:
+    rng = np.random.default_rng(3)
+    u_shape = {
+        "shape": "polygon",
+        "vertices_m": [
+            *([-1.8, -0.5], [-1.5, -0.5], [-1.5, 1.7], [1.5, 1.7]),
+            *([1.5, -0.5], [1.8, -0.5], [1.8, 2.0], [-1.8, 2.0]),
+        ],
+    }
+    seen = set()
+    for trial in range(6):
+        statics = [
+            box(
+                tuple(rng.uniform(-2.0, 2.0, 2)),
+                tuple(rng.uniform(0.2, 1.5, 2)),
+                rng.uniform(-1, 1),
+            )
+            for _ in range(2)
+        ] + [u_shape]
+        movers = [
+            disc(
+                f"d{k}",
+                tuple(rng.uniform(-2.0, 2.0, 2)),
+                float(rng.uniform(0.1, 0.4)),
+                velocity_mps=list(rng.uniform(-4.0, 4.0, 2)),
+            )
+            for k in range(3)
+        ]
+        movers.append(
+            {
+                "name": "walker",
+                "shape": "box",
+                "size_m": list(rng.uniform(0.2, 0.8, 2)),
+                "start_m": [0.0, -0.3],
+                "waypoints_m": [[0.3, 0.0], [0.3, 0.6], [-0.5, 0.6]],
+                "speeds_mps": [2.0, 3.0, 2.0],
+                "pauses_s": [0.05, 0.0, 0.0],
+                "leave_at_end": True,
+            }
+        )
+        world = World(make(statics=statics, movers=movers), seed=trial)
+        for _ in range(4):
+            t0 = float(rng.choice([0.0, 0.1, 0.2, 0.3, 0.4, 0.5]))
+            start = rng.uniform(-1.5, 1.5, 2)
+            velocity = rng.uniform(-2.5, 2.5, 2)
+            swept = world.min_clearance_over_step_m(
+                time_s=t0, start_m=tuple(start), velocity_mps=tuple(velocity)
+            )
+            ts = np.linspace(t0, t0 + 0.2, 401)
+            dense = min(ref_clearance(world, start + velocity * (t - t0), t) for t in ts)
+            # Exact outside: no higher than the samples, lower by at most half a sample's
+            # relative displacement (<= 9.2 m/s * 0.5 ms / 2); a depth inside is sampled
+            # every 1 cm of relative motion (within 5 mm).
+            radius = world.scenario.robot.radius_m
+            exact = swept > -radius  # no centre entered a box or polygon
+            assert swept <= dense + (1e-9 if exact else 0.005), (trial, swept, dense)
+            assert swept >= dense - 0.0024 - (0.0 if exact else 0.005), (trial, swept, dense)
+            seen.add("clear" if swept > 0.0 else "touching" if exact else "inside")
+    assert seen == {"clear", "touching", "inside"}
+
+
+def test_recorded_swept_clearance_is_never_above_either_instant() -> None:
+    world = World(load_scenario("crossroad"), seed=0)
+    for _ in range(60):
+        before = world.clearance_m()
+        world.apply_command((0.0, 2.5))
+        world.advance()
+        assert world.last_step_min_clearance_m <= min(before, world.clearance_m()) + 1e-12
+        assert world.collision_during_last_step() == (world.last_step_min_clearance_m <= 0.0)
