@@ -93,10 +93,15 @@ def _max_speed_mps(scenario: Scenario, name: str) -> float:
     return max(spec.speeds_mps)
 
 
-def _move_kernel(max_cells: float, *, axis_limit_cells: int) -> BoolGrid:
-    n = axis_limit_cells
+def _move_kernel(*, axis_cells: tuple[int, int], norm_cells: float) -> BoolGrid:
+    """``[2n+1, 2n+1]`` the lattice moves of one step: per axis and in norm."""
+    n = max(axis_cells)
     dx, dy = np.meshgrid(np.arange(-n, n + 1), np.arange(-n, n + 1), indexing="ij")
-    return (dx * dx + dy * dy) <= max_cells * max_cells + 1e-9  # type: ignore[no-any-return]
+    return (
+        (np.abs(dx) <= axis_cells[0])
+        & (np.abs(dy) <= axis_cells[1])
+        & ((dx * dx + dy * dy) <= norm_cells * norm_cells + 1e-9)
+    )
 
 
 def solve(scenario: Scenario, *, seed: int, name: str) -> Result:
@@ -111,15 +116,18 @@ def solve(scenario: Scenario, *, seed: int, name: str) -> Result:
     points = np.stack([gx.ravel(), gy.ravel()], axis=1)  # [X*Y, 2]
     shape = gx.shape
 
-    speed_mps = min(
-        robot.speed_max_mps, max(map(abs, (*robot.velocity_min_mps, *robot.velocity_max_mps)))
+    vx, vy = robot.velocity_max_mps
+    if robot.velocity_min_mps != (-vx, -vy):
+        raise ValueError(f"{name}: the search assumes per-axis limits symmetric about zero")
+    speed_mps = min(robot.speed_max_mps, math.hypot(vx, vy))
+    step_m = speed_mps * tau  # the longest move in one step
+    kernel = _move_kernel(
+        axis_cells=(
+            math.floor(vx * tau / LATTICE_M + 1e-9),
+            math.floor(vy * tau / LATTICE_M + 1e-9),
+        ),
+        norm_cells=step_m / LATTICE_M,
     )
-    step_m = speed_mps * tau
-    axis_cells = math.floor(
-        max(abs(v) for v in (*robot.velocity_min_mps, *robot.velocity_max_mps)) * tau / LATTICE_M
-        + 1e-9
-    )
-    kernel = _move_kernel(step_m / LATTICE_M, axis_limit_cells=axis_cells)
 
     # Static obstacles: the robot alone against convex corners, the robot's own step.
     static_margin = _chord_margin_m(combined_radius_m=robot.radius_m, step_displacement_m=step_m)
@@ -164,7 +172,7 @@ def solve(scenario: Scenario, *, seed: int, name: str) -> Result:
                 scene=name,
                 seed=seed,
                 feasible=clearance > 0.0,
-                time_s=step * tau,
+                time_s=round(step * tau, 6),
                 straight_line_s=line_s,
                 min_clearance_m=clearance,
             )

@@ -20,8 +20,9 @@ Choices the schema leaves open, made here:
   ``moving_obstacles`` arrays, a static obstacle's ``name`` and ``yaw_rad``,
   a moving obstacle's ``start_jitter_m``, ``pauses_s`` and ``leave_at_end``,
   the robot's ``speed_max_mps``, and the planner's ``footprint_margin_m``,
-  ``control_rule``, ``stall_timeout_s``, ``lookahead_m`` and
-  ``route_margin_m`` are optional; every other field is required.
+  ``control_rule``, ``stall_timeout_s``, ``lookahead_m``,
+  ``route_margin_m``, ``hidden_obstacle_radius_m`` and ``unknown_occupancy``
+  are optional; every other field is required.
 * A path obstacle moves from ``start_m`` through every point of
   ``waypoints_m`` in turn; ``speeds_mps[i]`` is the speed on the segment that
   ends at ``waypoints_m[i]`` and ``pauses_s[i]`` how long it waits there
@@ -261,6 +262,12 @@ class PlannerSpec:
         lookahead_m: distance along the global route of the point aimed at.
         route_margin_m: extra inflation of static obstacles for the global
             route, beyond the robot's radius.
+        hidden_obstacle_radius_m: pvonav's rule: the smallest obstacle that may
+            hide in unknown space; unknown cells no such disc could cover (thin
+            slivers of shadow) take no part. 0 keeps them all.
+        unknown_occupancy: pvonav's rule: the occupancy the PVO gives unknown
+            space where the filter holds its prior 0.5 (other values are mapped
+            piecewise linearly, 0 and 1 kept). 0.5 keeps the filter's values.
     """
 
     step_s: float
@@ -271,6 +278,8 @@ class PlannerSpec:
     stall_timeout_s: float = 5.0
     lookahead_m: float = 1.0
     route_margin_m: float = 0.1
+    hidden_obstacle_radius_m: float = 0.2
+    unknown_occupancy: float = 0.3
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -1076,6 +1085,8 @@ def _parse_planner(t: _Table | None, *, cell_size_m: float | None) -> PlannerSpe
     stall = t.number("stall_timeout_s", default=5.0, gt=0.0)
     lookahead = t.number("lookahead_m", default=1.0, gt=0.0)
     route_margin = t.number("route_margin_m", default=0.1, ge=0.0)
+    hidden = t.number("hidden_obstacle_radius_m", default=0.2, ge=0.0)
+    unknown = t.number("unknown_occupancy", default=0.3, gt=0.0, lt=1.0)
     t.finish()
     if (
         step is None
@@ -1086,6 +1097,8 @@ def _parse_planner(t: _Table | None, *, cell_size_m: float | None) -> PlannerSpe
         or stall is None
         or lookahead is None
         or route_margin is None
+        or hidden is None
+        or unknown is None
     ):
         return None
     return PlannerSpec(
@@ -1097,6 +1110,8 @@ def _parse_planner(t: _Table | None, *, cell_size_m: float | None) -> PlannerSpe
         stall_timeout_s=stall,
         lookahead_m=lookahead,
         route_margin_m=route_margin,
+        hidden_obstacle_radius_m=hidden,
+        unknown_occupancy=unknown,
     )
 
 
@@ -1384,6 +1399,8 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, object]:
             "stall_timeout_s": plan.stall_timeout_s,
             "lookahead_m": plan.lookahead_m,
             "route_margin_m": plan.route_margin_m,
+            "hidden_obstacle_radius_m": plan.hidden_obstacle_radius_m,
+            "unknown_occupancy": plan.unknown_occupancy,
         },
         "inputs": {
             "gaussian_sigma_cells_per_step": scenario.inputs.gaussian_sigma_cells_per_step,

@@ -1,14 +1,19 @@
 """``pvonav``: the command line.
 
 Every sub-command explains its options with ``--help``. Exit status: 0 on
-success, 2 when the input (scenario file, arguments) is refused.
+success, 2 when the input (scenario file, arguments) is refused, 141 when
+standard output was closed before the command was done writing to it
+(``pvonav echo scan | head -1``): quietly, as a program killed by SIGPIPE
+exits in a shell (128 + 13), so ``set -o pipefail`` sees the same as for
+``yes | head -1``.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import importlib.metadata
 import logging
+import os
 import sys
 import tempfile
 from collections.abc import Callable, Sequence
@@ -22,6 +27,7 @@ __all__ = ["main"]
 logger = logging.getLogger(__name__)
 
 EXIT_BAD_INPUT = 2
+EXIT_BROKEN_PIPE = 128 + 13  # 128 + SIGPIPE, what a shell reports for `yes | head -1`
 
 
 def _add_scenario_arguments(p: argparse.ArgumentParser) -> None:
@@ -53,8 +59,10 @@ def _scenario_from(args: argparse.Namespace) -> Scenario:
 
 def _print_summary(summary: dict[str, object], *, as_json: bool) -> None:
     """The run's summary: one JSON line (the last of stdout), or one field a line."""
+    from services.launcher.report import strict_json
+
     if as_json:
-        print(json.dumps(summary))
+        print(strict_json(summary))
     else:
         for key, value in summary.items():
             print(f"{key:>18}: {value}")
@@ -232,9 +240,12 @@ def _add_up(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 def _cmd_up(args: argparse.Namespace) -> int:
     from services.launcher.report import write_report
-    from services.launcher.stack import StackOptions, run_stack
+    from services.launcher.stack import StackOptions, port_in_use, run_stack
 
     scenario = _scenario_from(args)
+    if args.port and port_in_use(args.port):
+        print(f"pvonav up: port {args.port} is in use (use --port)", file=sys.stderr)
+        return EXIT_BAD_INPUT
     run_dir = args.out if args.out is not None else Path(tempfile.mkdtemp(prefix="pvonav-up-"))
     options = StackOptions(
         scenario=scenario,
@@ -254,12 +265,20 @@ def _cmd_up(args: argparse.Namespace) -> int:
         f"--command-key-file) in {run_dir}",
         file=sys.stderr,
     )
-    result, summary = run_stack(options, timeout_s=args.timeout_s)
+    result, summary = run_stack(options, timeout_s=args.timeout_s, on_ready=_print_ready)
     if result.steps:
-        paths = write_report(result, run_dir)
+        brakes = summary.get("supervisor_brakes")
+        paths = write_report(
+            result, run_dir, supervisor_brakes=brakes if isinstance(brakes, int) else None
+        )
         summary["outputs"] = {k: str(v) for k, v in paths.items()}
     _print_summary(summary, as_json=args.json)
     return 0 if summary["completed"] else 1
+
+
+def _print_ready(services: Sequence[str]) -> None:
+    """One line, on stderr beside the launcher's other status lines, once all are alive."""
+    print(f"stack ready: {', '.join(services)}", file=sys.stderr, flush=True)
 
 
 def _add_eval(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -332,12 +351,20 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
 
 
+def _version() -> str:
+    try:
+        return importlib.metadata.version("pvonav")
+    except importlib.metadata.PackageNotFoundError:  # run from a checkout, not installed
+        return "unknown (not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="pvonav",
         description="Navigation among moving obstacles with a Bayesian Occupancy Filter and "
         "cell-to-cell Probabilistic Velocity Obstacles.",
     )
+    parser.add_argument("--version", action="version", version=f"pvonav {_version()}")
     parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_run(sub)
@@ -378,7 +405,7 @@ def _commands() -> dict[str, Callable[[argparse.Namespace], int]]:
     return {**COMMANDS, **RECORD_COMMANDS, **TOOL_COMMANDS}
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def _run(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     init_logging("pvonav", level=args.log_level.upper())
@@ -387,6 +414,30 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ScenarioError as error:
         print(f"pvonav: scenario refused:\n{error}", file=sys.stderr)
         return EXIT_BAD_INPUT
+
+
+def _stdout_to_devnull() -> None:
+    """Point descriptor 1 at /dev/null: the interpreter's last flush then finds no closed pipe."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # replaced by something without a descriptor
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, fd)
+    os.close(devnull)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        try:
+            return _run(argv)
+        finally:
+            # Here (not at the interpreter's exit) a closed pipe shows, also after --help
+            # or --version (argparse's SystemExit).
+            sys.stdout.flush()
+    except BrokenPipeError:  # the reader went away (`| head -1`): nothing left to say
+        _stdout_to_devnull()
+        return EXIT_BROKEN_PIPE
 
 
 if __name__ == "__main__":

@@ -18,7 +18,27 @@ from matplotlib.patches import Circle, Patch, Polygon, Rectangle
 from services.launcher.closed_loop import RunResult
 from shared.scenario import BoxObstacle, PolygonObstacle
 
-__all__ = ["trajectory_document", "write_report"]
+__all__ = ["json_ready", "run_title", "strict_json", "trajectory_document", "write_report"]
+
+
+def json_ready(value: object) -> object:
+    """``value`` with every float that is not finite (NaN, +-inf) replaced by None.
+
+    JSON has no NaN or Infinity: ``json.dumps`` writes them as bare tokens that
+    strict parsers (JavaScript's, jq's) refuse. A missing number is ``null``.
+    """
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_ready(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_ready(v) for v in value]
+    return value
+
+
+def strict_json(value: object, *, indent: int | None = None) -> str:
+    """``value`` as strict JSON (:func:`json_ready`): every JSON document the CLI writes."""
+    return json.dumps(json_ready(value), indent=indent, allow_nan=False)
 
 
 def trajectory_document(result: RunResult) -> dict[str, object]:
@@ -78,11 +98,37 @@ def _draw_scene(ax: Axes, result: RunResult) -> None:
     ax.plot([gx], [gy], marker="*", color="green", ms=12, label="goal")
 
 
-def write_report(result: RunResult, out_dir: Path) -> dict[str, Path]:
-    """Write ``trajectory.json`` and ``run.png`` into ``out_dir``; return their paths."""
+def run_title(result: RunResult, *, supervisor_brakes: int | None = None) -> str:
+    """The picture's title: the run, its outcome, collisions and brakes.
+
+    ``emergency_brakes`` counts the steps whose proposal the planner marked
+    braking (no safe velocity); the supervisor's brakes (its own count: faults
+    such as stale inputs, a lost service, an e-stop, a planner brake) are shown
+    beside them where the run had a supervisor. Not summed: a planner brake is
+    also a supervisor brake.
+    """
+    summary = result.summary()
+    brakes = f"{summary['emergency_brakes']} planner brakes"
+    if supervisor_brakes is not None:
+        brakes += f", {supervisor_brakes} supervisor brakes"
+    return (
+        f"{summary['scenario']} / {summary['input']} (seed {summary['seed']}): "
+        f"{'goal' if summary['reached_goal'] else 'no goal'}, "
+        f"{summary['collisions']} collisions, {brakes}"
+    )
+
+
+def write_report(
+    result: RunResult, out_dir: Path, *, supervisor_brakes: int | None = None
+) -> dict[str, Path]:
+    """Write ``trajectory.json`` and ``run.png`` into ``out_dir``; return their paths.
+
+    ``supervisor_brakes``: the supervisor's brakes over the run (``pvonav up``),
+    None where there was no supervisor (``pvonav run``).
+    """
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {"trajectory": out_dir / "trajectory.json", "picture": out_dir / "run.png"}
-    paths["trajectory"].write_text(json.dumps(trajectory_document(result), indent=1))
+    paths["trajectory"].write_text(strict_json(trajectory_document(result), indent=1))
 
     fig, ax = plt.subplots(figsize=(7, 7))
     _draw_scene(ax, result)
@@ -109,7 +155,7 @@ def write_report(result: RunResult, out_dir: Path) -> dict[str, Path]:
         brakes = [s.robot_position_m for s in result.steps if s.braked]
         if brakes:
             bx, by = zip(*brakes, strict=True)
-            ax.plot(bx, by, "x", color="black", ms=6, label="emergency brake")
+            ax.plot(bx, by, "x", color="black", ms=6, label="planner brake")
         for s in result.steps:
             if s.collision:
                 ax.add_patch(
@@ -125,13 +171,7 @@ def write_report(result: RunResult, out_dir: Path) -> dict[str, Path]:
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    summary = result.summary()
-    ax.set_title(
-        f"{summary['scenario']} / {summary['input']} (seed {summary['seed']}): "
-        f"{'goal' if summary['reached_goal'] else 'no goal'}, "
-        f"{summary['collisions']} collisions, {summary['emergency_brakes']} brakes",
-        fontsize=10,
-    )
+    ax.set_title(run_title(result, supervisor_brakes=supervisor_brakes), fontsize=10)
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     fig.savefig(paths["picture"], dpi=110)

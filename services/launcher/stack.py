@@ -23,7 +23,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,11 +32,18 @@ from services.launcher.closed_loop import InputMode, ObstacleRecord, RunResult, 
 from shared.auth import new_key_file
 from shared.bus import Bus, Sample, ZenohBus
 from shared.keys import Keys
-from shared.messages import CodecError, GroundTruth, Proposal, ServiceStats, decode
+from shared.messages import (
+    CodecError,
+    GroundTruth,
+    Proposal,
+    ServiceStats,
+    SupervisorState,
+    decode,
+)
 from shared.scenario import Scenario
 from shared.zenoh_config import ZenohOptions, build_zenoh_config
 
-__all__ = ["Stack", "StackOptions", "StackRun", "free_port", "run_stack"]
+__all__ = ["Stack", "StackOptions", "StackRun", "free_port", "port_in_use", "run_stack"]
 
 logger = logging.getLogger(__name__)
 
@@ -53,6 +60,21 @@ def free_port() -> int:
         s.bind(("127.0.0.1", 0))
         port: int = s.getsockname()[1]
         return port
+
+
+def port_in_use(port: int) -> bool:
+    """Whether a socket already holds TCP ``port`` on 127.0.0.1 (the router could not listen).
+
+    The probe sets ``SO_REUSEADDR``, as Zenoh's listener does, so a port left
+    in TIME_WAIT by a stack that just stopped does not count as in use.
+    """
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return True
+        return False
 
 
 def _die_with_parent() -> None:  # runs in the child between fork and exec
@@ -252,6 +274,10 @@ class Stack:
             return set(self._alive)
 
     def wait_alive(self, services: Sequence[str], *, timeout_s: float) -> bool:
+        """Wait until every one of ``services`` holds its liveliness token.
+
+        False after ``timeout_s``, or as soon as one of them has exited.
+        """
         deadline = time.monotonic() + timeout_s
         with self._alive_cond:
             while not set(services) <= self._alive:
@@ -294,6 +320,7 @@ class StackRun:
     truths: dict[int, GroundTruth] = field(default_factory=dict)
     proposals: dict[int, Proposal] = field(default_factory=dict)  # by scan_seq
     stats: dict[str, ServiceStats] = field(default_factory=dict)
+    supervisor_state: SupervisorState | None = None  # the latest heard
     done: threading.Event = field(default_factory=threading.Event)
     rejected: int = 0
 
@@ -314,6 +341,15 @@ class StackRun:
             self.rejected += 1
             return
         self.proposals.setdefault(proposal.scan_seq, proposal)
+
+    def on_supervisor_state(self, sample: Sample) -> None:
+        try:
+            state = decode(SupervisorState, sample.payload)
+        except CodecError:
+            self.rejected += 1
+            return
+        if self.supervisor_state is None or state.seq > self.supervisor_state.seq:
+            self.supervisor_state = state
 
     def on_stats(self, sample: Sample) -> None:
         try:
@@ -382,18 +418,26 @@ def monitored(stack: Stack) -> Iterator[StackRun]:
         stack.bus.subscribe(keys.ground_truth, run.on_truth),
         stack.bus.subscribe(keys.proposal, run.on_proposal),
         stack.bus.subscribe(keys.stats_all, run.on_stats),
+        stack.bus.subscribe(keys.supervisor_state, run.on_supervisor_state),
     ):
         yield run
 
 
 def run_stack(
-    options: StackOptions, *, timeout_s: float, start_timeout_s: float = 60.0
+    options: StackOptions,
+    *,
+    timeout_s: float,
+    start_timeout_s: float = 60.0,
+    on_ready: Callable[[Sequence[str]], None] | None = None,
 ) -> tuple[RunResult, dict[str, object]]:
     """Start the stack, run to the goal or the step limit, stop it.
 
+    ``on_ready`` is called once with the services started, when every one of
+    them is alive (holds its liveliness token), before the run is followed.
+
     Returns the run as the one-process loop records it, and the summary (the
-    same fields as ``pvonav run``'s, plus ``clock``, ``completed`` and the
-    per-service counters).
+    same fields as ``pvonav run``'s, plus ``clock``, ``completed``,
+    ``supervisor_brakes`` and the per-service counters).
     """
     interrupted = threading.Event()
 
@@ -410,6 +454,8 @@ def run_stack(
             if not alive:
                 missing = sorted(set(options.services) - stack.alive())
                 logger.error("services not alive after %.0f s: %s", start_timeout_s, missing)
+            elif on_ready is not None:
+                on_ready(options.services)
             deadline = time.monotonic() + timeout_s
             while alive and not run.done.is_set() and not interrupted.is_set():
                 if time.monotonic() > deadline:
@@ -420,12 +466,17 @@ def run_stack(
                     logger.error("service(s) exited early: %s", crashed)
                     break
                 run.done.wait(0.2)
+            # Before the teardown: a service stopping is a fault to the supervisor, not a
+            # brake of the run.
+            last_state = run.supervisor_state
             exit_codes = stack.stop_all()
             time.sleep(0.3)  # the final stats reports
             result = run.result(options.scenario, input_mode=options.scenario.input)
             summary = result.summary()
             summary["clock"] = options.clock
             summary["completed"] = run.done.is_set()
+            # The supervisor's own count (SupervisorState.num_brakes); None: none heard.
+            summary["supervisor_brakes"] = None if last_state is None else last_state.num_brakes
             summary["services"] = {
                 name: {
                     "messages_in": s.messages_in,

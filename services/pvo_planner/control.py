@@ -33,7 +33,11 @@ what "safe" means and what happens when nothing is:
   the moving part over-approximated, as in the paper, by ``v`` held for
   ``T_safe`` steps, and the standing part evaluated by the PVO for a robot at
   ``s(v)`` with velocity 0 over the rest of the horizon; per object ``k`` the
-  two parts add (a union bound), objects are independent (eq. (8)).
+  two parts add (a union bound), objects are independent (eq. (8)). The
+  standing part counts observed objects only: unknown space is a hazard to
+  motion (the paper's point: a robot that sees little moves slowly), not a
+  prediction that something will run into a robot standing there; counted, a
+  robot next to a doorway could neither stand nor move.
 * Over steps, each (object, velocity) hypothesis counts once:
   ``P^k_{0:t} = min(1, sum_n max_{s <= t} P_coll(v, k, v_n, s))``, where eq. (9)
   compounds the same hypothesis at every step as if independent (a hidden
@@ -382,6 +386,10 @@ def choose_velocity(
         # [S, T + 1, K+1]: step T + 1 holds nothing (a robot that stops at T).
         suffix = torch.cat([stand_suffix, torch.zeros_like(stand_suffix[:, :1])], dim=1)
         standing = suffix[stand_of, t_safe.clamp(max=horizon)]  # [R, K+1] steps > T_safe
+        # Unknown space (k = 0) is a hazard to motion, not a prediction: a hidden
+        # obstacle could reach a robot wherever it stands, and standing still is
+        # the least exposure there is, so only observed objects count when standing.
+        standing[:, 0] = 0.0
         per_object = (moving + standing).clamp(max=1.0)
         risk = -torch.expm1(torch.log1p(-per_object).sum(dim=-1))  # [R] P_stop
         safe = (t_safe < horizon) & (risk <= p_safe)

@@ -39,6 +39,8 @@ def propose(planner: Planner, message: GridMsg, *, seq: int, clock: Clock) -> Pr
         grid,
         robot_position_m=message.robot_position_m,
         current_cells_per_step=planner.to_cells_per_step(message.robot_velocity_mps),
+        # The stall timer runs on the grids' stamps (when each grid was ready).
+        time_s=message.stamp_ns / NS_PER_S,
     )
     compute_ms = (time.perf_counter() - started) * 1e3
     p_collision, t_coll_s = applied_diagnostics(decision, step_s=planner.geometry.step_s)

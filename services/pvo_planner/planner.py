@@ -11,7 +11,8 @@ world (the scenario's static obstacles, or a ``map_server`` map):
 
 * a global route over the inflated map (:mod:`services.pvo_planner.route`),
   and the utility aimed at a point ``lookahead_m`` along it;
-* the map folded into the grid (:mod:`services.pvo_planner.static_prior`);
+* the map folded into the grid, thin slivers of unknown space dropped and
+  unknown space's occupancy set (:mod:`services.pvo_planner.static_prior`);
 * stall detection: no progress along the route for ``stall_timeout_s`` sets
   ``stalled`` and replans the route from where the robot stands.
 """
@@ -26,7 +27,11 @@ import torch
 
 from services.pvo_planner.control import Decision, VelocityLimits, choose_velocity
 from services.pvo_planner.route import Route, RoutePlanner, lookahead_point, progress_along_m
-from services.pvo_planner.static_prior import with_static_map
+from services.pvo_planner.static_prior import (
+    with_static_map,
+    with_unknown_occupancy,
+    without_thin_unknown,
+)
 from shared.grid import DynamicGrid
 from shared.scenario import Scenario
 from shared.static_map import StaticMap, static_map_from_scenario
@@ -243,10 +248,16 @@ class Planner:
             target = self._aim(position)
         self._target_m = target
         planned_on = grid
-        if self.static_map is not None:
-            planned_on = with_static_map(
-                grid, self.static_cells(grid), reach_cells=self._reach_cells
+        if self.rule == "pvonav":
+            spec = self._scenario.planner
+            if self.static_map is not None:
+                planned_on = with_static_map(
+                    planned_on, self.static_cells(planned_on), reach_cells=self._reach_cells
+                )
+            planned_on = without_thin_unknown(
+                planned_on, radius_cells=spec.hidden_obstacle_radius_m / q
             )
+            planned_on = with_unknown_occupancy(planned_on, prior=spec.unknown_occupancy)
         return choose_velocity(
             planned_on,
             current_cells_per_step=current_cells_per_step,

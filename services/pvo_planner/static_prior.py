@@ -25,13 +25,15 @@ Pure: tensors in, a grid out.
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
 from shared.grid import LABEL_FREE, LABEL_UNKNOWN, DynamicGrid
 
-__all__ = ["geodesic_reach", "with_static_map"]
+__all__ = ["geodesic_reach", "with_static_map", "with_unknown_occupancy", "without_thin_unknown"]
 
 
 def geodesic_reach(barrier: Tensor, *, start_index: tuple[int, int], reach_cells: int) -> Tensor:
@@ -106,4 +108,67 @@ def with_static_map(grid: DynamicGrid, static_cells: Tensor, *, reach_cells: int
         velocity_pdf=velocity_pdf,
         labels=new_labels,
         num_objects=wall_label,
+    )
+
+
+def _disc_kernel(radius_cells: float) -> Tensor:
+    reach = math.floor(radius_cells)
+    span = torch.arange(-reach, reach + 1, dtype=torch.float32)
+    inside = (span[:, None] ** 2 + span[None, :] ** 2) <= radius_cells**2 + 1e-9
+    return inside.to(torch.float32)[None, None]  # [1, 1, K, K]
+
+
+def without_thin_unknown(grid: DynamicGrid, *, radius_cells: float) -> DynamicGrid:
+    """The grid with the unknown cells that no hidden obstacle of ``radius_cells`` could cover.
+
+    A hidden obstacle lies wholly in unknown space (not in seen-free cells, not
+    in a wall): the unknown cells it can cover are the morphological opening of
+    the unknown mask by its disc. Cells outside the opening (thin slivers, such
+    as the wedge of shadow next to a doorway's far corner) become free.
+    """
+    if radius_cells <= 0.0:
+        return grid
+    unknown = grid.labels == LABEL_UNKNOWN
+    if not bool(unknown.any()):
+        return grid
+    kernel = _disc_kernel(radius_cells)
+    pad = kernel.shape[-1] // 2
+    outside = (~unknown).to(torch.float32)[None, None]
+    # Off the grid counts as unknown: the grid's edge cuts no obstacle.
+    centres = F.conv2d(outside, kernel, padding=pad)[0, 0] == 0  # [X, Y] eroded
+    covered = F.conv2d(centres.to(torch.float32)[None, None], kernel, padding=pad)[0, 0] > 0
+    labels = torch.where(unknown & ~covered, LABEL_FREE, grid.labels)
+    return DynamicGrid(
+        geometry=grid.geometry,
+        origin_cell=grid.origin_cell,
+        occupancy=grid.occupancy,
+        velocity_pdf=grid.velocity_pdf,
+        labels=labels,
+        num_objects=grid.num_objects,
+    )
+
+
+def with_unknown_occupancy(grid: DynamicGrid, *, prior: float) -> DynamicGrid:
+    """The grid with unknown space's occupancy mapped so that the filter's 0.5 becomes ``prior``.
+
+    Piecewise linear through ``(0, 0)``, ``(0.5, prior)`` and ``(1, 1)``: a cell the
+    filter believes more (or less) likely occupied than its prior keeps that order.
+    Only unknown cells (label 0) change.
+    """
+    if not 0.0 < prior < 1.0:
+        raise ValueError(f"prior must be in (0, 1), got {prior}")
+    if prior == 0.5:
+        return grid
+    occ = grid.occupancy
+    mapped = torch.where(
+        occ <= 0.5, occ * (2.0 * prior), prior + (occ - 0.5) * (2.0 * (1.0 - prior))
+    )
+    occupancy = torch.where(grid.labels == LABEL_UNKNOWN, mapped, occ)
+    return DynamicGrid(
+        geometry=grid.geometry,
+        origin_cell=grid.origin_cell,
+        occupancy=occupancy,
+        velocity_pdf=grid.velocity_pdf,
+        labels=grid.labels,
+        num_objects=grid.num_objects,
     )

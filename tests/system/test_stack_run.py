@@ -114,6 +114,28 @@ def test_lockstep_over_processes_equals_pvonav_run(
     assert result.time_to_goal_s == reference.time_to_goal_s
 
 
+@pytest.mark.parametrize(
+    "name", ["suite/corridor_2m", "suite/gap_off_line", "suite/head_on_corridor"]
+)
+def test_lockstep_over_processes_equals_pvonav_run_on_suite_scenes(
+    name: str, tmp_path: Path, one_torch_thread: None
+) -> None:
+    # pvonav's rule, with the route and the static map, over processes as in one.
+    path = tmp_path / "scene.toml"
+    scenario = write_scenario(scenario_to_dict(load_scenario(name)), path)
+    assert scenario.planner.control_rule == "pvonav"
+    result, summary = run_over_processes(scenario, path, clock="lockstep", run_dir=tmp_path / "run")
+    assert_reached_goal_safely(result, summary)
+    reference = run_closed_loop(scenario, input_mode=scenario.input, seed=scenario.seed)
+    assert reference.reached_goal
+    assert len(result.steps) == len(reference.steps)
+    for ours, theirs in zip(result.steps, reference.steps, strict=True):
+        dx = abs(ours.robot_position_m[0] - theirs.robot_position_m[0])
+        dy = abs(ours.robot_position_m[1] - theirs.robot_position_m[1])
+        assert max(dx, dy) <= POSITION_TOLERANCE_M, f"step {ours.step}"
+    assert result.time_to_goal_s == reference.time_to_goal_s
+
+
 def test_realtime_over_processes_reaches_the_goal(tmp_path: Path) -> None:
     path = tmp_path / "crossroad.toml"
     scenario = crossroad_copy(path, input_mode="perfect")
