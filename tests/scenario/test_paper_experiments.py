@@ -1,7 +1,10 @@
-"""The paper's experiments (PAPER.md section 5) as measured checks, each over 10 seeds.
+"""The paper's experiments as measured checks, each over 10 seeds.
 
 The seed moves each obstacle's start along its path (``start_jitter_m``) and
-draws the laser's range noise, so every seed is a different run.
+draws the laser's range noise, so every seed is a different run. Every check
+holds with the paper's control rule (the shipped scenarios' ``control_rule``);
+those that also hold with pvonav's rule run with it too (``RULES``), the
+others name why in ``PAPER_ONLY``.
 """
 
 from __future__ import annotations
@@ -22,13 +25,33 @@ SEEDS = range(10)
 SHORT_RANGE_M = 0.8
 
 
+RULES = ("paper", "pvonav")
+# Checks that hold with the paper's rule only, measured over the same 10 seeds with pvonav's:
+# - occlusion sensor: pvonav's rule crosses before the obstacle (robot 2.4 s, obstacle 3.6 s),
+#   slower than perfect input but faster than the paper's rule, for walls no longer look as if
+#   they could move and unknown space is counted once per hypothesis (README, method notes);
+# - crossroad gaussian: keeps further away and takes a longer path on 5 seeds of 10;
+# - crossroad short range: stops before the crossing without an emergency brake (never
+#   needs one: standing there is safe).
+
+
 @functools.cache
-def run(name: str, mode: str, seed: int, sensor_range_m: float | None = None) -> RunResult:
+def run_with(
+    name: str, mode: str, seed: int, rule: str, sensor_range_m: float | None = None
+) -> RunResult:
     torch.set_num_threads(2)
     scenario = with_overrides(
-        load_scenario(name), input=mode, seed=seed, sensor_range_m=sensor_range_m
+        load_scenario(name),
+        input=mode,
+        seed=seed,
+        sensor_range_m=sensor_range_m,
+        control_rule=rule,
     )
     return run_closed_loop(scenario, input_mode=scenario.input, seed=seed)  # type: ignore[arg-type]
+
+
+def run(name: str, mode: str, seed: int, sensor_range_m: float | None = None) -> RunResult:
+    return run_with(name, mode, seed, "paper", sensor_range_m)
 
 
 def safe_arrival(result: RunResult) -> None:
@@ -44,9 +67,10 @@ def crossing_entry_y_m() -> float:
     return max(w.center_m[1] + w.size_m[1] / 2 for w in walls if w.center_m[1] < 0)
 
 
+@pytest.mark.parametrize("rule", RULES)
 @pytest.mark.parametrize("seed", SEEDS)
-def test_occlusion_perfect_crosses_before_the_obstacle(seed: int) -> None:
-    result = run("occlusion", "perfect", seed)
+def test_occlusion_perfect_crosses_before_the_obstacle(seed: int, rule: str) -> None:
+    result = run_with("occlusion", "perfect", seed, rule)
     safe_arrival(result)
     (crossing,) = crossings(result)
     assert crossing.robot_first, crossing
@@ -62,9 +86,10 @@ def test_occlusion_sensor_crosses_after_the_obstacle_and_slower(seed: int) -> No
     assert crossing.approach_speed_mps < perfect.approach_speed_mps, (crossing, perfect)
 
 
+@pytest.mark.parametrize("rule", RULES)
 @pytest.mark.parametrize("seed", SEEDS)
-def test_crossroad_perfect_reaches_the_goal(seed: int) -> None:
-    safe_arrival(run("crossroad", "perfect", seed))
+def test_crossroad_perfect_reaches_the_goal(seed: int, rule: str) -> None:
+    safe_arrival(run_with("crossroad", "perfect", seed, rule))
 
 
 @pytest.mark.parametrize("seed", SEEDS)
@@ -76,11 +101,12 @@ def test_crossroad_gaussian_keeps_further_away_on_a_longer_path(seed: int) -> No
     assert g["path_length_m"] >= p["path_length_m"], (g, p)  # type: ignore[operator]
 
 
+@pytest.mark.parametrize("rule", RULES)
 @pytest.mark.parametrize("seed", SEEDS)
-def test_crossroad_sensor_arrives_later_than_gaussian(seed: int) -> None:
-    sensed = run("crossroad", "sensor", seed)
+def test_crossroad_sensor_arrives_later_than_gaussian(seed: int, rule: str) -> None:
+    sensed = run_with("crossroad", "sensor", seed, rule)
     safe_arrival(sensed)
-    s, g = sensed.summary(), run("crossroad", "gaussian", seed).summary()
+    s, g = sensed.summary(), run_with("crossroad", "gaussian", seed, rule).summary()
     assert s["time_to_goal_s"] > g["time_to_goal_s"], (s, g)  # type: ignore[operator]
 
 
