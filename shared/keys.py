@@ -14,6 +14,7 @@ key                    message                               published by
                                                              sensor_sim in
                                                              oracle modes)
 ``planner/proposal``   :class:`~shared.messages.Proposal`    pvo_planner
+``planner/route``      :class:`~shared.messages.RouteMsg`    pvo_planner
 ``control/cmd_vel``    :class:`~shared.messages.Twist`       supervisor only
 ``control/estop``      :class:`~shared.messages.EStop`       an operator / tool
 ``supervisor/state``   :class:`~shared.messages.SupervisorState`  supervisor
@@ -41,6 +42,7 @@ from shared.messages import (
     Message,
     Odometry,
     Proposal,
+    RouteMsg,
     ServiceStats,
     SupervisorState,
     Twist,
@@ -222,6 +224,11 @@ class Keys:
         return f"{self.root}/planner/proposal"
 
     @property
+    def route(self) -> str:
+        """The planner's global route (pvonav's rule), on every change."""
+        return f"{self.root}/planner/route"
+
+    @property
     def cmd_vel(self) -> str:
         """Velocity command to the robot; the supervisor is its only publisher."""
         return f"{self.root}/control/cmd_vel"
@@ -286,6 +293,7 @@ class Keys:
                 self.ground_truth: GroundTruth,
                 self.grid: GridMsg,
                 self.proposal: Proposal,
+                self.route: RouteMsg,
                 self.cmd_vel: Twist,
                 self.estop: EStop,
                 self.supervisor_state: SupervisorState,

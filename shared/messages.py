@@ -70,6 +70,7 @@ __all__ = [
     "MessageBase",
     "Odometry",
     "Proposal",
+    "RouteMsg",
     "ServiceStats",
     "SupervisorState",
     "SupervisorStateName",
@@ -600,6 +601,9 @@ class Proposal(MessageBase):
         grid_seq: ``seq`` of the :class:`GridMsg` this answers.
         scan_seq: that grid's ``scan_seq`` (the simulator step it answers, in lockstep).
         scan_stamp_ns: that grid's ``scan_stamp_ns`` (end-to-end latency).
+        evasive: no candidate was safe and the planner took the least risky move
+            instead of braking (pvonav's rule); the supervisor forwards it.
+        stalled: no progress along the route for the planner's stall timeout.
     """
 
     type_tag: ClassVar[str] = "Proposal"
@@ -614,6 +618,8 @@ class Proposal(MessageBase):
         grid_seq=IntField(lo=0),
         scan_seq=IntField(lo=-1),
         scan_stamp_ns=IntField(lo=0),
+        evasive=BoolField(),
+        stalled=BoolField(),
     )
 
     velocity_mps: tuple[float, float]
@@ -626,11 +632,48 @@ class Proposal(MessageBase):
     grid_seq: int
     scan_seq: int
     scan_stamp_ns: int
+    evasive: bool = False
+    stalled: bool = False
 
     def _check_consistency(self) -> None:
+        if self.evasive and self.braking:
+            raise ValueError("Proposal.evasive: an evasive move is not a brake (braking is set)")
         if self.num_safe > self.num_candidates:
             raise ValueError(
                 f"Proposal.num_safe: {self.num_safe} above num_candidates {self.num_candidates}"
+            )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class RouteMsg(MessageBase):
+    """The planner's global route (``planner/route``), published whenever it changes.
+
+    Attributes:
+        frame_id: the frame of the points (the odometry frame).
+        points_m: ``(ndarray[P, 2], float64)`` from where the robot was to the goal;
+            ``P = 0`` when there is no route to the goal.
+        length_m: the route's length.
+        goal_m: the goal it leads to.
+    """
+
+    type_tag: ClassVar[str] = "RouteMsg"
+    wire_fields: ClassVar[Mapping[str, Field]] = _spec(
+        frame_id=StrField(),
+        points_m=ArrayField(dtype="<f8", ndim=2),
+        length_m=FloatField(lo=0.0),
+        goal_m=FloatTupleField(length=2),
+    )
+
+    frame_id: str
+    points_m: npt.NDArray[np.float64]
+    length_m: float
+    goal_m: tuple[float, float]
+
+    def _check_consistency(self) -> None:
+        shape = self.points_m.shape
+        if shape[1:] != (2,) or shape[0] == 1:
+            raise ValueError(
+                f"RouteMsg.points_m: shape {shape}, expected (P, 2) with P = 0 or P >= 2"
             )
 
 
@@ -697,6 +740,8 @@ class SupervisorState(MessageBase):
         num_rejected: messages refused (undecodable, out of order).
         num_stale: proposals missing their deadline.
         num_brakes: entries into ``"braking"``.
+        stalled: the latest accepted proposal says the robot makes no progress
+            along its route (the planner's stall timeout).
     """
 
     type_tag: ClassVar[str] = "SupervisorState"
@@ -709,6 +754,7 @@ class SupervisorState(MessageBase):
         num_rejected=IntField(lo=0),
         num_stale=IntField(lo=0),
         num_brakes=IntField(lo=0),
+        stalled=BoolField(),
     )
 
     state: SupervisorStateName
@@ -719,6 +765,7 @@ class SupervisorState(MessageBase):
     num_rejected: int
     num_stale: int
     num_brakes: int
+    stalled: bool = False
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -777,6 +824,7 @@ Message = (
     | GroundTruth
     | GridMsg
     | Proposal
+    | RouteMsg
     | Twist
     | SupervisorState
     | EStop
@@ -793,6 +841,7 @@ MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
             GroundTruth,
             GridMsg,
             Proposal,
+            RouteMsg,
             Twist,
             SupervisorState,
             EStop,

@@ -103,6 +103,8 @@ class BenchSettings:
         pvo_window_half_width: the window spans ``centre +- this`` per axis (2: 5 x 5).
         pvo_full_map_max_cells_per_step: the full map spans ``[-this, this]^2``.
         pvo_horizon_steps: ``T``.
+        pvo_longer_horizons_steps: the window again at these ``T`` (the cost of a
+            longer horizon); empty for none.
         pvo_num_objects: ``K`` objects in the PVO scene.
         pvo_seen_radius_cells: free space seen around the robot; unknown beyond.
         robot_radius_m: the robot's radius (the PVO inflates it by half a cell diagonal).
@@ -125,6 +127,7 @@ class BenchSettings:
     pvo_window_half_width: int = 2
     pvo_full_map_max_cells_per_step: int = 10
     pvo_horizon_steps: int = 5
+    pvo_longer_horizons_steps: tuple[int, ...] = (10, 15)
     pvo_num_objects: int = 16
     pvo_seen_radius_cells: float = 30.0
     robot_radius_m: float = 0.15
@@ -163,6 +166,7 @@ QUICK_SETTINGS = BenchSettings(
     pvo_window_half_width=1,
     pvo_full_map_max_cells_per_step=2,
     pvo_horizon_steps=2,
+    pvo_longer_horizons_steps=(3,),
     pvo_num_objects=3,
     pvo_seen_radius_cells=7.0,
     pvo_reference_samples=2,
@@ -636,10 +640,11 @@ def _pvo_row(
     robot_velocities: torch.Tensor,
     settings: BenchSettings,
     repeats: int,
-    target_ms: float,
+    target_ms: float | None,
     progress: Callable[[str], None],
+    horizon_steps: int | None = None,
 ) -> BenchRow:
-    horizon = settings.pvo_horizon_steps
+    horizon = settings.pvo_horizon_steps if horizon_steps is None else horizon_steps
 
     def call() -> torch.Tensor:
         return collision_probability(
@@ -725,22 +730,24 @@ def _pvo_rows(
     t = settings.pvo_horizon_steps
     w = 2 * settings.pvo_window_half_width + 1
     m = settings.pvo_full_map_max_cells_per_step
-    cases = (
-        (
-            f"PVO {w}x{w} window, T={t}",
-            _velocity_square(
-                settings.pvo_window_center_cells_per_step, settings.pvo_window_half_width
-            ),
-            settings.pvo_window_target_ms,
-        ),
+    window = _velocity_square(
+        settings.pvo_window_center_cells_per_step, settings.pvo_window_half_width
+    )
+    cases: list[tuple[str, torch.Tensor, float | None, int]] = [
+        (f"PVO {w}x{w} window, T={t}", window, settings.pvo_window_target_ms, t),
         (
             f"PVO full {2 * m + 1}x{2 * m + 1} map, T={t}",
             _velocity_square((0, 0), m),
             settings.pvo_full_map_target_ms,
+            t,
         ),
-    )
+    ]
+    # A longer horizon: no target but the cost it adds (the navigation suite chose T).
+    cases += [
+        (f"PVO {w}x{w} window, T={h}", window, None, h) for h in settings.pvo_longer_horizons_steps
+    ]
     rows = []
-    for case, velocities, target_ms in cases:
+    for case, velocities, target_ms, horizon in cases:
         row = _pvo_row(
             scene,
             case=case,
@@ -749,6 +756,7 @@ def _pvo_rows(
             repeats=repeats,
             target_ms=target_ms,
             progress=progress,
+            horizon_steps=horizon,
         )
         progress(_progress_line(row))
         rows.append(row)

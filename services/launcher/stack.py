@@ -397,14 +397,21 @@ class StackRun:
                     clearance_m=after.clearance_m,
                     collision=after.collision,
                     obstacles=obstacles,
+                    evasive=proposal.evasive if proposal is not None else False,
+                    stalled=proposal.stalled if proposal is not None else False,
                 )
             )
             for o in obstacles:
                 result.obstacle_tracks.setdefault(o.name, []).append((k * step_s, *o.position_m))
+        flags = [s.stalled for s in result.steps]
+        result.num_stalls = sum(
+            1 for a, b in zip([False, *flags], flags, strict=False) if b and not a
+        )
         last = self.truths[steps[-1]] if steps else None
         if last is not None and last.reached_goal:
             result.reached_goal = True
             result.time_to_goal_s = round(last.step * step_s, 6)
+            result.end_reason = "goal"
         return result
 
 

@@ -13,6 +13,7 @@ import logging
 import time
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 
 from services.pvo_planner.config import PlannerConfig
@@ -20,7 +21,7 @@ from services.pvo_planner.planner import Planner, applied_diagnostics
 from shared.clock import NS_PER_S, Clock
 from shared.config import load_config_file
 from shared.grid import DynamicGrid
-from shared.messages import CodecError, GridMsg, Proposal, decode, encode
+from shared.messages import CodecError, GridMsg, Proposal, RouteMsg, decode, encode
 from shared.scenario import Scenario, load_scenario
 from shared.service import ServiceContext, common_parser, run_service
 
@@ -57,6 +58,22 @@ def propose(planner: Planner, message: GridMsg, *, seq: int, clock: Clock) -> Pr
         grid_seq=message.seq,
         scan_seq=message.scan_seq,
         scan_stamp_ns=message.scan_stamp_ns,
+        evasive=decision.evasive,
+        stalled=planner.progress.stalled,
+    )
+
+
+def route_message(planner: Planner, *, seq: int, clock: Clock) -> RouteMsg:
+    """The planner's current route (no points: no route to the goal)."""
+    route = planner.route
+    points = np.zeros((0, 2)) if route is None else np.asarray(route.points_m, dtype=np.float64)
+    return RouteMsg(
+        seq=seq,
+        stamp_ns=clock.wall_ns(),
+        frame_id="odom",
+        points_m=points,
+        length_m=0.0 if route is None else route.length_m,
+        goal_m=planner.goal_m,
     )
 
 
@@ -90,10 +107,13 @@ def plan(ctx: ServiceContext, *, scenario: Scenario, config: PlannerConfig) -> N
     planner = Planner(scenario)
     last_grid_seq: int | None = None
     seq = 0
+    route_seq = 0
+    published_route: object = None
     max_age_ns = round(config.max_grid_age_s * NS_PER_S)
     with (
         ctx.bus.subscriber(ctx.keys.grid, latest_only=True) as grids,
         ctx.bus.publisher(ctx.keys.proposal) as proposals,
+        ctx.bus.publisher(ctx.keys.route) as routes,
         torch.inference_mode(),
     ):
         _warm_up(planner, scenario)
@@ -122,6 +142,10 @@ def plan(ctx: ServiceContext, *, scenario: Scenario, config: PlannerConfig) -> N
             proposal = propose(planner, message, seq=seq, clock=ctx.clock)
             ctx.publish(proposals, encode(proposal))
             seq += 1
+            if planner.route is not published_route and planner.rule == "pvonav":
+                published_route = planner.route
+                ctx.publish(routes, encode(route_message(planner, seq=route_seq, clock=ctx.clock)))
+                route_seq += 1
 
 
 def main(argv: Sequence[str] | None = None) -> int:

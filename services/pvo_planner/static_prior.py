@@ -27,11 +27,15 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
+from scipy import ndimage
 from torch import Tensor
 
 from shared.grid import LABEL_FREE, LABEL_UNKNOWN, DynamicGrid
+
+_EIGHT = np.ones((3, 3), dtype=np.bool_)
 
 __all__ = ["geodesic_reach", "with_static_map", "with_unknown_occupancy", "without_thin_unknown"]
 
@@ -50,17 +54,18 @@ def geodesic_reach(barrier: Tensor, *, start_index: tuple[int, int], reach_cells
     """
     if reach_cells < 0:
         raise ValueError(f"reach_cells must be >= 0, got {reach_cells}")
-    passable = (~barrier).to(torch.float32)[None, None]  # [1, 1, X, Y]
-    reached = torch.zeros_like(passable)
-    reached[0, 0, start_index[0], start_index[1]] = 1.0
-    for _ in range(reach_cells):
-        grown = F.max_pool2d(reached, kernel_size=3, stride=1, padding=1) * passable
-        grown = torch.maximum(grown, reached)
-        if torch.equal(grown, reached):
-            break
-        reached = grown
-    faces = F.max_pool2d(reached, kernel_size=3, stride=1, padding=1)
-    return (reached > 0)[0, 0] | ((faces > 0)[0, 0] & barrier)
+    blocked = barrier.detach().cpu().numpy().astype(np.bool_)
+    seed = np.zeros_like(blocked)
+    seed[start_index] = True
+    # Geodesic dilation in C: each iteration grows by one chessboard step, only into
+    # passable cells (the start itself is kept even if a barrier).
+    reached = seed
+    if reach_cells > 0:
+        reached = ndimage.binary_dilation(
+            seed, structure=_EIGHT, iterations=reach_cells, mask=~blocked | seed
+        )
+    faces = ndimage.binary_dilation(reached, structure=_EIGHT) & blocked
+    return torch.from_numpy(reached | faces)
 
 
 def with_static_map(grid: DynamicGrid, static_cells: Tensor, *, reach_cells: int) -> DynamicGrid:

@@ -125,6 +125,8 @@ def supervise(ctx: ServiceContext, *, config: SupervisorConfig, key: bytes) -> N
         ctx.bus.subscribe(keys.estop, on_estop),
         ctx.bus.watch_liveliness(keys.liveliness_all, on_liveliness),
     ):
+        # The latest accepted proposal's stall flag, for the state (a cell: send is a closure).
+        stalled = [False]
 
         def send(command: Command) -> None:
             nonlocal command_seq, state_seq, last_state_ns
@@ -178,6 +180,7 @@ def supervise(ctx: ServiceContext, *, config: SupervisorConfig, key: bytes) -> N
                         if "timeout" in cause or "stale" in cause
                     ),
                     num_brakes=sum(counters.faults.values()),
+                    stalled=stalled[0],
                 )
                 ctx.publish(state_pub, encode(state))
                 state_seq += 1
@@ -199,6 +202,7 @@ def supervise(ctx: ServiceContext, *, config: SupervisorConfig, key: bytes) -> N
                     verdict = supervisor.on_proposal(proposal, now_ns=now_ns, wall_ns=wall_ns)
                     if verdict.accepted:
                         ctx.counters.count_in()
+                        stalled[0] = proposal.stalled
                         scan_seq_of[proposal.seq] = proposal.scan_seq
                         while len(scan_seq_of) > _KEPT_SCAN_SEQS:
                             scan_seq_of.popitem(last=False)

@@ -47,6 +47,7 @@ CASES = [
     "BOF step (reference size)",
     "PVO 3x3 window, T=2",
     "PVO full 5x5 map, T=2",
+    "PVO 3x3 window, T=3",
 ]
 
 
@@ -107,7 +108,9 @@ def test_quick_run_writes_json_with_every_row_and_key(
         assert {"observe_median_ms", "predict_median_ms", "cluster_median_ms"} <= set(row["extra"])
     for row in rows[3:]:
         assert row["extra"]["first_call_ms"] > 0.0
-        assert row["extra"]["horizon_steps"] == 2
+    # The horizon each PVO row ran at: T, then the longer horizons.
+    assert [row["extra"]["horizon_steps"] for row in rows[3:]] == [2, 2, 3]
+    assert rows[5]["target_ms"] is None
 
 
 def test_bof_reference_is_extrapolated_per_cell(quick_run: tuple[int, Path, str, str]) -> None:

@@ -29,6 +29,7 @@ from shared.messages import (
     Message,
     Odometry,
     Proposal,
+    RouteMsg,
     ServiceStats,
     SupervisorState,
     Twist,
@@ -177,11 +178,12 @@ def grid_msgs(draw: st.DrawFn) -> GridMsg:
 @st.composite
 def proposals(draw: st.DrawFn) -> Proposal:
     candidates = draw(st.integers(0, 10_000))
+    braking = draw(st.booleans())
     return Proposal(
         seq=draw(u64),
         stamp_ns=draw(u64),
         velocity_mps=draw(vec2),
-        braking=draw(st.booleans()),
+        braking=braking,
         t_coll_s=draw(nonneg),
         p_collision=draw(st.floats(0.0, 1.0)),
         num_safe=draw(st.integers(0, candidates)),
@@ -190,6 +192,22 @@ def proposals(draw: st.DrawFn) -> Proposal:
         grid_seq=draw(u64),
         scan_seq=draw(st.integers(-1, INT64_MAX)),
         scan_stamp_ns=draw(u64),
+        evasive=not braking and draw(st.booleans()),
+        stalled=draw(st.booleans()),
+    )
+
+
+@st.composite
+def routes(draw: st.DrawFn) -> RouteMsg:
+    count = draw(st.sampled_from([0, 2, 3, 7]))
+    elems = st.floats(-1e4, 1e4, allow_nan=False)
+    return RouteMsg(
+        seq=draw(u64),
+        stamp_ns=draw(u64),
+        frame_id=draw(text),
+        points_m=draw(hnp.arrays(np.float64, (count, 2), elements=elems)),
+        length_m=draw(nonneg),
+        goal_m=draw(vec2),
     )
 
 
@@ -217,6 +235,7 @@ supervisor_states = st.builds(
     num_rejected=u64,
     num_stale=u64,
     num_brakes=u64,
+    stalled=st.booleans(),
 )
 estops = st.builds(EStop, seq=u64, stamp_ns=u64, engaged=st.booleans(), source=text)
 service_stats = st.builds(
@@ -239,6 +258,7 @@ STRATEGIES: dict[type[Any], st.SearchStrategy[Any]] = {
     GroundTruth: ground_truths(),
     GridMsg: grid_msgs(),
     Proposal: proposals(),
+    RouteMsg: routes(),
     Twist: twists,
     SupervisorState: supervisor_states,
     EStop: estops,
