@@ -793,8 +793,8 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     p.add_argument(
         "--only",
         help="comma-separated keys to replay: full keys, keys under the robot's root "
-        "(sensor/scan) or short names (scan, odometry, grid, proposal, cmd_vel, estop, state, "
-        "ground_truth)",
+        "(sensor/scan) or short names (scan, odometry, grid, proposal, route, cmd_vel, estop, "
+        "state, ground_truth)",
     )
     p.add_argument("--robot", help="publish under this robot (default: the recorded one)")
     p.add_argument("--prefix", help="publish under this prefix (default: the recorded one)")
@@ -919,6 +919,7 @@ def _resolve_only(text: str, keys: Keys) -> list[str]:
         "odometry": keys.odometry,
         "grid": keys.grid,
         "proposal": keys.proposal,
+        "route": keys.route,
         "cmd_vel": keys.cmd_vel,
         "estop": keys.estop,
         "state": keys.supervisor_state,

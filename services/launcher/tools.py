@@ -25,7 +25,8 @@ Ctrl-C. Exit status: 0 on success, 1 when the tool could not do its job
 
 KEY is a full key (``pvonav/r0/sensor/scan``), a key relative to the
 robot's root (``sensor/scan``), or a short name: ``scan``, ``odometry``,
-``grid``, ``proposal``, ``cmd_vel``, ``estop``, ``state``, ``ground_truth``.
+``grid``, ``proposal``, ``route``, ``cmd_vel``, ``estop``, ``state``,
+``ground_truth``.
 ``hz`` and ``echo`` also take wildcards (``stats/*``, ``**``).
 
 The CLI (:mod:`services.launcher.cli`) adds these sub-commands with
@@ -124,6 +125,7 @@ def _aliases(keys: Keys) -> dict[str, str]:
         "odom": keys.odometry,
         "grid": keys.grid,
         "proposal": keys.proposal,
+        "route": keys.route,
         "cmd_vel": keys.cmd_vel,
         "estop": keys.estop,
         "state": keys.supervisor_state,
@@ -830,7 +832,8 @@ def _add_common(p: argparse.ArgumentParser) -> None:
 
 _KEY_HELP = (
     "a full key (pvonav/r0/sensor/scan), a key under <prefix>/<robot> (sensor/scan), or a "
-    "short name: scan, odometry, grid, proposal, cmd_vel, estop, state, ground_truth, stats"
+    "short name: scan, odometry, grid, proposal, route, cmd_vel, estop, state, ground_truth, "
+    "stats"
 )
 
 

@@ -31,6 +31,11 @@ logger = logging.getLogger(__name__)
 
 SERVICE = "pvo_planner"
 
+ROUTE_PERIOD_S = 1.0
+"""The route is published on every change and at least this often."""
+
+_NOT_SENT = object()
+
 
 def propose(planner: Planner, message: GridMsg, *, seq: int, clock: Clock) -> Proposal:
     """The proposal answering one grid message, stamped when it is ready."""
@@ -108,7 +113,8 @@ def plan(ctx: ServiceContext, *, scenario: Scenario, config: PlannerConfig) -> N
     last_grid_seq: int | None = None
     seq = 0
     route_seq = 0
-    published_route: object = None
+    published_route: object = _NOT_SENT
+    route_sent_ns = 0
     max_age_ns = round(config.max_grid_age_s * NS_PER_S)
     with (
         ctx.bus.subscriber(ctx.keys.grid, latest_only=True) as grids,
@@ -142,8 +148,13 @@ def plan(ctx: ServiceContext, *, scenario: Scenario, config: PlannerConfig) -> N
             proposal = propose(planner, message, seq=seq, clock=ctx.clock)
             ctx.publish(proposals, encode(proposal))
             seq += 1
-            if planner.route is not published_route and planner.rule == "pvonav":
+            # On every change (an empty route when there is none), and again every
+            # ROUTE_PERIOD_S for those who join later.
+            now_ns = ctx.clock.wall_ns()
+            due = now_ns - route_sent_ns >= ROUTE_PERIOD_S * NS_PER_S
+            if planner.rule == "pvonav" and (planner.route is not published_route or due):
                 published_route = planner.route
+                route_sent_ns = now_ns
                 ctx.publish(routes, encode(route_message(planner, seq=route_seq, clock=ctx.clock)))
                 route_seq += 1
 

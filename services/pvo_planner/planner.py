@@ -14,7 +14,14 @@ world (the scenario's static obstacles, or a ``map_server`` map):
 * the map folded into the grid, thin slivers of unknown space dropped and
   unknown space's occupancy set (:mod:`services.pvo_planner.static_prior`);
 * stall detection: no progress along the route for ``stall_timeout_s`` sets
-  ``stalled`` and replans the route from where the robot stands.
+  ``stalled`` and replans the route from where the robot stands;
+* a detour: when an object the grid holds (not the map) lies on the route
+  within ``_BLOCKED_AHEAD_M`` and moves along it (not across: a crossing
+  clears the way by itself), and the robot is held back (at most half its top
+  speed), the utility aims along a route planned with
+  that object's cells occupied, so the robot goes round a slow or oncoming
+  obstacle instead of tailing it or waiting; the route itself (progress,
+  stalls) is unchanged.
 """
 
 from __future__ import annotations
@@ -26,7 +33,13 @@ import numpy as np
 import torch
 
 from services.pvo_planner.control import Decision, VelocityLimits, choose_velocity
-from services.pvo_planner.route import Route, RoutePlanner, lookahead_point, progress_along_m
+from services.pvo_planner.route import (
+    Route,
+    RoutePlanner,
+    lookahead_point,
+    point_at_m,
+    progress_along_m,
+)
 from services.pvo_planner.static_prior import (
     with_static_map,
     with_unknown_occupancy,
@@ -43,6 +56,16 @@ MIN_PROGRESS_M = 0.1
 
 _OFF_ROUTE_M = 1.0
 """A robot this far from its route gets a new one from where it is."""
+
+_BLOCKED_AHEAD_M = 3.0
+"""How far along the route an observed object is looked for (the detour below)."""
+
+_BLOCKER_OCCUPANCY = 0.5
+"""An object cell at least this likely occupied can block the route."""
+
+_CROSSING_SPEED_CELLS_PER_STEP = 1.0
+"""An object whose mean velocity across the route is faster than this clears the
+route by itself (a crossing): no detour round it."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -97,6 +120,7 @@ class Planner:
             )
         self.static_map = static_map
         top_speed = max(abs(v) for v in (*cells.min_cells_per_step, *cells.max_cells_per_step))
+        self._top_speed_cells = min(float(top_speed), cells.speed_max_cells_per_step)
         # How far unknown space can matter (static_prior.with_static_map).
         horizon = scenario.planner.horizon_steps
         self._reach_cells = (
@@ -173,6 +197,53 @@ class Planner:
             route, position_m, lookahead_m=lookahead, progress_m=self._progress_m
         )
 
+    def _detour_target(
+        self,
+        grid: DynamicGrid,
+        position_m: tuple[float, float],
+        static: torch.Tensor,
+        *,
+        target_m: tuple[float, float],
+    ) -> tuple[float, float] | None:
+        """The look-ahead point of a route round the objects blocking the route ahead."""
+        route, static_map = self.route, self.static_map
+        if route is None or static_map is None:
+            return None
+        labels = grid.labels
+        objects = (labels >= 1) & (labels <= grid.num_objects) & ~_beside(static)
+        objects &= grid.occupancy >= _BLOCKER_OCCUPANCY
+        if not bool(objects.any()):
+            return None
+        g = grid.geometry
+        heading = np.asarray(target_m) - np.asarray(position_m)
+        norm = float(np.hypot(*heading))
+        if norm == 0.0:
+            return None
+        heading /= norm
+        cells_t = torch.nonzero(objects)  # [M, 2] grid indices
+        pdf = grid.velocity_pdf[:, cells_t[:, 0], cells_t[:, 1]].double().numpy()  # [N, M]
+        mean_v = pdf.T @ g.velocity_bins().astype(np.float64)  # [M, 2] cells/step
+        across = np.abs(mean_v @ np.array([-heading[1], heading[0]]))  # [M]
+        cells = cells_t.numpy()[across <= _CROSSING_SPEED_CELLS_PER_STEP]
+        if cells.shape[0] == 0:
+            return None
+        world = g.index_to_world(cells, origin_cell=grid.origin_cell)  # [M, 2] m
+        # Route points ahead, every half cell.
+        q = g.cell_size_m
+        ahead = np.arange(self._progress_m, self._progress_m + _BLOCKED_AHEAD_M, 0.5 * q)
+        points = np.array([point_at_m(route, float(a)) for a in ahead])  # [A, 2]
+        reach = self._scenario.robot.radius_m + self._scenario.planner.footprint_margin_m + q
+        gaps = np.linalg.norm(points[:, None, :] - world[None, :, :], axis=-1)  # [A, M]
+        if not bool((gaps <= reach).any()):
+            return None
+        assert self._routes is not None
+        detour = RoutePlanner(
+            static_map.with_occupied_points(world), inflation_m=self._routes.inflation_m
+        ).plan(position_m, self.goal_m)
+        if detour is None:
+            return None
+        return lookahead_point(detour, position_m, lookahead_m=self._scenario.planner.lookahead_m)
+
     def _watch_progress(self, position_m: tuple[float, float], time_s: float) -> None:
         remaining = self._remaining_m(position_m)
         if self._best_time_s is None or remaining < self._best_remaining_m - MIN_PROGRESS_M:
@@ -246,18 +317,24 @@ class Planner:
         self._watch_progress(position, time_s)
         if self._stalled:
             target = self._aim(position)
-        self._target_m = target
         planned_on = grid
         if self.rule == "pvonav":
             spec = self._scenario.planner
             if self.static_map is not None:
-                planned_on = with_static_map(
-                    planned_on, self.static_cells(planned_on), reach_cells=self._reach_cells
+                static = self.static_cells(grid)
+                # Only a robot held back looks for a way round (at speed it is not tailing).
+                slow = math.hypot(*current_cells_per_step) <= 0.5 * self._top_speed_cells
+                detour = (
+                    self._detour_target(grid, position, static, target_m=target) if slow else None
                 )
+                if detour is not None:
+                    target = detour
+                planned_on = with_static_map(planned_on, static, reach_cells=self._reach_cells)
             planned_on = without_thin_unknown(
                 planned_on, radius_cells=spec.hidden_obstacle_radius_m / q
             )
             planned_on = with_unknown_occupancy(planned_on, prior=spec.unknown_occupancy)
+        self._target_m = target
         return choose_velocity(
             planned_on,
             current_cells_per_step=current_cells_per_step,
@@ -269,6 +346,12 @@ class Planner:
             robot_radius_cells=self.robot_radius_cells,
             rule=self.rule,
         )
+
+
+def _beside(mask: torch.Tensor) -> torch.Tensor:
+    """``mask`` grown by one cell (8-neighbours)."""
+    grown = torch.nn.functional.max_pool2d(mask.to(torch.float32)[None, None], 3, 1, 1)
+    return grown[0, 0] > 0
 
 
 def applied_diagnostics(decision: Decision, *, step_s: float) -> tuple[float, float]:

@@ -50,6 +50,7 @@ from shared.messages import (
     GridMsg,
     Odometry,
     Proposal,
+    RouteMsg,
     SupervisorState,
     dequantise_velocity_pdf,
 )
@@ -73,6 +74,7 @@ __all__ = [
     "laser_scan",
     "message_json",
     "occupancy_grid",
+    "route",
     "speed_color",
     "timestamp",
     "trajectory",
@@ -90,6 +92,7 @@ TOPICS: Mapping[str, str] = {
     "velocity_field": "/pvonav/velocity_field",
     "scan": "/pvonav/scan",
     "trajectory": "/pvonav/trajectory",
+    "route": "/pvonav/route",
     "collision_map": "/pvonav/collision_map",
     "supervisor_state": "/pvonav/supervisor_state",
     "proposal": "/pvonav/proposal",
@@ -280,7 +283,7 @@ def velocity_scene(arrows: VelocityArrows, *, stamp_ns: int) -> SceneUpdate:
     return SceneUpdate(entities=[entity])
 
 
-# --- the laser scan and the trajectory ------------------------------------------------------
+# --- the laser scan, the trajectory and the route ------------------------------------------
 
 
 def laser_scan(scan: PvoLaserScan, *, robot: Odometry) -> LaserScan:
@@ -313,6 +316,23 @@ def trajectory(
         for (x, y), yaw in zip(positions_m.tolist(), yaws_rad.tolist(), strict=True)
     ]
     return PosesInFrame(timestamp=timestamp(stamp_ns), frame_id=ODOM_FRAME, poses=poses)
+
+
+def route(msg: RouteMsg) -> PosesInFrame:
+    """The planner's route as the trajectory is drawn: one pose per point, in the
+    route's frame (the odometry frame), each facing the next point (the last one the
+    way the last leg goes). No route (``P = 0``): no poses, which clears the drawing.
+    """
+    points = msg.points_m  # [P, 2]
+    legs = np.diff(points, axis=0)  # [P - 1, 2]
+    yaws_rad = np.arctan2(legs[:, 1], legs[:, 0])  # [P - 1]
+    if yaws_rad.size:
+        yaws_rad = np.append(yaws_rad, yaws_rad[-1])  # [P]
+    poses = [
+        _pose(x, y, yaw_rad=yaw)
+        for (x, y), yaw in zip(points.tolist(), yaws_rad.tolist(), strict=True)
+    ]
+    return PosesInFrame(timestamp=timestamp(msg.stamp_ns), frame_id=msg.frame_id, poses=poses)
 
 
 # --- the collision-probability map over velocities ---------------------------------------------

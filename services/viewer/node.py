@@ -9,6 +9,10 @@ channels (see :data:`services.viewer.channels.TOPICS`):
   occupied cells as arrows coloured by speed, subsampled;
 * ``/pvonav/scan`` (``foxglove.LaserScan``), placed at the robot's odometry pose;
 * ``/pvonav/trajectory`` (``foxglove.PosesInFrame``): the robot's path;
+* ``/pvonav/route`` (``foxglove.PosesInFrame``, drawn like the trajectory): the
+  planner's global route (published on ``planner/route`` with pvonav's control
+  rule only, and only when it changes: the viewer sends the latest again every
+  :data:`ROUTE_REFRESH_S`, so a Foxglove client that connects later still sees it);
 * ``/pvonav/collision_map`` (``foxglove.Grid``, frame ``pvo_velocity``):
   ``P_{0:T}`` over the scenario's velocity window, recomputed from the latest
   grid at ``--collision-map-hz`` (needs ``--scenario``: proposals carry only
@@ -39,7 +43,7 @@ from typing import TYPE_CHECKING, TypeVar
 import numpy as np
 
 from shared.bus import Bus, BusError, Subscriber, ZenohBus
-from shared.clock import Pacer, SystemClock
+from shared.clock import NS_PER_S, Pacer, SystemClock
 from shared.keys import Keys
 from shared.logs import init_logging
 from shared.messages import (
@@ -49,6 +53,7 @@ from shared.messages import (
     MessageBase,
     Odometry,
     Proposal,
+    RouteMsg,
     SupervisorState,
     decode,
 )
@@ -75,11 +80,12 @@ EXIT_FAILED = 1
 EXIT_BAD_INPUT = 2
 DESCRIPTION = (
     "A live Foxglove view of one robot's stack (grid, velocity field, scan, trajectory, "
-    "collision map over velocities, supervisor state) on a WebSocket server on 127.0.0.1, "
-    "optionally recorded to MCAP. Needs pvonav[viz]."
+    "route, collision map over velocities, supervisor state) on a WebSocket server on "
+    "127.0.0.1, optionally recorded to MCAP. Needs pvonav[viz]."
 )
 MISSING_SDK = "pvonav view needs foxglove-sdk: install pvonav[viz] (pip install 'pvonav[viz]')"
 TRAJECTORY_MIN_STEP_M = 0.01
+ROUTE_REFRESH_S = 1.0
 ODOMETRY_MAILBOX = 256
 
 
@@ -244,6 +250,7 @@ class _Channels:
         self.velocity_field = SceneUpdateChannel(t["velocity_field"], context=ctx)
         self.scan = LaserScanChannel(t["scan"], context=ctx)
         self.trajectory = PosesInFrameChannel(t["trajectory"], context=ctx)
+        self.route = PosesInFrameChannel(t["route"], context=ctx)
         self.collision_map = GridChannel(t["collision_map"], context=ctx)
         self.supervisor_state = foxglove.Channel(
             t["supervisor_state"], schema=conv.json_schema_of(SupervisorState), context=ctx
@@ -268,6 +275,8 @@ class _View:
             maxlen=options.max_trajectory_poses
         )
         self._trajectory_changed = False
+        self._route: RouteMsg | None = None
+        self._route_logged_ns: int | None = None  # monotonic
         self._latest_grid: GridMsg | None = None
         self._grid_lock = threading.Lock()
         self._grid_ready = threading.Condition(self._grid_lock)
@@ -305,6 +314,24 @@ class _View:
             log_time=now_ns,
         )
         self._trajectory_changed = False
+        self._counters.count_out()
+
+    def on_route(self, subscriber: Subscriber, now_ns: int, *, monotonic_ns: int) -> None:
+        """Log a new route at once, and the held one again every :data:`ROUTE_REFRESH_S`
+        (the planner sends it only when it changes)."""
+        sample = subscriber.latest()
+        if sample is not None:
+            route = self._decode(RouteMsg, subscriber, sample.payload)
+            if route is not None:
+                self._route = route
+                self._route_logged_ns = None
+        if self._route is None:
+            return
+        refresh_ns = round(ROUTE_REFRESH_S * NS_PER_S)
+        if self._route_logged_ns is not None and monotonic_ns - self._route_logged_ns < refresh_ns:
+            return
+        self._ch.route.log(self._conv.route(self._route), log_time=now_ns)
+        self._route_logged_ns = monotonic_ns
         self._counters.count_out()
 
     def on_grid(self, subscriber: Subscriber, now_ns: int) -> None:
@@ -446,6 +473,7 @@ def _serve(options: ViewerOptions, *, bus: Bus | None) -> int:
         odometry = stack.enter_context(bus.subscriber(keys.odometry, capacity=ODOMETRY_MAILBOX))
         state = stack.enter_context(bus.subscriber(keys.supervisor_state, latest_only=True))
         proposal = stack.enter_context(bus.subscriber(keys.proposal, latest_only=True))
+        route = stack.enter_context(bus.subscriber(keys.route, latest_only=True))
         stack.enter_context(bus.declare_liveliness(keys.liveliness(SERVICE)))
         worker.start()
         try:
@@ -459,6 +487,7 @@ def _serve(options: ViewerOptions, *, bus: Bus | None) -> int:
                 view.on_grid(grid, now_ns)
                 view.on_scan(scan, now_ns)
                 view.publish_trajectory(now_ns)
+                view.on_route(route, now_ns, monotonic_ns=clock.now_ns())
                 view.on_json(state, SupervisorState, now_ns)
                 view.on_json(proposal, Proposal, now_ns)
         finally:

@@ -26,7 +26,7 @@ import pytest
 from services.launcher.stack import Stack, StackOptions, free_port
 from services.viewer.node import foxglove_available
 from shared.messages import SUPERVISOR_STATES
-from shared.scenario import load_scenario
+from shared.scenario import SCENARIO_DIR, load_scenario
 
 pytestmark = [
     pytest.mark.system,
@@ -135,9 +135,11 @@ def _check_message(schema_name: str, topic: str, payload: bytes, conv: Any) -> d
         body = json.loads(payload)
         if topic.endswith("supervisor_state"):
             assert body["state"] in SUPERVISOR_STATES
+            assert isinstance(body["stalled"], bool)
         else:
             assert len(body["velocity_mps"]) == 2
             assert 0.0 <= body["p_collision"] <= 1.0
+            assert isinstance(body["evasive"], bool) and isinstance(body["stalled"], bool)
         return {"json": body}
     f = conv.ProtoFields(payload)
     if schema_name == "foxglove.Grid":
@@ -162,10 +164,21 @@ def _check_message(schema_name: str, topic: str, payload: bytes, conv: Any) -> d
         assert entity.string(3) == "velocity_field"
         return {"arrows": len(entity.messages(7))}
     if schema_name == "foxglove.PosesInFrame":
+        assert f.string(2) == "odom"
         poses = f.messages(3)
-        assert poses
+        assert len(poses) >= (2 if topic.endswith("route") else 1)
         return {"poses": len(poses)}
     raise AssertionError(f"unexpected schema {schema_name!r} on {topic}")
+
+
+def _crossroad_with_pvonav_rule(directory: Path) -> Path:
+    """The crossroad with pvonav's control rule: only that rule publishes a route."""
+    text = (SCENARIO_DIR / "crossroad.toml").read_text()
+    paper = 'control_rule = "paper"'
+    assert text.count(paper) == 1, "crossroad.toml no longer sets the paper's rule"
+    path = directory / "crossroad_pvonav.toml"
+    path.write_text(text.replace(paper, 'control_rule = "pvonav"'))
+    return path
 
 
 def test_viewer_streams_every_channel_and_records_them(tmp_path: Path) -> None:
@@ -174,12 +187,15 @@ def test_viewer_streams_every_channel_and_records_them(tmp_path: Path) -> None:
 
     started = time.monotonic()
     deadline = started + TEST_BUDGET_S - 10.0  # leaves time to stop everything
-    scenario = load_scenario("crossroad")  # perfect input: the simulator is the grid's oracle
+    # Perfect input (the simulator is the grid's oracle); the crossroad's velocity window.
+    scenario_path = str(_crossroad_with_pvonav_rule(tmp_path))
+    scenario = load_scenario(scenario_path)
+    assert scenario.planner.control_rule == "pvonav"
     port = free_port()
     record = tmp_path / "view.mcap"
     options = StackOptions(
         scenario=scenario,
-        scenario_arg="crossroad",
+        scenario_arg=scenario_path,
         clock="realtime",
         prefix=f"t{uuid4().hex[:8]}",
         run_dir=tmp_path / "run",
@@ -190,7 +206,7 @@ def test_viewer_streams_every_channel_and_records_them(tmp_path: Path) -> None:
                 "--record",
                 str(record),
                 "--scenario",
-                "crossroad",
+                scenario_path,
                 "--collision-map-hz",
                 "4",
             )
@@ -255,5 +271,6 @@ def test_viewer_streams_every_channel_and_records_them(tmp_path: Path) -> None:
     assert recorded[conv.TOPICS["velocity_field"]] == "foxglove.SceneUpdate"
     assert recorded[conv.TOPICS["scan"]] == "foxglove.LaserScan"
     assert recorded[conv.TOPICS["trajectory"]] == "foxglove.PosesInFrame"
+    assert recorded[conv.TOPICS["route"]] == "foxglove.PosesInFrame"
     assert recorded[conv.TOPICS["collision_map"]] == "foxglove.Grid"
     assert time.monotonic() - started < TEST_BUDGET_S
