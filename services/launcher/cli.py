@@ -21,6 +21,7 @@ from pathlib import Path
 
 from shared.logs import init_logging
 from shared.scenario import Scenario, ScenarioError, load_scenario, with_overrides
+from shared.static_map import MapError, StaticMap, load_map_server
 
 __all__ = ["main"]
 
@@ -46,6 +47,25 @@ def _add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--sensor-range-m", type=float, help="override the laser's range (metres)")
     p.add_argument("--seed", type=int, help="override the scenario's seed")
+    p.add_argument(
+        "--map",
+        type=Path,
+        help="a ROS map_server map (YAML + PGM) of the static world, in the odom frame, for "
+        "pvonav's route and planner (default: the scenario's static obstacles)",
+    )
+
+
+def _map_from(args: argparse.Namespace) -> StaticMap | None:
+    """The ``--map`` given, loaded (MapError: refused with every problem, exit 2)."""
+    if args.map is None:
+        return None
+    return load_map_server(args.map)
+
+
+def _checked_map_path(args: argparse.Namespace) -> Path | None:
+    """``--map`` for the planner service, checked here so a bad one fails before any start."""
+    _map_from(args)
+    return None if args.map is None else args.map.resolve()
 
 
 def _scenario_from(args: argparse.Namespace) -> Scenario:
@@ -93,7 +113,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    result = run_closed_loop(scenario, input_mode=scenario.input, seed=scenario.seed)
+    result = run_closed_loop(
+        scenario, input_mode=scenario.input, seed=scenario.seed, static_map=_map_from(args)
+    )
     summary = result.summary()
     if args.out is not None:
         paths = write_report(result, args.out)
@@ -258,6 +280,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         threads=args.threads,
         run_dir=run_dir,
         port=args.port or None,
+        map_path=_checked_map_path(args),
     )
     where = f"tcp/127.0.0.1:{options.port}" if options.port is not None else "a free port"
     print(
@@ -413,6 +436,9 @@ def _run(argv: Sequence[str] | None) -> int:
         return _commands()[args.command](args)
     except ScenarioError as error:
         print(f"pvonav: scenario refused:\n{error}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except MapError as error:
+        print(f"pvonav: map refused:\n{error}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
 

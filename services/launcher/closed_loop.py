@@ -24,6 +24,7 @@ from shared.geometry import GridGeometry
 from shared.grid import DynamicGrid
 from shared.messages import GridMsg
 from shared.scenario import Scenario
+from shared.static_map import StaticMap
 
 __all__ = [
     "Crossing",
@@ -214,15 +215,17 @@ def run_closed_loop(
     device: str = "cpu",
     max_steps: int | None = None,
     tail_steps: int = 100,
+    static_map: StaticMap | None = None,
 ) -> RunResult:
     """Run one scenario to its goal or its step limit and record every step.
 
     After the run the obstacles go on for ``tail_steps`` more steps, recorded
-    in ``obstacle_tracks`` only (for :func:`crossings`).
+    in ``obstacle_tracks`` only (for :func:`crossings`). ``static_map``: what the
+    planner knows of the static world (default the scenario's static obstacles).
     """
     world = World(scenario, seed=seed)
     source = GridSource(scenario, input_mode=input_mode, device=device)
-    planner = Planner(scenario)
+    planner = Planner(scenario, static_map=static_map)
     step_s = scenario.planner.step_s
     result = RunResult(scenario=scenario, input_mode=input_mode, seed=seed)
     limit = scenario.max_steps if max_steps is None else max_steps

@@ -104,6 +104,7 @@ class StackOptions:
         port: the router's port on 127.0.0.1 (None: a free one).
         run_dir: where logs and the command key go (a temporary folder if None).
         extra_args: per-service extra command-line arguments.
+        map_path: a ``map_server`` map for the planner (``--map``); None: the scenario's.
     """
 
     scenario: Scenario
@@ -117,6 +118,7 @@ class StackOptions:
     run_dir: Path | None = None
     port: int | None = None
     extra_args: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    map_path: Path | None = None
 
     @property
     def services(self) -> tuple[str, ...]:
@@ -182,6 +184,8 @@ class Stack:
             argv += ["--config", str(config)]
         if name in ("sensor_sim", "bof_estimator", "pvo_planner"):
             argv += ["--scenario", o.scenario_arg]
+        if name == "pvo_planner" and o.map_path is not None:
+            argv += ["--map", str(o.map_path)]
         if name == "bof_estimator":
             argv += ["--grid-congestion", "block" if o.clock == "lockstep" else "drop"]
         if name == "sensor_sim":

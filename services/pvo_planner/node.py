@@ -12,6 +12,7 @@ import argparse
 import logging
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -24,6 +25,7 @@ from shared.grid import DynamicGrid
 from shared.messages import CodecError, GridMsg, Proposal, RouteMsg, decode, encode
 from shared.scenario import Scenario, load_scenario
 from shared.service import ServiceContext, common_parser, run_service
+from shared.static_map import StaticMap, load_map_server
 
 __all__ = ["main", "plan"]
 
@@ -107,9 +109,15 @@ def _warm_up(planner: Planner, scenario: Scenario) -> None:
     logger.info("warmed up in %.0f ms", (time.perf_counter() - started) * 1e3)
 
 
-def plan(ctx: ServiceContext, *, scenario: Scenario, config: PlannerConfig) -> None:
+def plan(
+    ctx: ServiceContext,
+    *,
+    scenario: Scenario,
+    config: PlannerConfig,
+    static_map: StaticMap | None = None,
+) -> None:
     """The planner's loop (see the module doc)."""
-    planner = Planner(scenario)
+    planner = Planner(scenario, static_map=static_map)
     last_grid_seq: int | None = None
     seq = 0
     route_seq = 0
@@ -167,14 +175,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="scenario (name or TOML path) giving the robot's limits, goal, T_pred, P_safe",
     )
     parser.add_argument("--device", help="override the torch device (e.g. cpu, cuda)")
+    parser.add_argument(
+        "--map",
+        type=Path,
+        help="a ROS map_server map (YAML + PGM) of the static world for the route "
+        "(default: the scenario's static obstacles)",
+    )
 
-    def prepare(args: argparse.Namespace) -> tuple[Scenario, PlannerConfig]:
+    Prepared = tuple[Scenario, PlannerConfig, StaticMap | None]
+
+    def prepare(args: argparse.Namespace) -> Prepared:
         config = load_config_file(PlannerConfig, args.config, overrides={"device": args.device})
-        return load_scenario(args.scenario), config
+        static_map = None if args.map is None else load_map_server(args.map)
+        return load_scenario(args.scenario), config, static_map
 
-    def body(ctx: ServiceContext, prepared: tuple[Scenario, PlannerConfig]) -> None:
-        scenario, config = prepared
-        plan(ctx, scenario=scenario, config=config)
+    def body(ctx: ServiceContext, prepared: Prepared) -> None:
+        scenario, config, static_map = prepared
+        plan(ctx, scenario=scenario, config=config, static_map=static_map)
 
     return run_service(
         SERVICE, parser=parser, argv=argv, prepare=prepare, body=body, uses_torch=True
