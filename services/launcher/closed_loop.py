@@ -33,6 +33,7 @@ __all__ = [
     "RunResult",
     "StepRecord",
     "crossings",
+    "record_obstacle_tracks",
     "run_closed_loop",
 ]
 
@@ -294,6 +295,14 @@ def run_closed_loop(
                 result.reached_goal = True
                 result.time_to_goal_s = round(world.time_s, 6)
                 result.end_reason = "goal"
+    record_obstacle_tracks(result, world, tail_steps=tail_steps)
+    return result
+
+
+def record_obstacle_tracks(result: RunResult, world: World, *, tail_steps: int) -> None:
+    """Fill ``result.obstacle_tracks`` from the steps, then ``tail_steps`` more of the world
+    (the robot standing), so that an obstacle reaching the robot's path after the run
+    is seen there (:func:`crossings`)."""
     for record in result.steps:
         for o in record.obstacles:
             result.obstacle_tracks.setdefault(o.name, []).append((record.time_s, *o.position_m))
@@ -305,7 +314,6 @@ def run_closed_loop(
                 )
         world.apply_command((0.0, 0.0))
         world.advance()
-    return result
 
 
 def crossings(

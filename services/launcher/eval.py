@@ -21,7 +21,6 @@ Choices made here:
 
 from __future__ import annotations
 
-import inspect
 import itertools
 import logging
 import math
@@ -39,7 +38,6 @@ from typing import Final, Literal, TextIO, TypedDict, cast
 
 import torch
 
-import shared.scenario
 from services.launcher.closed_loop import RunResult, run_closed_loop
 from services.launcher.peers import (
     NAVGROUND_BEHAVIORS,
@@ -55,6 +53,7 @@ from shared.scenario import (
     Scenario,
     ScenarioError,
     load_scenario,
+    suite_scenarios,
     with_overrides,
 )
 
@@ -134,11 +133,9 @@ def _finite(value: float) -> float | None:
 def run_metrics(result: RunResult) -> Metrics:
     """The metrics of one run (see the module doc for collision episodes).
 
-    Reads the fields the closed loop is growing (``StepRecord.stalled``,
-    ``StepRecord.out_of_bounds``, ``RunResult.route_length_m``,
-    ``RunResult.end_reason``) where they exist: ``stalls`` is ``None`` without
-    ``stalled``, and the route is the straight line from start to goal
-    without ``route_length_m`` (``route_length_source`` says which).
+    The route is the planner's first one, or the straight line from start to
+    goal where the planner had none (the paper's rule, the peers):
+    ``route_length_source`` says which.
     """
     scenario = result.scenario
     steps = result.steps
@@ -153,16 +150,12 @@ def run_metrics(result: RunResult) -> Metrics:
             stopped += still
             moving += not still
         colliding = s.collision
-    stalls: int | None = None
-    if steps and hasattr(steps[0], "stalled"):
-        flags = [bool(getattr(s, "stalled", False)) for s in steps]
-        stalls = sum(1 for prev, now in itertools.pairwise([False, *flags]) if now and not prev)
-    end_reason = getattr(result, "end_reason", None) or None
+    flags = [s.stalled for s in steps]
+    stalls = sum(1 for prev, now in itertools.pairwise([False, *flags]) if now and not prev)
+    end_reason = result.end_reason
     goal_reached = bool(result.reached_goal)
-    out_of_bounds = end_reason == "out_of_bounds" or any(
-        bool(getattr(s, "out_of_bounds", False)) for s in steps
-    )
-    route = getattr(result, "route_length_m", None)
+    out_of_bounds = end_reason == "out_of_bounds" or any(s.out_of_bounds for s in steps)
+    route = result.route_length_m
     source: Literal["route", "straight_line"] = "route"
     if route is None:
         source = "straight_line"
@@ -234,26 +227,9 @@ class Row(TypedDict):
     metrics: Metrics | None
 
 
-_NO_PAPER_RULE: Final = (
-    "planner 'paper' needs shared.scenario.with_overrides(control_rule=...), "
-    "which this checkout does not have yet"
-)
-
-
-def _has_control_rule() -> bool:
-    return "control_rule" in inspect.signature(with_overrides).parameters
-
-
 def paper_scenario(scenario: Scenario) -> Scenario:
-    """The scenario with the paper's control rule.
-
-    Raises:
-        EvalError: this checkout's ``with_overrides`` has no ``control_rule`` yet.
-    """
-    if not _has_control_rule():
-        raise EvalError(_NO_PAPER_RULE)
-    override = cast(Callable[..., Scenario], with_overrides)
-    return override(scenario, control_rule="paper")
+    """The scenario with the paper's control rule."""
+    return with_overrides(scenario, control_rule="paper")
 
 
 def _run(scenario: Scenario, job: Job) -> RunResult:
@@ -422,10 +398,7 @@ def _split(values: Sequence[str]) -> list[str]:
 
 def _suite(items: Sequence[str] | None) -> tuple[str, ...]:
     if not items:
-        helper = getattr(shared.scenario, "suite_scenarios", None)
-        names = [str(n) for n in helper()] if helper is not None else []
-        if not names:
-            names = [str(p) for p in sorted(SUITE_DIR.glob("*.toml"))]
+        names = suite_scenarios()
         if not names:
             raise EvalError(f"--suite: no scenarios in {SUITE_DIR}; name files or directories")
         return tuple(names)
@@ -507,10 +480,8 @@ def check_planners(planners: Sequence[PlannerName]) -> None:
     """Refuse, before any run, a planner that cannot run in this checkout.
 
     Raises:
-        EvalError: 'paper' without ``control_rule``, a navground planner without navground.
+        EvalError: a navground planner without navground.
     """
-    if "paper" in planners and not _has_control_rule():
-        raise EvalError(_NO_PAPER_RULE)
     if any(p in NAVGROUND_BEHAVIORS for p in planners):
         try:
             require_navground()

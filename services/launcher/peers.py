@@ -25,7 +25,6 @@ Choices made here:
 
 from __future__ import annotations
 
-import dataclasses
 import importlib
 import math
 import time
@@ -34,7 +33,12 @@ from typing import Any, Final
 
 import numpy as np
 
-from services.launcher.closed_loop import ObstacleRecord, RunResult, StepRecord
+from services.launcher.closed_loop import (
+    ObstacleRecord,
+    RunResult,
+    StepRecord,
+    record_obstacle_tracks,
+)
 from services.sensor_sim.world import ObstacleState, World
 from shared.scenario import BoxObstacle, PolygonObstacle, Scenario
 
@@ -74,8 +78,7 @@ def max_speed_mps(scenario: Scenario) -> float:
         max(abs(r.velocity_min_mps[0]), abs(r.velocity_max_mps[0])),
         max(abs(r.velocity_min_mps[1]), abs(r.velocity_max_mps[1])),
     )
-    norm = getattr(r, "speed_max_mps", None)
-    return per_axis if norm is None else min(float(norm), per_axis)
+    return min(r.speed_max_mps, per_axis)  # speed_max_mps is inf without a norm limit
 
 
 def static_segments_m(
@@ -121,16 +124,6 @@ def _make_behavior(core: ModuleType, scenario: Scenario, *, behavior: str) -> An
         for a, b in static_segments_m(scenario)
     ]
     return agent
-
-
-def _step_record(**values: Any) -> StepRecord:
-    """A StepRecord from the values this peer knows, passing only the fields it has.
-
-    The closed loop's record grows fields (``stalled``, ``out_of_bounds``); a
-    field the peer cannot tell is left to its default.
-    """
-    names = {f.name for f in dataclasses.fields(StepRecord)}
-    return StepRecord(**{k: v for k, v in values.items() if k in names})
 
 
 def run_navground(
@@ -189,11 +182,8 @@ def run_navground(
         command = (float(wanted[0]), float(wanted[1]))
         world.apply_command(command)
         world.advance()
-        # The collision over the whole step where the world can sweep it, else at its end.
-        swept = getattr(world, "collision_during_last_step", None)
-        collision = bool(swept()) if swept is not None else bool(world.collision())
         result.steps.append(
-            _step_record(
+            StepRecord(
                 step=step,
                 time_s=round(world.time_s - step_s, 6),
                 robot_position_m=(float(position[0]), float(position[1])),
@@ -205,8 +195,8 @@ def run_navground(
                 p_collision=math.nan,
                 t_coll_s=math.nan,
                 planner_ms=planner_ms,
-                clearance_m=float(world.clearance_m()),
-                collision=collision,
+                clearance_m=float(world.last_step_min_clearance_m),
+                collision=world.collision_during_last_step(),  # swept over the step
                 out_of_bounds=not world.robot_in_bounds(),
                 obstacles=tuple(
                     ObstacleRecord(
@@ -222,18 +212,6 @@ def run_navground(
         if world.reached_goal():
             result.reached_goal = True
             result.time_to_goal_s = round(world.time_s, 6)
-    if "end_reason" in {f.name for f in dataclasses.fields(RunResult)}:
-        # The closed loop is growing this field; the peer says only what it knows.
-        setattr(result, "end_reason", "goal" if result.reached_goal else "max_steps")  # noqa: B010
-    for record in result.steps:
-        for o in record.obstacles:
-            result.obstacle_tracks.setdefault(o.name, []).append((record.time_s, *o.position_m))
-    for _ in range(tail_steps):
-        for state in world.obstacle_states():
-            if state.moving:
-                result.obstacle_tracks.setdefault(state.name, []).append(
-                    (world.time_s, float(state.position_m[0]), float(state.position_m[1]))
-                )
-        world.apply_command((0.0, 0.0))
-        world.advance()
+    result.end_reason = "goal" if result.reached_goal else "max_steps"
+    record_obstacle_tracks(result, world, tail_steps=tail_steps)
     return result

@@ -166,14 +166,6 @@ def test_bad_arguments_are_refused_in_one_line_with_exit_status_2(
         assert word in err
 
 
-def test_the_paper_planner_without_its_control_rule_is_refused(
-    suite: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
-) -> None:
-    monkeypatch.setattr(ev, "_has_control_rule", lambda: False)
-    assert main(["eval", "--suite", str(suite), "--planner", "pvonav,paper"]) == 2
-    assert "control_rule" in capsys.readouterr().err
-
-
 def test_a_bad_scenario_in_the_suite_is_refused_with_exit_status_2(
     suite: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -185,20 +177,6 @@ def test_a_bad_scenario_in_the_suite_is_refused_with_exit_status_2(
 
 
 # --- the metric function on hand-built runs ---------------------------------------
-
-
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class _Step(StepRecord):
-    """A StepRecord with the fields the closed loop is growing, whether it has them yet or not."""
-
-    stalled: bool = False
-    out_of_bounds: bool = False
-
-
-@dataclasses.dataclass(kw_only=True)
-class _Result(RunResult):
-    route_length_m: float | None = None
-    end_reason: str = ""
 
 
 def _scenario() -> Scenario:
@@ -215,8 +193,8 @@ def _step(
     stalled: bool = False,
     braked: bool = False,
     clearance_m: float = 1.0,
-) -> _Step:
-    return _Step(
+) -> StepRecord:
+    return StepRecord(
         step=i,
         time_s=0.2 * i,
         robot_position_m=(0.0, 0.2 * i),
@@ -235,8 +213,8 @@ def _step(
     )
 
 
-def _result(steps: list[_Step], **fields: object) -> _Result:
-    result = _Result(scenario=_scenario(), input_mode="perfect", seed=0, steps=list(steps))
+def _result(steps: list[StepRecord], **fields: object) -> RunResult:
+    result = RunResult(scenario=_scenario(), input_mode="perfect", seed=0, steps=list(steps))
     for key, value in fields.items():
         setattr(result, key, value)
     return result
@@ -300,8 +278,6 @@ def test_time_ratio_top_speed_is_the_norm_of_the_axis_limits_capped_by_speed_max
     m = ev.run_metrics(result)
     assert m["max_speed_mps"] == pytest.approx(math.hypot(2.5, 2.5), abs=1e-4)
     assert m["time_ratio"] == pytest.approx(math.hypot(2.5, 2.5) / 2.5, abs=1e-3)
-    if "speed_max_mps" not in {f.name for f in dataclasses.fields(scenario.robot)}:
-        pytest.skip("this checkout's RobotSpec has no speed_max_mps yet")
     capped = dataclasses.replace(
         scenario, robot=dataclasses.replace(scenario.robot, speed_max_mps=2.0)
     )
