@@ -238,10 +238,10 @@ def _plot(aggregates: Sequence[Aggregate], path: Path) -> None:
     by_key = {(a["scene"], a["planner"], a["input"]): a for a in aggregates}
     x = np.arange(len(scenes), dtype=np.float64)
     width = 0.8 / max(len(series), 1)
-    fig, (top, bottom) = plt.subplots(
-        2,
+    fig, (top, middle, bottom) = plt.subplots(
+        3,
         1,
-        figsize=(min(16.0, max(5.0, 0.35 * len(scenes) * max(len(series), 2)) + 3.0), 7.5),
+        figsize=(min(16.0, max(5.0, 0.35 * len(scenes) * max(len(series), 2)) + 3.0), 10.0),
         sharex=True,
         layout="constrained",
     )
@@ -255,18 +255,35 @@ def _plot(aggregates: Sequence[Aggregate], path: Path) -> None:
             else np.nan
             for a in found
         ]
+        # Per run: collision episodes (solid) with the stalls stacked on them (hatched).
+        runs = [max(a["runs"], 1) if a is not None else 1 for a in found]
+        hits = [
+            (a["collisions_moving"] + a["collisions_stopped"]) / n if a is not None else np.nan
+            for a, n in zip(found, runs, strict=True)
+        ]
+        stalls = [
+            (a["stalls"] or 0) / n if a is not None else np.nan
+            for a, n in zip(found, runs, strict=True)
+        ]
         label = f"{planner} / {input_mode}"
-        top.bar(offset, success, width, label=label)
+        bars = top.bar(offset, success, width, label=label)
+        color = bars.patches[0].get_facecolor() if bars.patches else None
+        middle.bar(offset, hits, width, color=color)
+        middle.bar(
+            offset, stalls, width, bottom=np.nan_to_num(hits), color=color, alpha=0.35, hatch="//"
+        )
         bottom.bar(offset, ratio, width, label=label)
     top.set_ylabel("success rate")
     top.set_ylim(0.0, 1.05)
     top.set_title("pvonav eval: success (goal reached, no collision)")
     fig.legend(*top.get_legend_handles_labels(), loc="outside right upper", fontsize="small")
+    middle.set_ylabel("per run: collisions (solid), stalls (hatched)")
+    middle.set_ylim(bottom=0.0)
     bottom.set_ylabel("time ratio (median, reached runs)")
     bottom.axhline(1.0, color="grey", linewidth=0.8, linestyle="--")
     bottom.set_ylim(bottom=0.0)
     bottom.set_xticks(x, scenes, rotation=30, ha="right")
-    for ax in (top, bottom):
+    for ax in (top, middle, bottom):
         ax.grid(axis="y", alpha=0.3)
     fig.savefig(path, dpi=110)
     plt.close(fig)
