@@ -354,8 +354,12 @@ def choose_velocity(
             exclusive_over_steps=exclusive,
         )
 
+    index_t_safe = (t_safe.clamp(max=horizon) - 1).unsqueeze(1)  # [R, 1]
     if rule == "paper":
         p_collision = pvo(candidates, None, exclusive=False).cumulative  # [R, T]
+        t_coll = collision_time_steps(p_collision, p_safe=p_safe)
+        safe = t_coll > t_safe
+        risk = p_collision.gather(1, index_t_safe).squeeze(1) if num_r else t_safe.float()
     else:
         # One PVO call for the moving candidates and the standing robots at their
         # stopping points (velocity 0, offset s(v)); stopping points repeat, so
@@ -367,19 +371,11 @@ def choose_velocity(
         offsets = torch.cat([torch.zeros_like(candidates), stops])
         terms = pvo(motions, offsets, exclusive=True)
         assert terms.per_object_prefix is not None and terms.per_object_suffix is not None
-        stand_suffix = terms.per_object_suffix[num_r:]  # [S, T, K+1] P_{t:T}(k) standing
         prefix = terms.per_object_prefix[:num_r]  # [R, T, K+1] P_{0:t}(k)
+        stand_suffix = terms.per_object_suffix[num_r:]  # [S, T, K+1] P_{t:T}(k), standing
         # P_{0:t}: objects independent (eq. 8), each (object, velocity) counted once.
         p_collision = -torch.expm1(torch.log1p(-prefix).sum(dim=-1))  # [R, T]
-    t_coll = collision_time_steps(p_collision, p_safe=p_safe)
-    utilities = utility(
-        candidates, goal_offset_cells=goal_offset_cells, robot_offset_cells=robot_offset_cells
-    )
-    index_t_safe = (t_safe.clamp(max=horizon) - 1).unsqueeze(1)  # [R, 1]
-    if rule == "paper":
-        safe = t_coll > t_safe
-        risk = p_collision.gather(1, index_t_safe).squeeze(1) if num_r else t_safe.float()
-    else:
+        t_coll = collision_time_steps(p_collision, p_safe=p_safe)
         # Per object: moving for T_safe steps, then standing at s(v) until T (union bound).
         k1 = prefix.shape[2]
         moving = prefix.gather(1, index_t_safe[:, :, None].expand(-1, 1, k1)).squeeze(1)  # [R, K+1]
@@ -393,9 +389,11 @@ def choose_velocity(
         per_object = (moving + standing).clamp(max=1.0)
         risk = -torch.expm1(torch.log1p(-per_object).sum(dim=-1))  # [R] P_stop
         safe = (t_safe < horizon) & (risk <= p_safe)
+    utilities = utility(
+        candidates, goal_offset_cells=goal_offset_cells, robot_offset_cells=robot_offset_cells
+    )
     num_safe = int(safe.sum())
     chosen_index: int | None = None
-    evasive = False
     order = preference_order(candidates, utilities) if num_r else torch.zeros(0, dtype=torch.int64)
     if num_safe:
         chosen_index = int(order[torch.nonzero(safe[order])[0, 0]])
