@@ -164,7 +164,8 @@ def _add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         description=(
             "Prints a table of medians and writes JSON: BOF step (predict, update, cluster) at "
             "128x128x81 and 256x256x81; PVO over a 5x5 window and the full 21x21 map, T = 5, "
-            "16 objects; each against the slow reference on a grid where it finishes."
+            "16 objects, and the window again at T = 10 and 15 (a longer horizon's cost); each "
+            "against the slow reference on a grid where it finishes."
         ),
     )
     p.add_argument(
