@@ -10,8 +10,8 @@ both implementations:
   :meth:`Subscriber.latest` (non-blocking) or :meth:`Subscriber.recv`
   (blocking, with a timeout). ``latest_only=True`` keeps a single slot: a
   reader that falls behind gets the newest sample, never a queue of stale
-  ones (STYLE.md item 12). A full FIFO mailbox drops its oldest sample rather
-  than block the network thread; both count what they drop.
+  ones. A full FIFO mailbox drops its oldest sample rather than block the
+  network thread; both count what they drop.
 * :meth:`Bus.subscribe` calls a callback per sample, on the bus's thread
   (Zenoh's for :class:`ZenohBus`; the publisher's for :class:`InMemoryBus`):
   keep it short, hand the data off.

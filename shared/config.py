@@ -1,4 +1,4 @@
-"""Loading a service's frozen config dataclass from TOML (STYLE.md item 14).
+"""Loading a service's frozen config dataclass from TOML.
 
 Code defaults live in the dataclass, range checks in its ``__post_init__``;
 a TOML file under ``deploy/`` sets what differs; CLI flags override last. A

@@ -1,6 +1,6 @@
 """The dynamic grid: what the estimator (or an oracle) hands the planner.
 
-Object labels follow PAPER.md section 1:
+Object labels follow the paper's Bayesian Occupancy Filter:
 
 * ``LABEL_FREE`` (-1): a cell seen free; no object, never an obstacle.
 * ``LABEL_UNKNOWN`` (0): a cell occluded or out of sensor range; it takes

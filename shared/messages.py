@@ -593,7 +593,7 @@ class Proposal(MessageBase):
         velocity_mps: ``(vx, vy)`` in the odometry frame; when ``braking``, the
             emergency-braking velocity (current speed reduced by the maximum
             deceleration).
-        braking: no candidate velocity was safe (PAPER.md section 4).
+        braking: no candidate velocity was safe (the paper's control rule).
         t_coll_s: ``T_coll`` of the chosen velocity (eq. 11), in seconds.
         p_collision: ``P_{0:T}`` of the chosen velocity, in ``[0, 1]``.
         num_safe: candidates found safe; ``num_candidates``: candidates studied.

@@ -253,7 +253,7 @@ class GridSpec:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class PlannerSpec:
-    """``[planner]``: ``step_s`` is tau, ``horizon_steps`` T_pred (PAPER.md section 4).
+    """``[planner]``: ``step_s`` is tau, ``horizon_steps`` T_pred (the paper's control rule).
 
     Attributes:
         control_rule: which control rule the planner applies: ``"pvonav"``

@@ -1,6 +1,6 @@
 """The skeleton every service's ``node.py`` runs on.
 
-One loop shape for every process (STYLE.md items 11-14): common flags
+One loop shape for every process: common flags
 (``--config``, ``--robot``, ``--prefix``, ``--threads``, the Zenoh flags),
 one ``init_logging``, torch's threads limited, SIGINT/SIGTERM setting a stop
 event (a second signal exits at once), the bus and the liveliness token in

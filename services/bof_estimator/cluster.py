@@ -1,4 +1,4 @@
-"""Object labelling of the filtered grid (PAPER.md section 1, "Cluster").
+"""Object labelling of the filtered grid (the paper's BOF, "Cluster").
 
 Labels follow ``shared.grid``: ``LABEL_UNKNOWN`` (0) for cells this scan did
 not see (observed exactly 0.5: occluded or out of range), ``LABEL_FREE`` (-1)

@@ -1,4 +1,4 @@
-"""The Bayesian Occupancy Filter: predict, update and a stateful wrapper (PAPER.md section 1).
+"""The Bayesian Occupancy Filter: predict, update and a stateful wrapper (Coué et al. 2006).
 
 Each cell holds ``P_c(Occ)`` and the histogram ``P_c(v_n | Occ)`` over the
 ``N = (2V + 1) ** 2`` integer velocities of the grid (bins ordered vx-major,
@@ -258,7 +258,7 @@ def predict(
     params: BofParams,
     ego_shift_cells: tuple[int, int] = (0, 0),
 ) -> BofState:
-    """One constant-velocity prediction step with ego-motion (PAPER.md eq. (1), Coué 2006).
+    """One constant-velocity prediction step with ego-motion (the paper's eq. (1), Coué 2006).
 
     For cell ``c`` and bin ``n`` (velocity ``v_n``) the antecedent in the old grid is
     ``a = c + shift - v_n``; the new grid's cell ``c`` is the old grid's

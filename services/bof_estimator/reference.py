@@ -1,6 +1,6 @@
 """Slow, obvious per-cell references of the BOF kernels, for tests and benchmarks only.
 
-Each function restates one rule of PAPER.md section 1 (and of the kernels'
+Each function restates one rule of the paper's BOF (and of the kernels'
 docstrings) one cell, one bin, one beam at a time, in float64 Python and
 numpy scalars, without the kernels' tricks (strided views, separable blurs,
 graph libraries). They are what ``tests/reference`` holds the vectorised
@@ -38,7 +38,7 @@ def predict_reference(
     params: BofParams,
     ego_shift_cells: tuple[int, int],
 ) -> tuple[_FloatArray, _FloatArray]:
-    """PAPER.md section 1 / Coué 2006, one cell and one bin at a time, in float64.
+    """the paper's BOF / Coué 2006, one cell and one bin at a time, in float64.
 
     Args:
         state: ``occupancy (Tensor[X, Y])``, ``velocity_pdf (Tensor[N, X, Y])`` on the CPU.

@@ -1,6 +1,6 @@
 """Inverse sensor model: a laser scan becomes an observed occupancy grid ``P(occ | z)``.
 
-PAPER.md section 1, "Observe": cells a beam crosses before its hit are likely
+The paper's BOF, "Observe": cells a beam crosses before its hit are likely
 free, the hit cell likely occupied, cells beyond the hit, beyond the range or
 outside the field of view carry no information (0.5: the update keeps the
 prediction there).

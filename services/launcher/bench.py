@@ -1,6 +1,6 @@
 """``pvonav bench``: speed of the BOF step and of the PVO against their slow references.
 
-A benchmark, not a test (STYLE.md 17): it prints a table of medians and p90s
+A benchmark, not a test: it prints a table of medians and p90s
 and writes the same rows as JSON, with the machine and the load that other
 processes put on its CPUs while each case ran (the development machine is
 shared, and with torch on every core one busy neighbour stalls each parallel

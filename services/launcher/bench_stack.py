@@ -1,6 +1,6 @@
 """``pvonav bench --stack``: the whole stack's latency and CPU, in real time, on this machine.
 
-A benchmark, not a test (STYLE.md 17): it prints a table and writes JSON,
+A benchmark, not a test: it prints a table and writes JSON,
 and says which targets were met; it asserts nothing.
 
 What runs: the four services as processes (``sensor_sim`` with the laser,

@@ -1,6 +1,6 @@
 """The paper's figure 4: maps of ``P_{0:T}`` over robot velocities, robot at the centre.
 
-Setting (PAPER.md section 3): free space seen around the robot up to a
+Setting (the paper's figure 4): free space seen around the robot up to a
 limited range, free cells with uniform velocities over [-3, 3]; everything
 beyond the range unknown (P(Occ) = 0.5, uniform velocities, object index 0);
 robot velocities over [-10, 10] cells/step per axis; T = 2, 4, 5.

@@ -1,4 +1,4 @@
-"""PVO planner: cell-to-cell probabilistic velocity obstacles and the control rule (PAPER.md 2-4).
+"""PVO planner: cell-to-cell probabilistic velocity obstacles and the control rules.
 
 ``pvo`` computes the probability of collision in time of each candidate robot
 velocity from a dynamic grid (eqs. (5)-(9)); ``control`` turns it into one

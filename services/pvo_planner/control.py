@@ -1,8 +1,8 @@
-"""Choosing the control: the paper's rule (PAPER.md section 4, eqs. (10)-(12)) and pvonav's.
+"""Choosing the control: the paper's rule (Fulgenzi et al. 2007, eqs. (10)-(12)) and pvonav's.
 
 * The candidates are the dynamic window: every integer velocity within the
   maximum acceleration of the current one on each axis and within the
-  per-axis bounds (PAPER.md section 2, last bullet).
+  per-axis bounds (the paper's dynamic window).
 * Eq. (10): ``T_safe(v) = 1 + T_brake(v)`` steps: ``v`` is applied for one
   step (``tau``), then the robot brakes at maximum deceleration; ``T_brake``
   is ``max over axes of ceil(|v_axis| / a_axis)``.

@@ -1,4 +1,4 @@
-"""Cell-to-cell probabilistic velocity obstacle (PAPER.md sections 2-3, eqs. (5)-(9)).
+"""Cell-to-cell probabilistic velocity obstacle (Fulgenzi et al. 2007, eqs. (5)-(9)).
 
 Geometry (cell units, relative to the centre of the grid's centre cell):
 

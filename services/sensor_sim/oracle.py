@@ -2,7 +2,7 @@
 
 These are the paper's inputs (a) "perfect knowledge of grid and velocity"
 and (b) "Gaussian velocity uncertainty, σ = 1.5 cells/step around the true
-value" (PAPER.md section 5), built straight from the simulator's truth, with
+value" (the paper's experiments), built straight from the simulator's truth, with
 no sensor and no filter in between. Pure: numpy and torch, no bus, no clock.
 
 Choices made here (the brief left them open):

@@ -1,4 +1,4 @@
-"""The control rule (PAPER.md section 4): window, safety test, utility, braking."""
+"""The control rule (the paper's control rule): window, safety test, utility, braking."""
 
 from __future__ import annotations
 

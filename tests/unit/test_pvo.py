@@ -1,4 +1,4 @@
-"""Behaviour of the cell-to-cell PVO (PAPER.md sections 2-3) on hand-made grids."""
+"""Behaviour of the cell-to-cell PVO (velocity obstacles and PVOs) on hand-made grids."""
 
 from __future__ import annotations
 

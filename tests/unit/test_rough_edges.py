@@ -255,13 +255,22 @@ def test_the_reference_pattern_finds_markdown_and_docs_names() -> None:
     assert references(text) == {"PAPER.md", "docs/ros2.md", "docs/setup", "README.md"}
 
 
-def test_readme_and_deploy_files_name_only_files_the_repository_holds() -> None:
-    sources = [REPO / "README.md", *sorted((REPO / "deploy").rglob("*.toml"))]
+def test_readme_deploy_files_and_code_name_only_files_the_repository_holds() -> None:
+    sources = [
+        REPO / "README.md",
+        *sorted((REPO / "deploy").rglob("*.toml")),
+        *sorted((REPO / "services").rglob("*.py")),
+        *sorted((REPO / "shared").rglob("*.py")),
+        *sorted((REPO / "scripts").glob("*")),
+    ]
+    written = {"eval.md"}  # a file the code writes (pvonav eval's table), not one it reads
     missing = {
         f"{source.relative_to(REPO)}: {name}"
         for source in sources
         for name in references(source.read_text())
-        if not (REPO / name).exists() and not (source.parent / name).exists()
+        if name not in written
+        and not (REPO / name).exists()
+        and not (source.parent / name).exists()
     }
     assert not missing, f"names of files not in the repository: {sorted(missing)}"
 
