@@ -14,7 +14,10 @@ world (the scenario's static obstacles, or a ``map_server`` map):
 * the map folded into the grid, thin slivers of unknown space dropped and
   unknown space's occupancy set (:mod:`services.pvo_planner.static_prior`);
 * stall detection: no progress along the route for ``stall_timeout_s`` sets
-  ``stalled`` and replans the route from where the robot stands;
+  ``stalled`` and replans the route from where the robot stands, with the
+  static part of what the grid has seen added to the map: object cells held
+  occupied at the same world cell for the whole timeout (a wall the map
+  lacks, a parked obstacle);
 * a detour: when an object the grid holds (not the map) lies on the route
   within ``_BLOCKED_AHEAD_M`` and moves along it (not across: a crossing
   clears the way by itself), and the robot is held back (at most half its top
@@ -62,6 +65,10 @@ _BLOCKED_AHEAD_M = 3.0
 
 _BLOCKER_OCCUPANCY = 0.5
 """An object cell at least this likely occupied can block the route."""
+
+_SEEN_STILL_OCCUPANCY = 0.8
+"""An object cell this likely occupied, at the same world cell for a whole stall
+timeout, is taken as part of the static world when the route is replanned."""
 
 _CROSSING_SPEED_CELLS_PER_STEP = 1.0
 """An object whose mean velocity across the route is faster than this clears the
@@ -134,6 +141,8 @@ class Planner:
         self._best_time_s: float | None = None
         self._stalled = False
         self._num_stalls = 0
+        # World cell -> since when it has been seen occupied without a break.
+        self._occupied_since_s: dict[tuple[int, int], float] = {}
         self._target_m = self.goal_m
 
     # --- units ---------------------------------------------------------------
@@ -244,6 +253,18 @@ class Planner:
             return None
         return lookahead_point(detour, position_m, lookahead_m=self._scenario.planner.lookahead_m)
 
+    def _watch_occupied(self, grid: DynamicGrid, time_s: float) -> None:
+        """Keep, per world cell the grid holds an object in, since when it has (no break)."""
+        labels = grid.labels
+        seen = (labels >= 1) & (labels <= grid.num_objects)
+        seen &= grid.occupancy >= _SEEN_STILL_OCCUPANCY
+        cells = torch.nonzero(seen).numpy()  # [M, 2] grid indices
+        cx, cy = grid.geometry.center_index
+        ox, oy = grid.origin_cell
+        now = {(int(i) - cx + ox, int(j) - cy + oy) for i, j in cells}  # world cells
+        since = self._occupied_since_s
+        self._occupied_since_s = {c: since.get(c, time_s) for c in now}
+
     def _watch_progress(self, position_m: tuple[float, float], time_s: float) -> None:
         remaining = self._remaining_m(position_m)
         if self._best_time_s is None or remaining < self._best_remaining_m - MIN_PROGRESS_M:
@@ -251,11 +272,17 @@ class Planner:
             self._best_time_s = time_s
             self._stalled = False
             return
-        if time_s - self._best_time_s >= self._scenario.planner.stall_timeout_s:
+        timeout_s = self._scenario.planner.stall_timeout_s
+        if time_s - self._best_time_s >= timeout_s:
             if not self._stalled:
                 self._num_stalls += 1
             self._stalled = True
-            # Try another way from here; the timer starts again.
+            # Try another way from here, round what has stood still all along; the
+            # timer starts again.
+            still = [c for c, t in self._occupied_since_s.items() if time_s - t >= timeout_s]
+            if still and self._routes is not None:
+                q = self.geometry.cell_size_m
+                self._routes.add_occupied_points(np.asarray(still, dtype=np.float64) * q)
             self._replan(position_m)
             self._best_remaining_m = self._remaining_m(position_m)
             self._best_time_s = time_s
@@ -314,6 +341,8 @@ class Planner:
         ox, oy = grid.origin_cell
         position = (float(robot_position_m[0]), float(robot_position_m[1]))
         target = self._aim(position)
+        if self._routes is not None:
+            self._watch_occupied(grid, time_s)
         self._watch_progress(position, time_s)
         if self._stalled:
             target = self._aim(position)

@@ -240,3 +240,34 @@ def test_leaving_the_world_bounds_ends_the_run_as_a_fault(tmp_path: Path) -> Non
     assert result.end_reason == "out_of_bounds"
     assert result.steps[-1].out_of_bounds
     assert not result.reached_goal
+
+
+def test_a_stall_replans_round_what_the_grid_has_seen_standing_still(tmp_path: Path) -> None:
+    # The planner's map lacks the wall (a real robot without a map); the grid shows
+    # it (the oracle of the real scene). Standing still, the robot stalls, and the
+    # new route goes round the wall it has seen, through the gap 2.5 m off the line.
+    from services.launcher.closed_loop import GridSource
+    from services.sensor_sim.world import World
+
+    real = load_scenario("suite/gap_off_line")
+    data = scenario_to_dict(real)
+    data["static_obstacles"] = []
+    planner = Planner(parse_scenario(data, source=str(tmp_path / "no_walls.toml")))
+    world = World(real, seed=0)
+    source = GridSource(real, input_mode="perfect")
+    start = real.robot.start_m
+    straight_m = math.dist(start, real.goal.position_m)
+    timeout_s = real.planner.stall_timeout_s
+    for k in range(int(timeout_s / 0.5) + 2):
+        planner.decide(
+            source.grid(world),
+            robot_position_m=start,
+            current_cells_per_step=(0, 0),
+            time_s=0.5 * k,
+        )
+        if not planner.progress.stalled:
+            assert planner.route is not None
+            assert planner.route.length_m == pytest.approx(straight_m, abs=0.2)
+    assert planner.progress.stalled
+    assert planner.route is not None
+    assert planner.route.length_m > straight_m + 0.5
