@@ -26,6 +26,7 @@ Pure: tensors in, a grid out.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -106,9 +107,8 @@ def with_static_map(grid: DynamicGrid, static_cells: Tensor, *, reach_cells: int
     still = torch.zeros_like(grid.velocity_pdf[:, 0, 0])
     still[grid.geometry.bin_index(0, 0)] = 1.0
     velocity_pdf = torch.where(wall[None], still[:, None, None], grid.velocity_pdf)
-    return DynamicGrid(
-        geometry=grid.geometry,
-        origin_cell=grid.origin_cell,
+    return replace(
+        grid,
         occupancy=occupancy,
         velocity_pdf=velocity_pdf,
         labels=new_labels,
@@ -142,15 +142,7 @@ def without_thin_unknown(grid: DynamicGrid, *, radius_cells: float) -> DynamicGr
     # Off the grid counts as unknown: the grid's edge cuts no obstacle.
     centres = F.conv2d(outside, kernel, padding=pad)[0, 0] == 0  # [X, Y] eroded
     covered = F.conv2d(centres.to(torch.float32)[None, None], kernel, padding=pad)[0, 0] > 0
-    labels = torch.where(unknown & ~covered, LABEL_FREE, grid.labels)
-    return DynamicGrid(
-        geometry=grid.geometry,
-        origin_cell=grid.origin_cell,
-        occupancy=grid.occupancy,
-        velocity_pdf=grid.velocity_pdf,
-        labels=labels,
-        num_objects=grid.num_objects,
-    )
+    return replace(grid, labels=torch.where(unknown & ~covered, LABEL_FREE, grid.labels))
 
 
 def with_unknown_occupancy(grid: DynamicGrid, *, prior: float) -> DynamicGrid:
@@ -168,12 +160,4 @@ def with_unknown_occupancy(grid: DynamicGrid, *, prior: float) -> DynamicGrid:
     mapped = torch.where(
         occ <= 0.5, occ * (2.0 * prior), prior + (occ - 0.5) * (2.0 * (1.0 - prior))
     )
-    occupancy = torch.where(grid.labels == LABEL_UNKNOWN, mapped, occ)
-    return DynamicGrid(
-        geometry=grid.geometry,
-        origin_cell=grid.origin_cell,
-        occupancy=occupancy,
-        velocity_pdf=grid.velocity_pdf,
-        labels=grid.labels,
-        num_objects=grid.num_objects,
-    )
+    return replace(grid, occupancy=torch.where(grid.labels == LABEL_UNKNOWN, mapped, occ))
