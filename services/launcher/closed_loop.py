@@ -7,6 +7,7 @@ cores and nothing else: no bus, no clock but the planner's compute timer.
 
 from __future__ import annotations
 
+import itertools
 import math
 import statistics
 import time
@@ -95,10 +96,15 @@ class RunResult:
     end_reason: str = "max_steps"
     # The planner's first global route (None: the paper's rule, or no route found).
     route_length_m: float | None = None
-    num_stalls: int = 0
     # Moving obstacles' tracks over the run and a tail after it, so that an
     # obstacle that reaches the robot's path after the robot is done is seen there.
     obstacle_tracks: dict[str, list[tuple[float, float, float]]] = field(default_factory=dict)
+
+    @property
+    def num_stalls(self) -> int:
+        """Stalls in the run: steps where ``stalled`` turned on (each onset counts once)."""
+        flags = [s.stalled for s in self.steps]
+        return sum(1 for before, now in itertools.pairwise([False, *flags]) if now and not before)
 
     def summary(self) -> dict[str, object]:
         """The run's summary as plain JSON-able values (the ``--json`` line)."""
@@ -286,7 +292,6 @@ def run_closed_loop(
                     out_of_bounds=not world.robot_in_bounds(),
                 )
             )
-            result.num_stalls = progress.num_stalls
             if not world.robot_in_bounds():
                 result.end_reason = "out_of_bounds"
                 break

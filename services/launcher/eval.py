@@ -150,8 +150,7 @@ def run_metrics(result: RunResult) -> Metrics:
             stopped += still
             moving += not still
         colliding = s.collision
-    flags = [s.stalled for s in steps]
-    stalls = sum(1 for prev, now in itertools.pairwise([False, *flags]) if now and not prev)
+    stalls = result.num_stalls
     end_reason = result.end_reason
     goal_reached = bool(result.reached_goal)
     out_of_bounds = end_reason == "out_of_bounds" or any(s.out_of_bounds for s in steps)

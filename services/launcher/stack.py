@@ -407,10 +407,6 @@ class StackRun:
             )
             for o in obstacles:
                 result.obstacle_tracks.setdefault(o.name, []).append((k * step_s, *o.position_m))
-        flags = [s.stalled for s in result.steps]
-        result.num_stalls = sum(
-            1 for a, b in zip([False, *flags], flags, strict=False) if b and not a
-        )
         last = self.truths[steps[-1]] if steps else None
         if last is not None and last.reached_goal:
             result.reached_goal = True

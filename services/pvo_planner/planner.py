@@ -80,7 +80,8 @@ class Progress:
     """Where the robot stands on its way, after a decision.
 
     Attributes:
-        remaining_m: along the route to the goal (straight line without a route).
+        remaining_m: the least distance left to the goal along the route (the
+            straight line without one) since the stall timer last started.
         stalled: no progress for ``stall_timeout_s``.
         num_stalls: stalls since the start (each onset counts once).
         target_m: the point the utility aimed at.
