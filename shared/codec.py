@@ -46,6 +46,7 @@ __all__ = [
     "IntField",
     "IntTupleField",
     "OptionalArrayField",
+    "OptionalFloatField",
     "StrField",
     "pack_map",
     "unpack_map",
@@ -143,6 +144,27 @@ class FloatField:
     def unpack(self, raw: object, *, name: str) -> object:
         if not isinstance(raw, float):
             raise CodecError(f"{name}: expected float, got {_type_name(raw)}")
+        return raw
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class OptionalFloatField:
+    """A :class:`FloatField` or None (msgpack nil)."""
+
+    lo: float | None = None
+    hi: float | None = None
+
+    def check(self, value: object, *, name: str) -> float | None:
+        if value is None:
+            return None
+        return FloatField(lo=self.lo, hi=self.hi).check(value, name=name)
+
+    def pack(self, value: float | None) -> object:
+        return value
+
+    def unpack(self, raw: object, *, name: str) -> object:
+        if raw is not None and not isinstance(raw, float):
+            raise CodecError(f"{name}: expected float or nil, got {_type_name(raw)}")
         return raw
 
 

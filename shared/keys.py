@@ -18,6 +18,9 @@ key                    message                               published by
 ``control/cmd_vel``    :class:`~shared.messages.Twist`       supervisor only
 ``control/estop``      :class:`~shared.messages.EStop`       an operator / tool
 ``supervisor/state``   :class:`~shared.messages.SupervisorState`  supervisor
+``nav/goal``           :class:`~shared.messages.Goal`        an operator / tool /
+                                                             ros2_bridge
+``nav/status``         :class:`~shared.messages.NavStatus`   pvo_planner
 ``alive/<service>``    liveliness token (no payload)         every service
 =====================  ====================================  ==================
 
@@ -36,10 +39,12 @@ from types import MappingProxyType
 
 from shared.messages import (
     EStop,
+    Goal,
     GridMsg,
     GroundTruth,
     LaserScan,
     Message,
+    NavStatus,
     Odometry,
     Proposal,
     RouteMsg,
@@ -241,6 +246,16 @@ class Keys:
     def supervisor_state(self) -> str:
         return f"{self.root}/supervisor/state"
 
+    @property
+    def goal(self) -> str:
+        """Where to go (:class:`Goal`); the planner follows the latest at once."""
+        return f"{self.root}/nav/goal"
+
+    @property
+    def nav_status(self) -> str:
+        """The planner's navigation status (:class:`NavStatus`)."""
+        return f"{self.root}/nav/status"
+
     def stats(self, service: str) -> str:
         """One service's counters (:class:`ServiceStats`), ``<root>/stats/<service>``."""
         if service not in SERVICE_NAMES:
@@ -297,6 +312,8 @@ class Keys:
                 self.cmd_vel: Twist,
                 self.estop: EStop,
                 self.supervisor_state: SupervisorState,
+                self.goal: Goal,
+                self.nav_status: NavStatus,
                 **{self.stats(service): ServiceStats for service in SERVICE_NAMES},
             }
         )

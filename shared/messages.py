@@ -8,7 +8,8 @@ ROS bridge later is a codec, not a redesign; units are in the names.
 Frames: the stack's world frame is the odometry frame (``"odom"``). The grid
 is world-aligned (see :mod:`shared.geometry`), so velocities the planner and
 supervisor exchange (:class:`Proposal`, :class:`Twist` on ``cmd_vel``) are in
-the odometry frame too: the robot is holonomic. :class:`Twist` says its frame
+the odometry frame too for a holonomic robot; a differential-drive robot's
+are in its body frame (``"base_link"``: forward speed and turn rate). :class:`Twist` says its frame
 in ``frame_id`` (as a ROS ``TwistStamped``), so a bridge to a ROS base that
 wants ``base_link`` rotates by the odometry yaw. :class:`Odometry` keeps ROS's
 meaning: pose in ``frame_id``, twist in ``child_frame_id`` (the body).
@@ -48,6 +49,7 @@ from shared.codec import (
     IntField,
     IntTupleField,
     OptionalArrayField,
+    OptionalFloatField,
     StrField,
     pack_map,
     unpack_map,
@@ -58,16 +60,22 @@ if TYPE_CHECKING:
     from shared.grid import DynamicGrid
 
 __all__ = [
+    "GOAL_FRAMES",
     "MAX_PAYLOAD_BYTES",
     "MESSAGE_TYPES",
+    "NAV_STATES",
+    "PROPOSAL_FRAMES",
     "SUPERVISOR_STATES",
     "CodecError",
     "EStop",
+    "Goal",
     "GridMsg",
     "GroundTruth",
     "LaserScan",
     "Message",
     "MessageBase",
+    "NavStateName",
+    "NavStatus",
     "Odometry",
     "Proposal",
     "RouteMsg",
@@ -585,6 +593,10 @@ class GridMsg(MessageBase):
 # --- planning and control -----------------------------------------------------------
 
 
+# The frames a proposal's velocity can be in: one per robot kind (see Proposal).
+PROPOSAL_FRAMES: tuple[str, ...] = ("odom", "base_link")
+
+
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
 class Proposal(MessageBase):
     """The planner's velocity for the next step, with why.
@@ -604,9 +616,15 @@ class Proposal(MessageBase):
         evasive: no candidate was safe and the planner took the least risky move
             instead of braking (pvonav's rule); the supervisor forwards it.
         stalled: no progress along the route for the planner's stall timeout.
+        frame_id: ``"odom"`` (a holonomic robot: ``velocity_mps`` is ``(vx, vy)``
+            in the odometry frame) or ``"base_link"`` (a differential-drive
+            robot: ``velocity_mps`` is ``(v, 0)``, the forward speed in the
+            body frame, and ``angular_radps`` its turn rate).
+        angular_radps: rotation rate about z (0 for a holonomic robot).
     """
 
     type_tag: ClassVar[str] = "Proposal"
+    schema_version: ClassVar[int] = 2
     wire_fields: ClassVar[Mapping[str, Field]] = _spec(
         velocity_mps=FloatTupleField(length=2),
         braking=BoolField(),
@@ -620,6 +638,8 @@ class Proposal(MessageBase):
         scan_stamp_ns=IntField(lo=0),
         evasive=BoolField(),
         stalled=BoolField(),
+        frame_id=StrField(choices=PROPOSAL_FRAMES),
+        angular_radps=FloatField(),
     )
 
     velocity_mps: tuple[float, float]
@@ -634,8 +654,20 @@ class Proposal(MessageBase):
     scan_stamp_ns: int
     evasive: bool = False
     stalled: bool = False
+    frame_id: str = "odom"
+    angular_radps: float = 0.0
 
     def _check_consistency(self) -> None:
+        if self.frame_id == "base_link" and self.velocity_mps[1] != 0.0:
+            raise ValueError(
+                f"Proposal.velocity_mps: {self.velocity_mps} in base_link; a differential-drive "
+                "robot has no sideways speed (expected (v, 0))"
+            )
+        if self.frame_id == "odom" and self.angular_radps != 0.0:
+            raise ValueError(
+                f"Proposal.angular_radps: {self.angular_radps} in the odom frame; only a "
+                "differential-drive proposal (base_link) turns"
+            )
         if self.evasive and self.braking:
             raise ValueError("Proposal.evasive: an evasive move is not a brake (braking is set)")
         if self.num_safe > self.num_candidates:
@@ -816,6 +848,81 @@ class ServiceStats(MessageBase):
     final: bool
 
 
+# --- navigation --------------------------------------------------------------------
+
+GOAL_FRAMES: tuple[str, ...] = ("odom", "map")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class Goal(MessageBase):
+    """Where the robot should go (``nav/goal``; ``geometry_msgs/PoseStamped`` from ROS 2).
+
+    The planner follows the latest goal at once, replacing the scenario's.
+
+    Attributes:
+        frame_id: ``"odom"`` or ``"map"``. pvonav has no localisation: the
+            static map (``--map``) is given in the odometry frame, so both
+            name the same frame; ``"map"`` is accepted for what ROS tools send.
+        position_m: ``(x, y)`` of the goal in that frame.
+        yaw_rad: the heading wanted at the goal, or None for any heading.
+        source: who sent it (``"pvonav goal"``, ``"ros2_bridge"``), for the log.
+    """
+
+    type_tag: ClassVar[str] = "Goal"
+    wire_fields: ClassVar[Mapping[str, Field]] = _spec(
+        frame_id=StrField(choices=GOAL_FRAMES),
+        position_m=FloatTupleField(length=2),
+        yaw_rad=OptionalFloatField(lo=-math.pi, hi=math.pi),
+        source=StrField(),
+    )
+
+    frame_id: str
+    position_m: tuple[float, float]
+    yaw_rad: float | None
+    source: str
+
+
+NavStateName = Literal["idle", "moving", "arrived", "stalled", "blocked"]
+NAV_STATES: tuple[NavStateName, ...] = ("idle", "moving", "arrived", "stalled", "blocked")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class NavStatus(MessageBase):
+    """Where the navigation stands (``nav/status``), on every change and every second.
+
+    Attributes:
+        state: ``"idle"`` (no goal, or no grid yet), ``"moving"`` (making progress
+            towards the goal), ``"arrived"`` (within the goal's tolerance),
+            ``"stalled"`` (no progress along the route for the planner's stall
+            timeout; it replans round what stands still), ``"blocked"`` (no route to
+            the goal through the known map).
+        reason: why, in words.
+        goal_m: the goal followed, in the odometry frame.
+        goal_seq: ``seq`` of the :class:`Goal` message followed; ``-1`` for the
+            scenario's own goal.
+        remaining_m: distance left along the route (straight line when there is
+            no route); ``+inf`` before the first grid.
+        since_ns: when the state was entered (planner clock).
+    """
+
+    type_tag: ClassVar[str] = "NavStatus"
+    wire_fields: ClassVar[Mapping[str, Field]] = _spec(
+        state=StrField(choices=NAV_STATES),
+        reason=StrField(),
+        goal_m=FloatTupleField(length=2),
+        goal_seq=IntField(lo=-1),
+        remaining_m=FloatField(lo=0.0, allow_pos_inf=True),
+        since_ns=IntField(lo=0),
+    )
+
+    state: NavStateName
+    reason: str
+    goal_m: tuple[float, float]
+    goal_seq: int
+    remaining_m: float
+    since_ns: int
+
+
 # --- codec --------------------------------------------------------------------------
 
 Message = (
@@ -829,6 +936,8 @@ Message = (
     | SupervisorState
     | EStop
     | ServiceStats
+    | Goal
+    | NavStatus
 )
 _M = TypeVar("_M", bound=MessageBase)
 
@@ -846,6 +955,8 @@ MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
             SupervisorState,
             EStop,
             ServiceStats,
+            Goal,
+            NavStatus,
         )
     }
 )

@@ -37,7 +37,7 @@ def test_default_keys_spell_the_documented_topics() -> None:
 def test_prefix_and_robot_are_used_everywhere() -> None:
     keys = Keys(prefix="lab/test", robot="bot7")
     data_keys = list(keys.message_types)
-    assert len(data_keys) == 9 + len(SERVICE_NAMES)  # data keys and one stats key per service
+    assert len(data_keys) == 11 + len(SERVICE_NAMES)  # data keys and one stats key per service
     for key in [*data_keys, keys.liveliness("x"), keys.liveliness_all, keys.all]:
         assert key.startswith("lab/test/bot7/")
 

@@ -18,15 +18,19 @@ from hypothesis.extra import numpy as hnp
 from shared.geometry import GridGeometry
 from shared.grid import DynamicGrid
 from shared.messages import (
+    GOAL_FRAMES,
     MESSAGE_TYPES,
+    NAV_STATES,
     PDF_CODE_PEAK,
     PDF_MIN_RATIO,
     CodecError,
     EStop,
+    Goal,
     GridMsg,
     GroundTruth,
     LaserScan,
     Message,
+    NavStatus,
     Odometry,
     Proposal,
     RouteMsg,
@@ -179,10 +183,14 @@ def grid_msgs(draw: st.DrawFn) -> GridMsg:
 def proposals(draw: st.DrawFn) -> Proposal:
     candidates = draw(st.integers(0, 10_000))
     braking = draw(st.booleans())
+    diff_drive = draw(st.booleans())
+    velocity = draw(vec2)
     return Proposal(
         seq=draw(u64),
         stamp_ns=draw(u64),
-        velocity_mps=draw(vec2),
+        velocity_mps=(velocity[0], 0.0) if diff_drive else velocity,
+        frame_id="base_link" if diff_drive else "odom",
+        angular_radps=draw(st.floats(-10.0, 10.0)) if diff_drive else 0.0,
         braking=braking,
         t_coll_s=draw(nonneg),
         p_collision=draw(st.floats(0.0, 1.0)),
@@ -252,6 +260,27 @@ service_stats = st.builds(
     final=st.booleans(),
 )
 
+goals = st.builds(
+    Goal,
+    seq=u64,
+    stamp_ns=u64,
+    frame_id=st.sampled_from(GOAL_FRAMES),
+    position_m=vec2,
+    yaw_rad=st.none() | st.floats(-math.pi, math.pi),
+    source=text,
+)
+nav_statuses = st.builds(
+    NavStatus,
+    seq=u64,
+    stamp_ns=u64,
+    state=st.sampled_from(NAV_STATES),
+    reason=text,
+    goal_m=vec2,
+    goal_seq=st.integers(-1, INT64_MAX),
+    remaining_m=nonneg | st.just(math.inf),
+    since_ns=u64,
+)
+
 STRATEGIES: dict[type[Any], st.SearchStrategy[Any]] = {
     LaserScan: laser_scans(),
     Odometry: odometries(),
@@ -263,6 +292,8 @@ STRATEGIES: dict[type[Any], st.SearchStrategy[Any]] = {
     SupervisorState: supervisor_states,
     EStop: estops,
     ServiceStats: service_stats,
+    Goal: goals,
+    NavStatus: nav_statuses,
 }
 any_message = st.one_of(*STRATEGIES.values())
 
@@ -406,8 +437,8 @@ REFUSALS: list[tuple[str, type[Any], Callable[[], bytes], list[str]]] = [
     (
         "schema version",
         Proposal,
-        lambda: _mutated(_proposal(), _set("schema_version", 2)),
-        ["schema_version", "2"],
+        lambda: _mutated(_proposal(), _set("schema_version", 3)),
+        ["schema_version", "3"],
     ),
     (
         "schema version bool",
