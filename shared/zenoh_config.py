@@ -32,6 +32,8 @@ from pathlib import Path
 
 import zenoh
 
+from shared.resources import deploy_dir
+
 __all__ = [
     "ZENOH_CONFIG_DIR",
     "ZENOH_MODES",
@@ -42,9 +44,8 @@ __all__ = [
 ]
 
 ZENOH_MODES: tuple[str, ...] = ("peer", "client", "router")
-# The repository's deploy/zenoh (this package is used from a checkout or an
-# editable install); other layouts pass --zenoh-config.
-ZENOH_CONFIG_DIR = Path(__file__).resolve().parent.parent / "deploy" / "zenoh"
+# The shipped deploy/zenoh, found the same way from a checkout and from an installed wheel.
+ZENOH_CONFIG_DIR = deploy_dir("zenoh")
 # <protocol>/<address>[#<config>]; Zenoh parses the rest when the session opens.
 _ENDPOINT = re.compile(r"^[a-z][a-z0-9-]*/[^\s/][^\s]*$")
 

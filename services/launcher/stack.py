@@ -40,6 +40,7 @@ from shared.messages import (
     SupervisorState,
     decode,
 )
+from shared.resources import deploy_dir
 from shared.scenario import Scenario
 from shared.zenoh_config import ZenohOptions, build_zenoh_config
 
@@ -49,7 +50,7 @@ logger = logging.getLogger(__name__)
 
 ALL_SERVICES = ("supervisor", "pvo_planner", "bof_estimator", "sensor_sim")
 OPTIONAL_SERVICES = ("ros2_bridge",)
-DEPLOY_DIR = Path(__file__).resolve().parents[2] / "deploy" / "services"
+DEPLOY_DIR = deploy_dir("services")
 STOP_GRACE_S = 3.0
 _PR_SET_PDEATHSIG = 1
 
