@@ -463,6 +463,7 @@ class GridMsg(MessageBase):
         robot_position_m: ``(x, y)`` in the odometry frame.
         robot_yaw_rad: heading in the odometry frame.
         robot_velocity_mps: ``(vx, vy)`` in the odometry frame.
+        robot_angular_radps: turn rate (odometry; 0 for a holonomic robot).
         scan_seq: ``seq`` of the :class:`LaserScan` the grid was last updated
             with; ``-1`` for an oracle grid drawn from the simulator.
         scan_stamp_ns: ``stamp_ns`` of that scan (for an oracle grid, the
@@ -478,6 +479,7 @@ class GridMsg(MessageBase):
     """
 
     type_tag: ClassVar[str] = "GridMsg"
+    schema_version: ClassVar[int] = 2
     # 128 x 128 x 81 weighs ~1.36 MiB; the limit leaves room for 256 x 256 grids.
     max_payload_bytes: ClassVar[int] = 16 * _MIB
     wire_fields: ClassVar[Mapping[str, Field]] = _spec(
@@ -486,6 +488,7 @@ class GridMsg(MessageBase):
         robot_position_m=FloatTupleField(length=2),
         robot_yaw_rad=FloatField(),
         robot_velocity_mps=FloatTupleField(length=2),
+        robot_angular_radps=FloatField(),
         scan_seq=IntField(lo=-1),
         scan_stamp_ns=IntField(lo=0),
         num_objects=IntField(lo=0, hi=MAX_GRID_OBJECTS),
@@ -505,6 +508,7 @@ class GridMsg(MessageBase):
     occupancy: npt.NDArray[np.float32]
     velocity_pdf_code: npt.NDArray[np.uint8]
     labels: npt.NDArray[np.int16]
+    robot_angular_radps: float = 0.0
 
     def _check_consistency(self) -> None:
         x, y = self.geometry.size_cells
@@ -547,6 +551,7 @@ class GridMsg(MessageBase):
         robot_velocity_mps: tuple[float, float],
         scan_seq: int,
         scan_stamp_ns: int,
+        robot_angular_radps: float = 0.0,
     ) -> GridMsg:
         """Message of a :class:`shared.grid.DynamicGrid` (velocity pdf quantised)."""
         occupancy = grid.occupancy.detach().to("cpu").numpy().astype(np.float32, copy=True)
@@ -564,6 +569,7 @@ class GridMsg(MessageBase):
             robot_position_m=robot_position_m,
             robot_yaw_rad=robot_yaw_rad,
             robot_velocity_mps=robot_velocity_mps,
+            robot_angular_radps=robot_angular_radps,
             scan_seq=scan_seq,
             scan_stamp_ns=scan_stamp_ns,
             num_objects=grid.num_objects,

@@ -53,14 +53,17 @@ from pathlib import Path
 from typing import Final, Literal, TypeAlias, cast
 
 from shared.geometry import GridGeometry
+from shared.resources import deploy_dir
 
 __all__ = [
     "CONTROL_RULES",
     "INPUT_MODES",
+    "ROBOT_KINDS",
     "SCENARIO_DIR",
     "SCHEMA_VERSION",
     "BoxObstacle",
     "ControlRule",
+    "DiffDriveSpec",
     "GoalSpec",
     "GridSpec",
     "InputMode",
@@ -68,6 +71,7 @@ __all__ = [
     "MovingObstacle",
     "PlannerSpec",
     "PolygonObstacle",
+    "RobotKind",
     "RobotLimitsCells",
     "RobotSpec",
     "Scenario",
@@ -75,6 +79,7 @@ __all__ = [
     "SensorSpec",
     "StaticObstacle",
     "WorldSpec",
+    "diff_drive_robot_table",
     "load_scenario",
     "parse_scenario",
     "scenario_to_dict",
@@ -83,13 +88,20 @@ __all__ = [
 ]
 
 SCHEMA_VERSION: Final = 1
-SCENARIO_DIR: Final = Path(__file__).resolve().parents[1] / "deploy" / "scenarios"
+SCENARIO_DIR: Final = deploy_dir("scenarios")
 
 InputMode: TypeAlias = Literal["perfect", "gaussian", "sensor"]
 INPUT_MODES: Final[tuple[InputMode, ...]] = ("perfect", "gaussian", "sensor")
 
 ControlRule: TypeAlias = Literal["pvonav", "paper"]
 CONTROL_RULES: Final[tuple[ControlRule, ...]] = ("pvonav", "paper")
+RobotKind: TypeAlias = Literal["holonomic", "diff_drive"]
+ROBOT_KINDS: Final[tuple[RobotKind, ...]] = ("holonomic", "diff_drive")
+DEFAULT_ANGULAR_SPEED_MAX_RADPS: Final = 2.0
+"""A diff-drive robot made from a holonomic scenario (``with_overrides(robot_kind=...)``)
+turns at most this fast."""
+DEFAULT_ANGULAR_ACCEL_MAX_RADPS2: Final = 5.0
+"""... and changes its turn rate at most this fast."""
 # The scene suite: deploy/scenarios/suite/<name>.toml, loaded as "suite/<name>".
 _SUITE: Final = "suite"
 
@@ -200,11 +212,40 @@ class MovingObstacle:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
-class RobotSpec:
-    """``[robot]``: a holonomic disc with per-axis velocity and acceleration limits.
+class DiffDriveSpec:
+    """A differential-drive base's limits (``[robot]`` with ``kind = "diff_drive"``).
 
-    ``speed_max_mps`` limits the speed's norm beside the per-axis bounds;
-    ``math.inf`` (the file leaves it out) means no such limit.
+    The robot moves along its heading at ``v`` and turns at ``omega``: a unicycle.
+
+    Attributes:
+        linear_speed_min_mps: slowest forward speed, <= 0 (negative: it may back up).
+        linear_speed_max_mps: fastest forward speed.
+        linear_accel_max_mps2: largest change of ``v`` per second, speeding up or braking.
+        angular_speed_max_radps: largest ``|omega|``.
+        angular_accel_max_radps2: largest change of ``omega`` per second.
+    """
+
+    linear_speed_min_mps: float
+    linear_speed_max_mps: float
+    linear_accel_max_mps2: float
+    angular_speed_max_radps: float
+    angular_accel_max_radps2: float
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RobotSpec:
+    """``[robot]``: a disc, holonomic (the default) or differential-drive.
+
+    A holonomic robot has per-axis velocity and acceleration limits in the world
+    frame and never turns; ``speed_max_mps`` limits the speed's norm beside the
+    per-axis bounds (``math.inf``, the file leaving it out, means no such limit).
+
+    A differential-drive robot (``kind = "diff_drive"``, limits in
+    ``diff_drive``) starts with heading ``start_yaw_rad``; its start velocity
+    must lie along that heading. Its per-axis fields are derived, not given:
+    ``+-linear_speed_max_mps`` on each axis, ``linear_accel_max_mps2`` on each axis
+    and ``speed_max_mps = linear_speed_max_mps``, which bound what it can do in
+    the world frame (the route's margins and the grid's reach use them).
     """
 
     radius_m: float
@@ -214,6 +255,9 @@ class RobotSpec:
     velocity_max_mps: Vec2
     accel_max_mps2: Vec2
     speed_max_mps: float = math.inf
+    kind: RobotKind = "holonomic"
+    start_yaw_rad: float = 0.0
+    diff_drive: DiffDriveSpec | None = None
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -496,15 +540,18 @@ class _Table:
         """Mark keys as known without reading them (another problem makes them moot)."""
         self._read.update(keys)
 
-    def only_with(self, shape: str | None, owners: Mapping[str, str]) -> None:
-        """Refuse keys that belong to another shape than ``shape`` (``owners``: key -> shape)."""
+    def only_with(
+        self, shape: str | None, owners: Mapping[str, str], *, selector: str = "shape"
+    ) -> None:
+        """Refuse keys that belong to another shape than ``shape`` (``owners``: key -> shape);
+        ``selector`` names the key that chooses (``shape``, a robot's ``kind``)."""
         for key, owner in owners.items():
             if not self.has(key):
                 continue
             self.skip(key)
             if shape is not None and shape != owner:
                 self.problems.add(
-                    self.field(key), f'only allowed with shape = "{owner}"', self.raw(key)
+                    self.field(key), f'only allowed with {selector} = "{owner}"', self.raw(key)
                 )
 
     def _get(self, key: str, *, required: bool, expected: str) -> object:
@@ -957,9 +1004,24 @@ def _parse_moving(t: _Table) -> MovingObstacle | None:
     )
 
 
+_DIFF_DRIVE_KEYS = (
+    "linear_speed_min_mps",
+    "linear_speed_max_mps",
+    "linear_accel_max_mps2",
+    "angular_speed_max_radps",
+    "angular_accel_max_radps2",
+    "start_yaw_rad",
+)
+_HOLONOMIC_KEYS = ("velocity_min_mps", "velocity_max_mps", "accel_max_mps2", "speed_max_mps")
+
+
 def _parse_robot(t: _Table | None) -> RobotSpec | None:
     if t is None:
         return None
+    kind = t.choice("kind", ROBOT_KINDS, default="holonomic")
+    if kind == "diff_drive":
+        return _parse_diff_drive_robot(t)
+    t.only_with(kind, dict.fromkeys(_DIFF_DRIVE_KEYS, "diff_drive"), selector="kind")
     radius = t.number("radius_m", gt=0.0)
     start = t.vec2("start_m")
     start_velocity = t.vec2("start_velocity_mps")
@@ -1020,6 +1082,70 @@ def _parse_robot(t: _Table | None) -> RobotSpec | None:
         velocity_max_mps=vmax,
         accel_max_mps2=accel,
         speed_max_mps=speed_max,
+    )
+
+
+def _parse_diff_drive_robot(t: _Table) -> RobotSpec | None:
+    """``[robot]`` with ``kind = "diff_drive"`` (see :class:`RobotSpec`)."""
+    t.only_with("diff_drive", dict.fromkeys(_HOLONOMIC_KEYS, "holonomic"), selector="kind")
+    radius = t.number("radius_m", gt=0.0)
+    start = t.vec2("start_m")
+    start_velocity = t.vec2("start_velocity_mps")
+    yaw = t.number("start_yaw_rad", ge=-math.pi, le=math.pi)
+    v_min = t.number("linear_speed_min_mps", default=0.0, le=0.0)
+    v_max = t.number("linear_speed_max_mps", gt=0.0)
+    accel = t.number("linear_accel_max_mps2", gt=0.0)
+    w_max = t.number("angular_speed_max_radps", gt=0.0)
+    alpha = t.number("angular_accel_max_radps2", gt=0.0)
+    t.finish()
+    if (
+        radius is None
+        or start is None
+        or start_velocity is None
+        or yaw is None
+        or v_min is None
+        or v_max is None
+        or accel is None
+        or w_max is None
+        or alpha is None
+    ):
+        return None
+    heading = (math.cos(yaw), math.sin(yaw))
+    along = start_velocity[0] * heading[0] + start_velocity[1] * heading[1]
+    across = start_velocity[1] * heading[0] - start_velocity[0] * heading[1]
+    if abs(across) > 1e-6:
+        t.problems.add(
+            t.field("start_velocity_mps"),
+            f"must lie along the heading start_yaw_rad = {_fmt(yaw)} (a differential-drive "
+            f"robot has no sideways speed; {_fmt(across)} m/s across it)",
+            list(start_velocity),
+        )
+        return None
+    if not v_min - 1e-9 <= along <= v_max + 1e-9:
+        t.problems.add(
+            t.field("start_velocity_mps"),
+            f"its speed along the heading, {_fmt(along)}, must be in [linear_speed_min_mps, "
+            f"linear_speed_max_mps] = [{_fmt(v_min)}, {_fmt(v_max)}]",
+            list(start_velocity),
+        )
+        return None
+    return RobotSpec(
+        radius_m=radius,
+        start_m=start,
+        start_velocity_mps=start_velocity,
+        velocity_min_mps=(-v_max, -v_max),
+        velocity_max_mps=(v_max, v_max),
+        accel_max_mps2=(accel, accel),
+        speed_max_mps=v_max,
+        kind="diff_drive",
+        start_yaw_rad=yaw,
+        diff_drive=DiffDriveSpec(
+            linear_speed_min_mps=v_min,
+            linear_speed_max_mps=v_max,
+            linear_accel_max_mps2=accel,
+            angular_speed_max_radps=w_max,
+            angular_accel_max_radps2=alpha,
+        ),
     )
 
 
@@ -1212,10 +1338,21 @@ def parse_scenario(data: Mapping[str, object], *, source: str) -> Scenario:
                 )
         # Rounding an acceleration up would plan more than the robot can do: refuse it.
         one_cell_mps2 = geometry.cell_size_m / geometry.step_s**2
-        for axis in (0, 1):
+        if robot.diff_drive is not None and (
+            _floor_cells(geometry.mps_to_cells_per_step(robot.diff_drive.linear_speed_max_mps)) < 1
+        ):
+            problems.add(
+                "robot.linear_speed_max_mps",
+                f"must be >= {_fmt(geometry.cells_per_step_to_mps(1.0))} m/s, one cell per "
+                "step: the planner's forward speeds are whole cells per step",
+                robot.diff_drive.linear_speed_max_mps,
+            )
+        for axis in (0, 1) if robot.diff_drive is None else (0,):
             if _floor_cells(geometry.mps2_to_cells_per_step2(robot.accel_max_mps2[axis])) < 1:
                 problems.add(
-                    f"robot.accel_max_mps2[{axis}]",
+                    f"robot.accel_max_mps2[{axis}]"
+                    if robot.diff_drive is None
+                    else "robot.linear_accel_max_mps2",
                     f"must be >= {one_cell_mps2:.6g} m/s^2, one cell per step^2 "
                     f"(grid.cell_size_m / planner.step_s^2 = {_fmt(geometry.cell_size_m)} / "
                     f"{_fmt(geometry.step_s)}^2); planning a smaller one would round it up "
@@ -1357,12 +1494,26 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, object]:
         "radius_m": r.radius_m,
         "start_m": _vec(r.start_m),
         "start_velocity_mps": _vec(r.start_velocity_mps),
-        "velocity_min_mps": _vec(r.velocity_min_mps),
-        "velocity_max_mps": _vec(r.velocity_max_mps),
-        "accel_max_mps2": _vec(r.accel_max_mps2),
     }
-    if math.isfinite(r.speed_max_mps):
-        robot["speed_max_mps"] = r.speed_max_mps
+    if r.diff_drive is not None:
+        base = r.diff_drive
+        robot.update(
+            kind="diff_drive",
+            start_yaw_rad=r.start_yaw_rad,
+            linear_speed_min_mps=base.linear_speed_min_mps,
+            linear_speed_max_mps=base.linear_speed_max_mps,
+            linear_accel_max_mps2=base.linear_accel_max_mps2,
+            angular_speed_max_radps=base.angular_speed_max_radps,
+            angular_accel_max_radps2=base.angular_accel_max_radps2,
+        )
+    else:
+        robot.update(
+            velocity_min_mps=_vec(r.velocity_min_mps),
+            velocity_max_mps=_vec(r.velocity_max_mps),
+            accel_max_mps2=_vec(r.accel_max_mps2),
+        )
+        if math.isfinite(r.speed_max_mps):
+            robot["speed_max_mps"] = r.speed_max_mps
     plan = scenario.planner
     return {
         "schema_version": scenario.schema_version,
@@ -1408,6 +1559,39 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, object]:
     }
 
 
+def diff_drive_robot_table(scenario: Scenario) -> dict[str, object]:
+    """The ``[robot]`` table of a differential-drive robot standing in for a holonomic one.
+
+    Forward speed up to the holonomic robot's top speed (its norm limit and its
+    per-axis maxima, whichever is lower), no reversing, the lower per-axis
+    acceleration, :data:`DEFAULT_ANGULAR_SPEED_MAX_RADPS` and
+    :data:`DEFAULT_ANGULAR_ACCEL_MAX_RADPS2`; it starts facing along its start
+    velocity, or towards the goal when it starts at rest.
+    """
+    r = scenario.robot
+    top = max(abs(v) for v in (*r.velocity_min_mps, *r.velocity_max_mps))
+    top = min(top, r.speed_max_mps)
+    vx, vy = r.start_velocity_mps
+    if vx == 0.0 and vy == 0.0:
+        gx, gy = scenario.goal.position_m
+        yaw = math.atan2(gy - r.start_m[1], gx - r.start_m[0])
+    else:
+        yaw = math.atan2(vy, vx)
+    speed = min(math.hypot(vx, vy), top)
+    return {
+        "radius_m": r.radius_m,
+        "start_m": _vec(r.start_m),
+        "start_velocity_mps": [speed * math.cos(yaw), speed * math.sin(yaw)],
+        "kind": "diff_drive",
+        "start_yaw_rad": yaw,
+        "linear_speed_min_mps": 0.0,
+        "linear_speed_max_mps": top,
+        "linear_accel_max_mps2": min(r.accel_max_mps2),
+        "angular_speed_max_radps": DEFAULT_ANGULAR_SPEED_MAX_RADPS,
+        "angular_accel_max_radps2": DEFAULT_ANGULAR_ACCEL_MAX_RADPS2,
+    }
+
+
 def with_overrides(
     scenario: Scenario,
     *,
@@ -1416,11 +1600,16 @@ def with_overrides(
     seed: int | None = None,
     control_rule: str | None = None,
     horizon_steps: int | None = None,
+    robot_kind: str | None = None,
 ) -> Scenario:
     """A copy with command-line overrides applied, validated like a file.
 
     ``None`` leaves a field as it is. Problems name the source with
     ``" (overrides)"`` appended.
+
+    ``robot_kind = "diff_drive"`` makes a holonomic robot differential-drive
+    (see :func:`diff_drive_robot_table`); ``"holonomic"`` keeps a holonomic robot
+    as it is and refuses to turn a differential-drive one back.
 
     Raises:
         ScenarioError: an override is out of range or of the wrong type.
@@ -1434,6 +1623,15 @@ def with_overrides(
         sensor = dict(cast(Mapping[str, object], data["sensor"]))
         sensor["range_m"] = sensor_range_m
         data["sensor"] = sensor
+    if robot_kind is not None and robot_kind != scenario.robot.kind:
+        if robot_kind != "diff_drive":
+            raise ScenarioError(
+                [
+                    f"{scenario.source} (overrides): robot.kind = {robot_kind!r}: a "
+                    f"{scenario.robot.kind} robot can only be made diff_drive"
+                ]
+            )
+        data["robot"] = diff_drive_robot_table(scenario)
     if control_rule is not None or horizon_steps is not None:
         planner = dict(cast(Mapping[str, object], data["planner"]))
         if control_rule is not None:

@@ -126,6 +126,7 @@ def estimate(ctx: ServiceContext, *, scenario: Scenario, config: EstimatorConfig
                 robot_position_m=position,
                 robot_yaw_rad=pose.yaw_rad,
                 robot_velocity_mps=pose.planar_velocity_world_mps(),
+                robot_angular_radps=pose.angular_radps[2],
                 scan_seq=scan.seq,
                 scan_stamp_ns=scan.stamp_ns,
             )

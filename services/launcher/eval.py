@@ -77,8 +77,24 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-PlannerName = Literal["pvonav", "paper", "navground-hl", "navground-orca"]
-PLANNERS: Final[tuple[PlannerName, ...]] = ("pvonav", "paper", "navground-hl", "navground-orca")
+PlannerName = Literal[
+    "pvonav",
+    "paper",
+    "pvonav-diff-drive",
+    "paper-diff-drive",
+    "navground-hl",
+    "navground-orca",
+]
+PLANNERS: Final[tuple[PlannerName, ...]] = (
+    "pvonav",
+    "paper",
+    "pvonav-diff-drive",
+    "paper-diff-drive",
+    "navground-hl",
+    "navground-orca",
+)
+"""``*-diff-drive``: the same rule driving a differential-drive robot made from the
+scene's holonomic one (``shared.scenario.diff_drive_robot_table``)."""
 SUITE_DIR: Final = SCENARIO_DIR / "suite"
 # Below this speed (m/s) the robot counts as standing still, for collisions "while stopped".
 STOPPED_SPEED_MPS: Final = 0.05
@@ -232,9 +248,11 @@ def paper_scenario(scenario: Scenario) -> Scenario:
 
 
 def _run(scenario: Scenario, job: Job) -> RunResult:
-    if job.planner == "pvonav":
+    if job.planner.endswith("-diff-drive"):
+        scenario = with_overrides(scenario, robot_kind="diff_drive")
+    if job.planner in ("pvonav", "pvonav-diff-drive"):
         return run_closed_loop(scenario, input_mode=job.input_mode, seed=job.seed)
-    if job.planner == "paper":
+    if job.planner in ("paper", "paper-diff-drive"):
         return run_closed_loop(paper_scenario(scenario), input_mode=job.input_mode, seed=job.seed)
     return run_navground(scenario, behavior=NAVGROUND_BEHAVIORS[job.planner], seed=job.seed)
 

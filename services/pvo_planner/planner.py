@@ -31,11 +31,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import torch
 
 from services.pvo_planner.control import Decision, VelocityLimits, choose_velocity
+from services.pvo_planner.diff_drive import UnicycleDecision, UnicycleLimits, choose_unicycle
 from services.pvo_planner.route import (
     Route,
     RoutePlanner,
@@ -52,7 +54,7 @@ from shared.grid import DynamicGrid
 from shared.scenario import Scenario
 from shared.static_map import StaticMap, static_map_from_scenario
 
-__all__ = ["MIN_PROGRESS_M", "Planner", "Progress", "applied_diagnostics"]
+__all__ = ["MIN_PROGRESS_M", "Command", "Planner", "Progress", "applied_diagnostics"]
 
 MIN_PROGRESS_M = 0.1
 """Progress along the route smaller than this does not reset the stall timer."""
@@ -73,6 +75,22 @@ timeout, is taken as part of the static world when the route is replanned."""
 _CROSSING_SPEED_CELLS_PER_STEP = 1.0
 """An object whose mean velocity across the route is faster than this clears the
 route by itself (a crossing): no detour round it."""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Command:
+    """A decision as the robot is commanded (what a :class:`Proposal` carries).
+
+    Attributes:
+        frame_id: ``"odom"`` (holonomic: ``linear_mps`` is ``(vx, vy)`` in the
+            odometry frame) or ``"base_link"`` (differential drive: ``(v, 0)``).
+        linear_mps: the linear velocity in that frame.
+        angular_radps: the turn rate (0 for a holonomic robot).
+    """
+
+    frame_id: Literal["odom", "base_link"]
+    linear_mps: tuple[float, float]
+    angular_radps: float
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -117,15 +135,28 @@ class Planner:
         self.robot_radius_cells = (
             scenario.robot.radius_m + scenario.planner.footprint_margin_m
         ) / q
+        self.kind = scenario.robot.kind
+        self.unicycle: UnicycleLimits | None = None
+        base = scenario.robot.diff_drive
+        if base is not None:
+            g = self.geometry
+            self.unicycle = UnicycleLimits(
+                linear_min_cells_per_step=math.ceil(
+                    g.mps_to_cells_per_step(base.linear_speed_min_mps) - 1e-9
+                ),
+                linear_max_cells_per_step=math.floor(
+                    g.mps_to_cells_per_step(base.linear_speed_max_mps) + 1e-9
+                ),
+                linear_accel_cells_per_step2=cells.accel_cells_per_step2[0],
+                angular_max_rad_per_step=base.angular_speed_max_radps * g.step_s,
+                angular_accel_rad_per_step2=base.angular_accel_max_radps2 * g.step_s**2,
+            )
         self.goal_m = scenario.goal.position_m
         self._routes: RoutePlanner | None = None
         if self.rule == "pvonav":
             if static_map is None:
                 static_map = static_map_from_scenario(scenario)
-            self._routes = RoutePlanner(
-                static_map,
-                inflation_m=scenario.robot.radius_m + scenario.planner.route_margin_m,
-            )
+            self._routes = RoutePlanner(static_map, inflation_m=_route_inflation_m(scenario))
         self.static_map = static_map
         top_speed = max(abs(v) for v in (*cells.min_cells_per_step, *cells.max_cells_per_step))
         self._top_speed_cells = min(float(top_speed), cells.speed_max_cells_per_step)
@@ -203,6 +234,16 @@ class Planner:
             if self.route is None:
                 return self.goal_m
             route = self.route
+        if self.unicycle is not None:
+            # A robot that faces where it goes aims no further than it can see round a
+            # corner, or it would face into the corner.
+            return self._routes.farthest_visible_m(
+                route,
+                position_m,
+                from_m=self._progress_m,
+                to_m=self._progress_m + lookahead,
+                clearance_m=self._scenario.robot.radius_m,
+            )
         return lookahead_point(
             route, position_m, lookahead_m=lookahead, progress_m=self._progress_m
         )
@@ -338,33 +379,14 @@ class Planner:
             time_s: when (the simulation's time, or the grid's stamp): the stall
                 timer runs on it.
         """
+        if self.unicycle is not None:
+            raise ValueError("decide: the robot is differential-drive; use decide_unicycle")
         q = self.geometry.cell_size_m
         ox, oy = grid.origin_cell
         position = (float(robot_position_m[0]), float(robot_position_m[1]))
-        target = self._aim(position)
-        if self._routes is not None:
-            self._watch_occupied(grid, time_s)
-        self._watch_progress(position, time_s)
-        if self._stalled:
-            target = self._aim(position)
-        planned_on = grid
-        if self.rule == "pvonav":
-            spec = self._scenario.planner
-            if self.static_map is not None:
-                static = self.static_cells(grid)
-                # Only a robot held back looks for a way round (at speed it is not tailing).
-                slow = math.hypot(*current_cells_per_step) <= 0.5 * self._top_speed_cells
-                detour = (
-                    self._detour_target(grid, position, static, target_m=target) if slow else None
-                )
-                if detour is not None:
-                    target = detour
-                planned_on = with_static_map(planned_on, static, reach_cells=self._reach_cells)
-            planned_on = without_thin_unknown(
-                planned_on, radius_cells=spec.hidden_obstacle_radius_m / q
-            )
-            planned_on = with_unknown_occupancy(planned_on, prior=spec.unknown_occupancy)
-        self._target_m = target
+        planned_on, target = self._prepare(
+            grid, position, time_s=time_s, speed_cells_per_step=math.hypot(*current_cells_per_step)
+        )
         return choose_velocity(
             planned_on,
             current_cells_per_step=current_cells_per_step,
@@ -377,6 +399,148 @@ class Planner:
             rule=self.rule,
         )
 
+    def decide_unicycle(
+        self,
+        grid: DynamicGrid,
+        *,
+        robot_position_m: tuple[float, float],
+        robot_yaw_rad: float,
+        speed_mps: float,
+        angular_radps: float,
+        time_s: float = 0.0,
+    ) -> UnicycleDecision:
+        """Choose the next ``(v, omega)`` of a differential-drive robot.
+
+        Args:
+            grid: the dynamic grid around the robot.
+            robot_position_m: where the robot is (odom frame).
+            robot_yaw_rad: its heading (odom frame).
+            speed_mps: its forward speed (odometry).
+            angular_radps: its turn rate (odometry).
+            time_s: as :meth:`decide`.
+        """
+        limits = self.unicycle
+        if limits is None:
+            raise ValueError("decide_unicycle: the robot is holonomic; use decide")
+        g = self.geometry
+        q = g.cell_size_m
+        ox, oy = grid.origin_cell
+        position = (float(robot_position_m[0]), float(robot_position_m[1]))
+        speed_cells = g.mps_to_cells_per_step(speed_mps)
+        planned_on, target = self._prepare(
+            grid, position, time_s=time_s, speed_cells_per_step=abs(speed_cells)
+        )
+        return choose_unicycle(
+            planned_on,
+            speed_cells_per_step=speed_cells,
+            angular_rad_per_step=angular_radps * g.step_s,
+            yaw_rad=robot_yaw_rad,
+            limits=limits,
+            goal_offset_cells=(target[0] / q - ox, target[1] / q - oy),
+            robot_offset_cells=(position[0] / q - ox, position[1] / q - oy),
+            horizon_steps=self._scenario.planner.horizon_steps,
+            p_safe=self._scenario.planner.p_safe,
+            robot_radius_cells=self.robot_radius_cells,
+            rule=self.rule,
+        )
+
+    def decide_at(
+        self,
+        grid: DynamicGrid,
+        *,
+        robot_position_m: tuple[float, float],
+        robot_yaw_rad: float,
+        velocity_mps: tuple[float, float],
+        angular_radps: float,
+        time_s: float = 0.0,
+    ) -> Decision | UnicycleDecision:
+        """:meth:`decide` or :meth:`decide_unicycle`, whichever the robot's kind needs,
+        from the robot's state as odometry gives it (velocity in the odometry frame)."""
+        if self.unicycle is None:
+            return self.decide(
+                grid,
+                robot_position_m=robot_position_m,
+                current_cells_per_step=self.to_cells_per_step(velocity_mps),
+                time_s=time_s,
+            )
+        speed = velocity_mps[0] * math.cos(robot_yaw_rad) + velocity_mps[1] * math.sin(
+            robot_yaw_rad
+        )
+        return self.decide_unicycle(
+            grid,
+            robot_position_m=robot_position_m,
+            robot_yaw_rad=robot_yaw_rad,
+            speed_mps=speed,
+            angular_radps=angular_radps,
+            time_s=time_s,
+        )
+
+    def command(self, decision: Decision | UnicycleDecision) -> Command:
+        """The decision as a velocity command in SI units, in the robot's frame of command."""
+        g = self.geometry
+        if isinstance(decision, UnicycleDecision):
+            return Command(
+                frame_id="base_link",
+                linear_mps=(g.cells_per_step_to_mps(decision.linear_cells_per_step), 0.0),
+                angular_radps=decision.angular_rad_per_step / g.step_s,
+            )
+        return Command(
+            frame_id="odom",
+            linear_mps=self.to_mps(decision.velocity_cells_per_step),
+            angular_radps=0.0,
+        )
+
+    def _prepare(
+        self,
+        grid: DynamicGrid,
+        position: tuple[float, float],
+        *,
+        time_s: float,
+        speed_cells_per_step: float,
+    ) -> tuple[DynamicGrid, tuple[float, float]]:
+        """Progress, stalls and the route; the grid the rule plans on and the utility's target."""
+        q = self.geometry.cell_size_m
+        target = self._aim(position)
+        if self._routes is not None:
+            self._watch_occupied(grid, time_s)
+        self._watch_progress(position, time_s)
+        if self._stalled:
+            target = self._aim(position)
+        planned_on = grid
+        if self.rule == "pvonav":
+            spec = self._scenario.planner
+            if self.static_map is not None:
+                static = self.static_cells(grid)
+                # Only a robot held back looks for a way round (at speed it is not tailing).
+                slow = speed_cells_per_step <= 0.5 * self._top_speed_cells
+                detour = (
+                    self._detour_target(grid, position, static, target_m=target) if slow else None
+                )
+                if detour is not None:
+                    target = detour
+                planned_on = with_static_map(planned_on, static, reach_cells=self._reach_cells)
+            planned_on = without_thin_unknown(
+                planned_on, radius_cells=spec.hidden_obstacle_radius_m / q
+            )
+            planned_on = with_unknown_occupancy(planned_on, prior=spec.unknown_occupancy)
+        self._target_m = target
+        return planned_on, target
+
+
+def _route_inflation_m(scenario: Scenario) -> float:
+    """How far the route keeps the robot's centre from the map: its radius and
+    ``route_margin_m``. A differential-drive robot keeps at least as far as the
+    PVO's own footprint reaches (radius, ``footprint_margin_m``, and the lattice's
+    rounding of its arcs, ``sqrt(2)/2 + 1/2`` cell): it cannot slide sideways off a
+    route that hugs a corner, so a route inside that band would have it face a
+    corner it may not approach."""
+    robot, spec = scenario.robot, scenario.planner
+    inflation = robot.radius_m + spec.route_margin_m
+    if robot.diff_drive is not None:
+        lattice_m = (math.sqrt(2.0) / 2.0 + 0.5) * scenario.grid.cell_size_m
+        inflation = max(inflation, robot.radius_m + spec.footprint_margin_m + lattice_m)
+    return inflation
+
 
 def _beside(mask: torch.Tensor) -> torch.Tensor:
     """``mask`` grown by one cell (8-neighbours)."""
@@ -384,7 +548,9 @@ def _beside(mask: torch.Tensor) -> torch.Tensor:
     return grown[0, 0] > 0
 
 
-def applied_diagnostics(decision: Decision, *, step_s: float) -> tuple[float, float]:
+def applied_diagnostics(
+    decision: Decision | UnicycleDecision, *, step_s: float
+) -> tuple[float, float]:
     """``(P_{0:T}, T_coll in s)`` of the chosen velocity (of the first candidate when braking).
 
     With no candidate at all (a current velocity outside every bound) nothing was

@@ -257,3 +257,41 @@ def reference_exclusive_terms(
                     prefix[r, t, k] += max(best[s][k] for s in range(t + 1))
                     suffix[r, t, k] += max(best[s][k] for s in range(t, horizon_steps))
     return np.minimum(prefix, 1.0), np.minimum(suffix, 1.0)
+
+
+def reference_path_bin_maxima(
+    occupancy: _FloatArray,
+    velocity_pdf: _FloatArray,
+    labels: _IntArray,
+    *,
+    num_objects: int,
+    geometry: GridGeometry,
+    path: list[tuple[int, int]],
+    step: int,
+    bin_index: int,
+    robot_radius_cells: float,
+    standing: bool = False,
+) -> list[float]:
+    """Eqs. (5)-(6) for one step of a path, one velocity bin: ``max_o J_n(o)`` per object.
+
+    The robot is at ``path[t]`` (cells from the centre cell) at step ``t`` and moves
+    in a straight line between steps; relative to a cell moving at ``v_n`` it
+    sweeps ``path[step-1] - (step-1) v_n`` to ``path[step] - step v_n``.
+    ``standing``: unknown space (label 0) does not count.
+    """
+    nx, ny = geometry.size_cells
+    cx, cy = geometry.center_index
+    vbx, vby = (int(c) for c in geometry.velocity_bins()[bin_index])
+    a = (float(path[step - 1][0] - (step - 1) * vbx), float(path[step - 1][1] - (step - 1) * vby))
+    b = (float(path[step][0] - step * vbx), float(path[step][1] - step * vby))
+    best = [0.0] * (num_objects + 1)
+    for ix in range(nx):
+        for iy in range(ny):
+            k = int(labels[ix, iy])
+            if k < 0 or k > num_objects or (standing and k == 0):
+                continue
+            d = reference_segment_square(a, b, (float(ix - cx), float(iy - cy)))
+            if d <= robot_radius_cells + TOUCH_TOLERANCE_CELLS:
+                j = float(occupancy[ix, iy]) * float(velocity_pdf[bin_index, ix, iy])
+                best[k] = max(best[k], j)
+    return best

@@ -307,6 +307,7 @@ class RoutePlanner:
         self._version = 0
         self._layers: _Layers | None = None
         self._fields: OrderedDict[int, _Field] = OrderedDict()
+        self._clearance_cache: tuple[float, int, npt.NDArray[np.int32]] | None = None
 
     # --- the map ---------------------------------------------------------------
 
@@ -434,7 +435,47 @@ class RoutePlanner:
         out: FloatArray = field.cost_m.reshape(self._map.size_cells)
         return out
 
+    def farthest_visible_m(
+        self,
+        route: Route,
+        position_m: Point,
+        *,
+        from_m: float,
+        to_m: float,
+        clearance_m: float,
+    ) -> Point:
+        """The farthest point of the route between arc lengths ``from_m`` and ``to_m``
+        that a disc of radius ``clearance_m`` at ``position_m`` reaches in a straight
+        line without touching the map (every point before it reachable too).
+
+        For a robot that must face where it goes (a differential-drive one): a
+        look-ahead point round a corner would have it face into the corner. With no
+        point in sight (the disc already touches the map), the first one.
+        """
+        rows = self._clearance_rows(clearance_m)
+        q = self._map.resolution_m
+        arcs = np.append(np.arange(from_m, to_m, 0.5 * q), to_m)
+        points = [point_at_m(route, float(a)) for a in arcs]
+        ends = np.array([self._to_cells(p) for p in points], dtype=np.float64)
+        clear = _segments_clear(self._to_cells(position_m), ends, rows)
+        if not bool(clear[0]):
+            return points[0]
+        blocked_at = np.flatnonzero(~clear)
+        last = int(blocked_at[0]) - 1 if blocked_at.size else len(points) - 1
+        return points[last]
+
     # --- internals --------------------------------------------------------------
+
+    def _clearance_rows(self, clearance_m: float) -> npt.NDArray[np.int32]:
+        """Row counts of the map inflated by ``clearance_m`` (cached per value)."""
+        cached = self._clearance_cache
+        if cached is None or cached[0] != clearance_m or cached[1] != self._version:
+            inflated = _inflate(
+                self._map.occupied, inflation_cells=clearance_m / self._map.resolution_m
+            )
+            self._clearance_cache = (clearance_m, self._version, _row_counts(inflated))
+            cached = self._clearance_cache
+        return cached[2]
 
     def _get_layers(self) -> _Layers:
         if self._layers is None:

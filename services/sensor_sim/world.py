@@ -10,15 +10,21 @@ repeatable: all randomness (start jitter, range noise) comes from one
 
 Conventions and choices:
 
-* World frame: x right, y up; the robot does not turn (yaw 0), it is
-  holonomic.
+* World frame: x right, y up. A holonomic robot does not turn (yaw 0). A
+  differential-drive robot (``robot.kind = "diff_drive"``) is a unicycle:
+  it moves along its heading at ``v`` and turns at ``omega``, both held over a
+  step (an arc, integrated exactly); ``apply_unicycle_command`` clamps them to
+  the base's speed and acceleration limits. Its laser turns with it.
 * The laser sits on the robot's centre and sees every obstacle (not the
   robot itself, nor the world bounds). Beam ``i`` points at
   ``angle_min_rad + i * angle_increment_rad`` from world +x. A full circle
   (``fov_rad = 2π``) has ``beams`` beams ``2π / beams`` apart, starting at
   ``π/2 - π``; a narrower field of view is centred on +y (the robot's forward
   direction in the shipped scenarios): ``angle_min_rad = π/2 - fov/2`` and
-  the last beam at ``π/2 + fov/2`` (a single beam points along +y).
+  the last beam at ``π/2 + fov/2`` (a single beam points along +y). A
+  differential-drive robot's scan is in its body frame, forward being +x: a
+  full circle starts at ``-π``, a narrower field of view at ``-fov/2``, and
+  the scan's ``yaw_rad`` is the robot's heading.
 * A beam returns the distance to the first obstacle boundary it crosses (a
   sensor inside an obstacle sees that obstacle's far side: that is a
   collision anyway). A true distance beyond ``range_m`` gives ``+inf`` (no
@@ -249,13 +255,18 @@ def polygon_boundary_distance_m(points_m: FloatArray, vertices_m: FloatArray) ->
     return np.sqrt(np.min(np.sum(gap * gap, axis=2), axis=1))  # type: ignore[no-any-return]
 
 
-def beam_angles(sensor: SensorSpec) -> tuple[float, float]:
-    """``(angle_min_rad, angle_increment_rad)`` of the scan (see the module doc)."""
+def beam_angles(sensor: SensorSpec, *, forward_rad: float = math.pi / 2.0) -> tuple[float, float]:
+    """``(angle_min_rad, angle_increment_rad)`` of the scan (see the module doc).
+
+    ``forward_rad``: the direction the field of view is centred on, in the scan's
+    frame: +y of the world for a holonomic robot, +x of the body (0) for a
+    differential-drive one.
+    """
     if sensor.fov_rad >= _TWO_PI - 1e-12:
-        return math.pi / 2.0 - math.pi, _TWO_PI / sensor.beams
+        return forward_rad - math.pi, _TWO_PI / sensor.beams
     if sensor.beams == 1:
-        return math.pi / 2.0, 0.0
-    return math.pi / 2.0 - sensor.fov_rad / 2.0, sensor.fov_rad / (sensor.beams - 1)
+        return forward_rad, 0.0
+    return forward_rad - sensor.fov_rad / 2.0, sensor.fov_rad / (sensor.beams - 1)
 
 
 def _edges(vertices_m: FloatArray) -> FloatArray:
@@ -567,12 +578,21 @@ class World:
             if static_outlines
             else np.zeros((0, 2, 2))
         )  # [S, 2, 2]
-        angle_min, increment = beam_angles(scenario.sensor)
+        r = scenario.robot
+        self._diff_drive = r.diff_drive
+        angle_min, increment = beam_angles(
+            scenario.sensor, forward_rad=0.0 if r.diff_drive is not None else math.pi / 2.0
+        )
         self._angle_min_rad = angle_min
         self._angle_increment_rad = increment
-        angles = angle_min + increment * np.arange(scenario.sensor.beams)
-        self._directions = np.stack([np.cos(angles), np.sin(angles)], axis=1)  # [B, 2]
-        r = scenario.robot
+        # Beam angles in the scan's frame; rotated by the heading when a scan is taken.
+        self._beam_angles_rad = angle_min + increment * np.arange(scenario.sensor.beams)
+        self._yaw_rad = r.start_yaw_rad
+        self._angular_radps = 0.0
+        self._step_start_angular_radps = 0.0
+        heading = np.array([math.cos(self._yaw_rad), math.sin(self._yaw_rad)])
+        self._speed_mps = float(np.asarray(r.start_velocity_mps) @ heading)
+        self._step_start_speed_mps = self._speed_mps
         self._position_m = np.array(r.start_m, dtype=np.float64)
         self._velocity_mps = np.array(r.start_velocity_mps, dtype=np.float64)
         self._step_start_velocity_mps = self._velocity_mps.copy()
@@ -582,6 +602,7 @@ class World:
             np.array(r.accel_max_mps2, dtype=np.float64) * self._step_s * (1.0 + _ACCEL_SLACK)
         )
         self._speed_max_mps = r.speed_max_mps
+        self._goal_m = scenario.goal.position_m
         self.last_step_min_clearance_m = self.clearance_m()
 
     # --- state ---------------------------------------------------------------
@@ -601,8 +622,26 @@ class World:
 
     @property
     def robot_velocity_mps(self) -> FloatArray:
-        """``(ndarray[2], float64)`` a copy of the velocity applied over the current step."""
+        """``(ndarray[2], float64)`` a copy of the velocity applied over the current step
+        (a differential-drive robot's: ``v`` along its heading now)."""
+        if self._diff_drive is not None:
+            return self._speed_mps * np.array([math.cos(self._yaw_rad), math.sin(self._yaw_rad)])
         return self._velocity_mps.copy()
+
+    @property
+    def robot_yaw_rad(self) -> float:
+        """The robot's heading (always 0 for a holonomic robot), in ``(-pi, pi]``."""
+        return self._yaw_rad
+
+    @property
+    def robot_speed_mps(self) -> float:
+        """A differential-drive robot's forward speed ``v`` over the current step."""
+        return self._speed_mps
+
+    @property
+    def robot_angular_radps(self) -> float:
+        """Its turn rate ``omega`` over the current step (0 for a holonomic robot)."""
+        return self._angular_radps
 
     # --- dynamics ------------------------------------------------------------
 
@@ -620,6 +659,11 @@ class World:
         command = np.asarray(velocity_mps, dtype=np.float64)
         if command.shape != (2,) or not np.all(np.isfinite(command)):
             raise ValueError(f"velocity_mps must be 2 finite numbers, got {velocity_mps!r}")
+        if self._diff_drive is not None:
+            # A base that takes a world-frame command keeps its part along the heading.
+            heading = np.array([math.cos(self._yaw_rad), math.sin(self._yaw_rad)])
+            self.apply_unicycle_command(float(command @ heading), 0.0)
+            return
         v0 = self._step_start_velocity_mps
         lo = np.maximum(v0 - self._dv_max_mps, self._velocity_min_mps)
         hi = np.minimum(v0 + self._dv_max_mps, self._velocity_max_mps)
@@ -639,6 +683,75 @@ class World:
                 velocity = v0 + min(max(u, 0.0), 1.0) * d
         self._velocity_mps = velocity
 
+    def apply_unicycle_command(self, linear_mps: float, angular_radps: float) -> None:
+        """Set a differential-drive robot's ``(v, omega)`` for the current step.
+
+        Each is clamped to its bounds and to its acceleration times ``tau`` away
+        from the value the step began with.
+
+        Raises:
+            ValueError: the robot is holonomic, or a value is not finite.
+        """
+        d = self._diff_drive
+        if d is None:
+            raise ValueError("apply_unicycle_command: the robot is holonomic")
+        if not (math.isfinite(linear_mps) and math.isfinite(angular_radps)):
+            raise ValueError(
+                f"linear_mps and angular_radps must be finite, got {linear_mps}, {angular_radps}"
+            )
+        slack = 1.0 + _ACCEL_SLACK
+        dv = d.linear_accel_max_mps2 * self._step_s * slack
+        v0 = self._step_start_speed_mps
+        v = min(max(linear_mps, v0 - dv), v0 + dv)
+        self._speed_mps = min(max(v, d.linear_speed_min_mps), d.linear_speed_max_mps)
+        dw = d.angular_accel_max_radps2 * self._step_s * slack
+        w0 = self._step_start_angular_radps
+        w = min(max(angular_radps, w0 - dw), w0 + dw)
+        self._angular_radps = min(max(w, -d.angular_speed_max_radps), d.angular_speed_max_radps)
+
+    def _arc_end(self, duration_s: float) -> tuple[FloatArray, float]:
+        """Where the unicycle is after ``duration_s`` of the current step's ``(v, omega)``."""
+        v, w, yaw = self._speed_mps, self._angular_radps, self._yaw_rad
+        turn = w * duration_s
+        if abs(turn) < 1e-9:
+            # sin(a + t) - sin(a) over t, as t -> 0: the straight line (to 1e-18 m/s).
+            along = v * duration_s
+            delta = along * np.array([math.cos(yaw + turn / 2), math.sin(yaw + turn / 2)])
+        else:
+            radius = v / w
+            delta = radius * np.array(
+                [math.sin(yaw + turn) - math.sin(yaw), math.cos(yaw) - math.cos(yaw + turn)]
+            )
+        return self._position_m + delta, yaw + turn
+
+    def _advance_unicycle(self) -> None:
+        # Swept clearance over four chords of the arc: each within v omega (tau/4)^2 / 8
+        # of it (1.6 mm at 2.5 m/s, 2 rad/s, tau = 0.2 s).
+        pieces = 4
+        t0 = self.time_s
+        start = self._position_m
+        gap = math.inf
+        for i in range(1, pieces + 1):
+            end, _ = self._arc_end(self._step_s * i / pieces)
+            dt = self._step_s / pieces
+            gap = min(
+                gap,
+                self._swept_clearance_m(
+                    t0_s=t0 + dt * (i - 1),
+                    t1_s=t0 + dt * i,
+                    start_m=start,
+                    velocity_mps=(end - start) / dt,
+                ),
+            )
+            start = end
+        self.last_step_min_clearance_m = gap
+        position, yaw = self._arc_end(self._step_s)
+        self._position_m = position
+        self._yaw_rad = math.atan2(math.sin(yaw), math.cos(yaw))
+        self.step_index += 1
+        self._step_start_speed_mps = self._speed_mps
+        self._step_start_angular_radps = self._angular_radps
+
     def advance(self) -> None:
         """One step ``tau``: the robot moves at its velocity, obstacles follow their motion.
 
@@ -651,6 +764,9 @@ class World:
         one, its depth is sampled every 1 cm of the relative motion, so the
         value is then within 5 mm of the true one (and below ``-radius``).
         """
+        if self._diff_drive is not None:
+            self._advance_unicycle()
+            return
         self.last_step_min_clearance_m = self.min_clearance_over_step_m()
         self._position_m = self._position_m + self._velocity_mps * self._step_s
         self.step_index += 1
@@ -733,6 +849,8 @@ class World:
         sensor = self.scenario.sensor
         origin = self._position_m
         ranges = np.full(sensor.beams, np.inf)
+        angles = self._beam_angles_rad + self._yaw_rad
+        directions = np.stack([np.cos(angles), np.sin(angles)], axis=1)  # [B, 2] world
         states = [
             _moving_state(m, time_s=self.time_s) for m in self._motions if m.present(self.time_s)
         ]
@@ -742,9 +860,7 @@ class World:
         if all_segments.shape[0]:
             ranges = np.minimum(
                 ranges,
-                ray_segment_distances_m(origin, self._directions, segments_m=all_segments).min(
-                    axis=1
-                ),
+                ray_segment_distances_m(origin, directions, segments_m=all_segments).min(axis=1),
             )
         discs = [s for s in states if s.radius_m is not None]
         if discs:
@@ -752,9 +868,9 @@ class World:
             radii = np.array([s.radius_m for s in discs], dtype=np.float64)
             ranges = np.minimum(
                 ranges,
-                ray_disc_distances_m(
-                    origin, self._directions, centers_m=centers, radii_m=radii
-                ).min(axis=1),
+                ray_disc_distances_m(origin, directions, centers_m=centers, radii_m=radii).min(
+                    axis=1
+                ),
             )
         # Always draw the noise, so the random stream does not depend on what is hit.
         noise = self._rng.normal(0.0, sensor.range_noise_std_m, size=sensor.beams)
@@ -768,7 +884,7 @@ class World:
             ranges_m=np.where(hit, noisy, np.inf).astype(np.float32),
             x_m=float(origin[0]),
             y_m=float(origin[1]),
-            yaw_rad=0.0,
+            yaw_rad=self._yaw_rad,
         )
 
     # --- outcome -------------------------------------------------------------
@@ -797,11 +913,22 @@ class World:
         instant of the last step (``last_step_min_clearance_m <= 0``)."""
         return self.last_step_min_clearance_m <= 0.0
 
+    @property
+    def goal_m(self) -> tuple[float, float]:
+        """Where the robot is to go: the scenario's goal until :meth:`set_goal`."""
+        return self._goal_m
+
+    def set_goal(self, goal_m: tuple[float, float] | Sequence[float]) -> None:
+        """Score the run against another goal from now on (same tolerance)."""
+        x, y = (float(v) for v in goal_m)
+        if not (math.isfinite(x) and math.isfinite(y)):
+            raise ValueError(f"goal_m must be finite, got {goal_m!r}")
+        self._goal_m = (x, y)
+
     def reached_goal(self) -> bool:
-        goal = self.scenario.goal
-        dx = self._position_m[0] - goal.position_m[0]
-        dy = self._position_m[1] - goal.position_m[1]
-        return math.hypot(dx, dy) <= goal.tolerance_m
+        dx = self._position_m[0] - self._goal_m[0]
+        dy = self._position_m[1] - self._goal_m[1]
+        return math.hypot(dx, dy) <= self.scenario.goal.tolerance_m
 
     def robot_in_bounds(self) -> bool:
         """Whether the robot's centre lies inside ``world.bounds_m``."""

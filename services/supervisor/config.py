@@ -55,6 +55,10 @@ class SupervisorConfig:
         velocity_max_mps: per-axis ``(x, y)`` upper velocity bound; must admit zero.
         accel_max_mps2: per-axis ``(x, y)`` acceleration bound: of a forwarded
             proposal relative to the last command, and the supervisor's own ramps.
+        angular_speed_max_radps: largest turn rate of a differential-drive
+            proposal (``base_link`` frame); holonomic proposals turn at 0.
+        angular_accel_max_radps2: the turn rate's acceleration bound, as
+            ``accel_max_mps2`` for the linear axes.
         required_services: services whose liveliness must be seen before motion
             and whose loss brakes.
         planner_service: the service that sends proposals; when its liveliness
@@ -77,6 +81,8 @@ class SupervisorConfig:
     velocity_min_mps: tuple[float, float] = (-2.5, -2.5)
     velocity_max_mps: tuple[float, float] = (2.5, 2.5)
     accel_max_mps2: tuple[float, float] = (5.0, 5.0)
+    angular_speed_max_radps: float = 3.0
+    angular_accel_max_radps2: float = 10.0
     required_services: tuple[str, ...] = ("sensor_sim", "pvo_planner")
     planner_service: str = "pvo_planner"
     envelope_tolerance: float = 1e-6
@@ -106,6 +112,8 @@ class SupervisorConfig:
         for axis, accel in enumerate(self.accel_max_mps2):
             if not accel > 0.0:
                 raise ValueError(f"accel_max_mps2[{axis}] must be in (0, inf), got {accel!r}")
+        for name in ("angular_speed_max_radps", "angular_accel_max_radps2"):
+            _check_float(name, getattr(self, name), low=0.0, high=1000.0, low_open=True)
         names = self.required_services
         if any(not isinstance(s, str) or not s for s in names) or len(set(names)) != len(names):
             raise ValueError(
@@ -128,6 +136,8 @@ class SupervisorConfig:
 
 _PAIRS = ("velocity_min_mps", "velocity_max_mps", "accel_max_mps2")
 _FLOATS = (
+    "angular_speed_max_radps",
+    "angular_accel_max_radps2",
     "command_rate_hz",
     "proposal_timeout_s",
     "grid_timeout_s",

@@ -139,9 +139,9 @@ def supervise(ctx: ServiceContext, *, config: SupervisorConfig, key: bytes) -> N
             twist = Twist(
                 seq=command_seq,
                 stamp_ns=clock.wall_ns(),
-                frame_id="odom",
+                frame_id=command.frame_id,
                 linear_mps=(command.velocity_mps[0], command.velocity_mps[1], 0.0),
-                angular_radps=(0.0, 0.0, 0.0),
+                angular_radps=(0.0, 0.0, command.angular_radps),
                 source_seq=command.source_seq if command.source_seq is not None else -1,
                 scan_seq=answers,
                 braking=command.braking,
@@ -223,7 +223,10 @@ def supervise(ctx: ServiceContext, *, config: SupervisorConfig, key: bytes) -> N
                     )
                 elif isinstance(message, Odometry):
                     supervisor.on_odometry(
-                        velocity_mps=message.planar_velocity_world_mps(), now_ns=now_ns
+                        velocity_mps=message.planar_velocity_world_mps(),
+                        body_mps=(message.linear_mps[0], message.linear_mps[1]),
+                        angular_radps=message.angular_radps[2],
+                        now_ns=now_ns,
                     )
                 elif isinstance(message, EStop):
                     logger.warning(

@@ -128,6 +128,7 @@ class Cause(StrEnum):
     NON_FINITE = "invalid_proposal:non_finite"
     VELOCITY_BOUNDS = "invalid_proposal:velocity_bounds"
     ACCELERATION = "invalid_proposal:acceleration"
+    FRAME_CHANGED = "invalid_proposal:frame_changed"
 
 
 def liveliness_lost(service: str) -> str:
@@ -146,6 +147,10 @@ class ProposalLike(Protocol):
     def velocity_mps(self) -> tuple[float, float]: ...
     @property
     def braking(self) -> bool: ...
+    @property
+    def frame_id(self) -> str: ...
+    @property
+    def angular_radps(self) -> float: ...
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -169,7 +174,9 @@ class Command:
     """The velocity to send now.
 
     Attributes:
-        velocity_mps: ``(x, y)`` world-frame velocity command.
+        velocity_mps: ``(x, y)`` linear velocity command in ``frame_id``.
+        angular_radps: turn rate (differential drive; 0 for a holonomic robot).
+        frame_id: the proposals' frame: ``"odom"`` (holonomic) or ``"base_link"``.
         braking: the velocity is the supervisor's own (stop ramp or hold),
             not a forwarded proposal: true in every state but ``running``.
         state: the ``State`` after this tick.
@@ -186,6 +193,8 @@ class Command:
     reason: str
     source_seq: int | None
     changed: bool
+    angular_radps: float = 0.0
+    frame_id: str = "odom"
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -211,6 +220,7 @@ class _Accepted:
     velocity_mps: tuple[float, float]
     braking: bool
     arrival_ns: int
+    angular_radps: float = 0.0
 
 
 def _step_toward(
@@ -233,6 +243,14 @@ def _step_toward(
     return out[0], out[1]
 
 
+def _step_scalar(current: float, target: float, *, max_step: float, tolerance: float) -> float:
+    """:func:`_step_toward` for one value (the turn rate)."""
+    delta = target - current
+    if abs(delta) <= max_step * (1.0 + tolerance):
+        return target
+    return current + math.copysign(max_step, delta)
+
+
 class Supervisor:
     """Decides, at every tick, the velocity the robot gets (see the module doc)."""
 
@@ -245,6 +263,9 @@ class Supervisor:
 
         self._state = State.WAITING
         self._output_mps: tuple[float, float] = (0.0, 0.0)
+        self._output_radps = 0.0
+        # The frame of the accepted proposals (and so of the output); the first sets it.
+        self._frame_id = "odom"
         self._output_since_ns = now_ns  # arrival of the proposal the output forwards
         self._last_tick_ns = now_ns
         self._ramping = False  # running, but still clamping towards the proposal
@@ -262,6 +283,7 @@ class Supervisor:
         self._liveliness: dict[str, bool] = {}  # services seen alive at least once
         self._estop_engaged = False
         self._measured_mps: tuple[float, float] | None = None  # odometry, for the start ramp
+        self._measured_body: tuple[float, float, float] | None = None  # (x, y) body, omega
         self._ramp_seq: int | None = None  # the proposal whose step allowance is used
 
         self._accepted = 0
@@ -281,12 +303,14 @@ class Supervisor:
             return Verdict(accepted=False, reason=rejection, seq=proposal.seq)
         self._accepted += 1
         self._last_seq = proposal.seq
+        self._frame_id = proposal.frame_id
         vx, vy = proposal.velocity_mps
         self._latest = _Accepted(
             seq=proposal.seq,
             velocity_mps=(float(vx), float(vy)),
             braking=bool(proposal.braking),
             arrival_ns=now_ns,
+            angular_radps=float(proposal.angular_radps),
         )
         self._refresh(now_ns)  # this proposal ends a proposal timeout
         if proposal.braking:
@@ -324,14 +348,36 @@ class Supervisor:
             self._liveliness[service] = alive
         self._refresh(now_ns)
 
-    def on_odometry(self, *, velocity_mps: tuple[float, float], now_ns: int) -> None:
+    def on_odometry(
+        self,
+        *,
+        velocity_mps: tuple[float, float],
+        now_ns: int,
+        body_mps: tuple[float, float] | None = None,
+        angular_radps: float = 0.0,
+    ) -> None:
         """The robot's measured velocity: where the start ramp begins (not zero when
         the robot starts moving), so the first forwarded command is what the
-        planner asked from the velocity the robot really has."""
+        planner asked from the velocity the robot really has.
+
+        ``velocity_mps`` is in the odometry frame; ``body_mps`` and ``angular_radps``
+        (the twist as odometry reports it) serve body-frame (``base_link``) proposals.
+        """
         vx, vy = velocity_mps
         if math.isfinite(vx) and math.isfinite(vy):
             self._measured_mps = (float(vx), float(vy))
+        if body_mps is not None and all(map(math.isfinite, (*body_mps, angular_radps))):
+            self._measured_body = (float(body_mps[0]), float(body_mps[1]), float(angular_radps))
         self._refresh(now_ns)
+
+    def _measured(self) -> tuple[tuple[float, float], float] | None:
+        """The measured velocity in the proposals' frame: ``((x, y), omega)``, or None."""
+        if self._frame_id == "base_link":
+            if self._measured_body is None:
+                return None
+            x, y, w = self._measured_body
+            return (x, y), w
+        return None if self._measured_mps is None else (self._measured_mps, 0.0)
 
     def on_estop(self, *, engaged: bool, now_ns: int) -> None:
         """Engage latches the e-stop; only an explicit release clears it."""
@@ -340,7 +386,7 @@ class Supervisor:
             return
         self._estop_engaged = engaged
         if not engaged:
-            self._state = State.BRAKING if self._output_mps != (0.0, 0.0) else State.STOPPED
+            self._state = State.BRAKING if self._moving() else State.STOPPED
             self._valid_streak = 0
         self._refresh(now_ns)
 
@@ -356,8 +402,9 @@ class Supervisor:
         if self._state is State.WAITING and not self._missing():
             self._state = State.RUNNING
             self._ramping = True
-            if self._measured_mps is not None:
-                self._output_mps = self._measured_mps
+            measured = self._measured()
+            if measured is not None:
+                self._output_mps, self._output_radps = measured
         elif self._state in (State.BRAKING, State.STOPPED) and self._can_resume():
             self._state = State.RUNNING
             self._ramping = True
@@ -371,18 +418,24 @@ class Supervisor:
             self._ramp_seq = latest_seq
         ax, ay = self._config.accel_max_mps2
         max_step = (ax * ramp_s, ay * ramp_s)
+        max_turn = self._config.angular_accel_max_radps2 * ramp_s
 
         source_seq: int | None = None
         if self._state is State.RUNNING:
             assert self._latest is not None  # running needs an accepted proposal
             target = self._latest.velocity_mps
+            target_turn = self._latest.angular_radps
             if self._ramping:
                 self._output_mps = _step_toward(
                     self._output_mps, target, max_step=max_step, tolerance=tol
                 )
-                self._ramping = self._output_mps != target
+                self._output_radps = _step_scalar(
+                    self._output_radps, target_turn, max_step=max_turn, tolerance=tol
+                )
+                self._ramping = self._output_mps != target or self._output_radps != target_turn
             else:
                 self._output_mps = target
+                self._output_radps = target_turn
             if not self._ramping:
                 self._output_since_ns = self._latest.arrival_ns
             source_seq = self._latest.seq
@@ -390,7 +443,10 @@ class Supervisor:
             self._output_mps = _step_toward(
                 self._output_mps, (0.0, 0.0), max_step=max_step, tolerance=tol
             )
-            if self._state is State.BRAKING and self._output_mps == (0.0, 0.0):
+            self._output_radps = _step_scalar(
+                self._output_radps, 0.0, max_step=max_turn, tolerance=tol
+            )
+            if self._state is State.BRAKING and not self._moving():
                 self._state = State.STOPPED
 
         reason = self.reason
@@ -404,6 +460,8 @@ class Supervisor:
             reason=reason,
             source_seq=source_seq,
             changed=changed,
+            angular_radps=self._output_radps,
+            frame_id=self._frame_id,
         )
 
     # --- read-only views ---------------------------------------------------
@@ -429,6 +487,14 @@ class Supervisor:
     def output_mps(self) -> tuple[float, float]:
         """The velocity of the last command."""
         return self._output_mps
+
+    @property
+    def output_radps(self) -> float:
+        """The turn rate of the last command."""
+        return self._output_radps
+
+    def _moving(self) -> bool:
+        return self._output_mps != (0.0, 0.0) or self._output_radps != 0.0
 
     @property
     def valid_streak(self) -> int:
@@ -524,11 +590,18 @@ class Supervisor:
         )
 
     def _reachable(
-        self, velocity: tuple[float, float], start: tuple[float, float], interval_s: float
+        self,
+        velocity: tuple[tuple[float, float], float],
+        start: tuple[tuple[float, float], float],
+        interval_s: float,
     ) -> bool:
-        """``velocity`` is within ``accel_max * interval_s`` of ``start`` on every axis."""
+        """``velocity`` (linear, turn) is within ``accel_max * interval_s`` of ``start``
+        on every axis, the turn rate included."""
         tol = self._config.envelope_tolerance
-        for v, v0, accel in zip(velocity, start, self._config.accel_max_mps2, strict=True):
+        accels = (*self._config.accel_max_mps2, self._config.angular_accel_max_radps2)
+        for v, v0, accel in zip(
+            (*velocity[0], velocity[1]), (*start[0], start[1]), accels, strict=True
+        ):
             limit = accel * interval_s
             if abs(v - v0) > limit + tol * max(1.0, limit):
                 return False
@@ -548,26 +621,35 @@ class Supervisor:
         if -age_ns > self._max_stamp_age_ns:
             return Cause.STAMP_FROM_FUTURE
         velocity = proposal.velocity_mps
-        if not all(math.isfinite(v) for v in velocity):
+        turn = proposal.angular_radps
+        if not all(math.isfinite(v) for v in (*velocity, turn)):
             return Cause.NON_FINITE
+        if proposal.frame_id != self._frame_id and (self._moving() or self._latest is not None):
+            # A robot has one kind: a proposal in another frame is another robot's planner.
+            return Cause.FRAME_CHANGED
         if proposal.braking:
             return None  # its velocity is not forwarded: the supervisor ramps on its own
         tol = cfg.envelope_tolerance
         for v, lo, hi in zip(velocity, cfg.velocity_min_mps, cfg.velocity_max_mps, strict=True):
             if v < lo - tol * max(1.0, abs(lo)) or v > hi + tol * max(1.0, abs(hi)):
                 return Cause.VELOCITY_BOUNDS
+        w_max = cfg.angular_speed_max_radps
+        if abs(turn) > w_max + tol * max(1.0, w_max):
+            return Cause.VELOCITY_BOUNDS
         if self._state is State.RUNNING and not self._ramping:
             # Forwarding exactly: the proposal is the next command, so it must be reachable
             # from the current one in the time that one has been held (measured from its
             # proposal's arrival, so a tick missed in between changes nothing). While
             # ramping, the ramp itself bounds the output.
             held_s = max((now_ns - self._output_since_ns) / NS_PER_S, cfg.step_s)
-            if not self._reachable(velocity, self._output_mps, held_s) and not (
+            measured = self._measured()
+            if not self._reachable(
+                (velocity, turn), (self._output_mps, self._output_radps), held_s
+            ) and not (
                 # In realtime the robot follows commands a step late, and the planner
                 # plans from the velocity odometry measured: one step of acceleration
                 # from the robot's real velocity is as sound as from the last command.
-                self._measured_mps is not None
-                and self._reachable(velocity, self._measured_mps, cfg.step_s)
+                measured is not None and self._reachable((velocity, turn), measured, cfg.step_s)
             ):
                 return Cause.ACCELERATION
         return None

@@ -53,6 +53,8 @@ class FakeProposal:
     stamp_ns: int
     velocity_mps: tuple[float, float]
     braking: bool = False
+    frame_id: str = "odom"
+    angular_radps: float = 0.0
 
 
 class Rig:
@@ -1012,3 +1014,103 @@ def test_a_proposal_reachable_from_the_measured_velocity_is_accepted() -> None:
     assert rig.propose((0.0, 0.0)).accepted  # 2 m/s below the command, 0.5 below the robot
     rig.clock.advance(30 * MS)
     assert rig.propose((0.0, -1.0)).reason == Cause.ACCELERATION  # from neither
+
+
+# --- differential drive: body-frame proposals with a turn rate ---------------------------
+
+
+class DiffDriveRig(Rig):
+    """A rig whose proposals are a differential-drive planner's: ``(v, 0)`` and ``omega``."""
+
+    turn_radps = 0.0
+
+    def propose(
+        self,
+        velocity: tuple[float, float],
+        *,
+        braking: bool = False,
+        seq: int | None = None,
+        stamp_age_s: float = 0.0,
+    ) -> Verdict:
+        seq = self.next_seq if seq is None else seq
+        self.next_seq = max(self.next_seq, seq + 1)
+        proposal = FakeProposal(
+            seq=seq,
+            stamp_ns=self.clock.wall_ns() - round(stamp_age_s * NS_PER_S),
+            velocity_mps=velocity,
+            braking=braking,
+            frame_id="base_link",
+            angular_radps=self.turn_radps,
+        )
+        verdict = self.sup.on_proposal(
+            proposal, now_ns=self.clock.now_ns(), wall_ns=self.clock.wall_ns()
+        )
+        if verdict.accepted:
+            self.last_accepted_seq = seq
+        return verdict
+
+
+def _turning_rig(turn_radps: float) -> tuple[DiffDriveRig, Command]:
+    rig = DiffDriveRig()
+    rig.turn_radps = turn_radps
+    rig.alive(*rig.config.required_services)
+    for _ in range(100):
+        (command,) = rig.cycle((0.3, 0.0))
+        if (
+            command.state == State.RUNNING
+            and command.angular_radps == turn_radps
+            and command.velocity_mps == (0.3, 0.0)
+        ):
+            return rig, command
+    raise AssertionError("never reached running")
+
+
+def test_a_body_frame_proposal_is_forwarded_with_its_turn_rate_and_frame() -> None:
+    _, command = _turning_rig(0.8)
+    assert command.frame_id == "base_link"
+    assert command.velocity_mps == (0.3, 0.0)
+    assert command.angular_radps == 0.8
+
+
+def test_the_turn_rate_ramps_in_and_brakes_within_its_acceleration() -> None:
+    rig = DiffDriveRig()
+    rig.turn_radps = 2.0
+    rig.alive(*rig.config.required_services)
+    limit = rig.config.angular_accel_max_radps2 * max(TICK_NS / NS_PER_S, rig.config.step_s)
+    turns = [0.0]
+    for _ in range(40):
+        (command,) = rig.cycle((0.0, 0.0))
+        turns.append(command.angular_radps)
+    assert turns[-1] == 2.0
+    assert all(abs(b - a) <= limit * RAMP + EPS for a, b in itertools.pairwise(turns))
+    rig.estop(engaged=True)
+    braking = [turns[-1]]
+    for _ in range(40):
+        (command,) = rig.cycle((0.0, 0.0))
+        braking.append(command.angular_radps)
+    assert braking[-1] == 0.0
+    assert command.state == State.ESTOP
+    step = rig.config.angular_accel_max_radps2 * TICK_NS / NS_PER_S
+    assert all(0.0 <= a - b <= step * RAMP + EPS for a, b in itertools.pairwise(braking))
+
+
+def test_a_turn_rate_out_of_bounds_or_too_sudden_is_refused() -> None:
+    rig, _ = _turning_rig(0.5)
+    rig.turn_radps = rig.config.angular_speed_max_radps * 1.5
+    rig.clock.advance(TICK_NS)
+    assert rig.propose((0.3, 0.0)).reason == Cause.VELOCITY_BOUNDS
+    rig, _ = _turning_rig(0.0)
+    held_s = max(TICK_NS / NS_PER_S, rig.config.step_s)  # one tick since the last proposal
+    jump = rig.config.angular_accel_max_radps2 * held_s * 2
+    assert jump < rig.config.angular_speed_max_radps  # within bounds: only too sudden
+    rig.turn_radps = jump
+    rig.clock.advance(TICK_NS)
+    assert rig.propose((0.3, 0.0)).reason == Cause.ACCELERATION
+
+
+def test_a_proposal_in_another_frame_is_refused() -> None:
+    rig, _ = _turning_rig(0.5)
+    rig.clock.advance(TICK_NS)
+    proposal = FakeProposal(seq=rig.next_seq, stamp_ns=rig.clock.wall_ns(), velocity_mps=(0.3, 0.1))
+    verdict = rig.sup.on_proposal(proposal, now_ns=rig.clock.now_ns(), wall_ns=rig.clock.wall_ns())
+    assert verdict.reason == Cause.FRAME_CHANGED
