@@ -1,14 +1,16 @@
-"""``pvonav list | echo | hz | estop | release``: look at a running stack, and stop it.
+"""``pvonav list | echo | hz | estop | release | goal``: look at a running stack, stop it,
+and send it somewhere.
 
 Each tool opens its own Zenoh session, by default a **client** of the router
 at ``tcp/127.0.0.1:7447`` (``--connect`` to change it, repeatable; ``--mode
 peer`` to join as a peer), under the keys of ``--prefix``/``--robot``, and
 stops by itself (``--duration-s``, ``--count``, ``--timeout-s``) or on
 Ctrl-C. Exit status: 0 on success, 1 when the tool could not do its job
-(nothing reachable, the e-stop not confirmed), 2 on bad arguments.
+(nothing reachable, the e-stop or the goal not confirmed), 2 on bad arguments.
 
-* ``list``: the services whose liveliness token is up, and every key heard
-  under ``<prefix>/<robot>/**`` with its message type, count, rate and bytes.
+* ``list``: the services whose liveliness token is up, every key heard
+  under ``<prefix>/<robot>/**`` with its message type, count, rate and bytes,
+  and the latest navigation status (``nav/status``) when one was heard.
 * ``echo KEY``: each message decoded with the type the key carries
   (:meth:`shared.keys.Keys.message_type_for`), arrays summarised by dtype,
   shape, min and max, never dumped; ``--json`` prints one JSON object per
@@ -22,11 +24,18 @@ Ctrl-C. Exit status: 0 on success, 1 when the tool could not do its job
   e-stop key every 0.2 s until the supervisor's state shows it took effect
   (``estop`` after engaging, anything else after releasing), or
   ``--timeout-s`` passes (exit 1).
+* ``goal X Y``: publish a :class:`~shared.messages.Goal` (``--frame`` odom or
+  map, the same frame: pvonav has no localisation; ``--yaw``) every 0.2 s
+  until the planner's ``nav/status`` follows it, or ``--wait-s`` passes (exit
+  1); ``--no-wait`` publishes it once and returns. Its ``seq`` is the wall
+  clock in nanoseconds when the command starts: the planner follows the
+  goal with the highest ``seq``, so a later command wins (across hosts, as
+  far as their clocks agree), and the repeats of one command are one goal.
 
 KEY is a full key (``pvonav/r0/sensor/scan``), a key relative to the
 robot's root (``sensor/scan``), or a short name: ``scan``, ``odometry``,
 ``grid``, ``proposal``, ``route``, ``cmd_vel``, ``estop``, ``state``,
-``ground_truth``.
+``ground_truth``, ``goal``, ``nav_status``.
 ``hz`` and ``echo`` also take wildcards (``stats/*``, ``**``).
 
 The CLI (:mod:`services.launcher.cli`) adds these sub-commands with
@@ -60,10 +69,13 @@ from shared.clock import NS_PER_S, Clock, SystemClock
 from shared.keys import DEFAULT_PREFIX, DEFAULT_ROBOT, Keys, validate_key_expr
 from shared.logs import init_logging
 from shared.messages import (
+    GOAL_FRAMES,
     CodecError,
     EStop,
+    Goal,
     Message,
     MessageBase,
+    NavStatus,
     SupervisorState,
     decode,
     decode_any,
@@ -75,9 +87,11 @@ from shared.zenoh_config import ZenohOptions, build_zenoh_config
 __all__ = [
     "DEFAULT_ENDPOINT",
     "ESTOP_REPEAT_S",
+    "GOAL_REPEAT_S",
     "TOOL_COMMANDS",
     "EStopOutcome",
     "EchoRecord",
+    "GoalOutcome",
     "KeyTally",
     "ListResult",
     "RateStats",
@@ -86,11 +100,13 @@ __all__ = [
     "build_parser",
     "collect_list",
     "echo_messages",
+    "format_nav_status",
     "main",
     "measure_rates",
     "rate_stats",
     "resolve_key",
     "send_estop",
+    "send_goal",
     "summarise",
 ]
 
@@ -101,6 +117,7 @@ EXIT_FAILED = 1
 EXIT_BAD_ARGS = 2
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 ESTOP_REPEAT_S = 0.2
+GOAL_REPEAT_S = 0.2
 PROGRESS_PERIOD_S = 1.0
 # echo decodes on the tool's thread; a burst larger than this drops its oldest samples.
 _ECHO_QUEUE = 1024
@@ -131,6 +148,9 @@ def _aliases(keys: Keys) -> dict[str, str]:
         "state": keys.supervisor_state,
         "supervisor_state": keys.supervisor_state,
         "ground_truth": keys.ground_truth,
+        "goal": keys.goal,
+        "nav_status": keys.nav_status,
+        "nav": keys.nav_status,
         "stats": keys.stats_all,
         "all": keys.all,
     }
@@ -279,18 +299,21 @@ class KeyTally:
 
 @dataclass(slots=True)
 class ListResult:
-    """Services alive (at the end of the listening window) and keys heard during it."""
+    """Services alive (at the end of the listening window), keys heard during it, and the
+    latest navigation status heard (None if none)."""
 
     root: str
     duration_s: float
     services: list[str] = field(default_factory=list)
     keys: dict[str, KeyTally] = field(default_factory=dict)
+    nav_status: NavStatus | None = None
 
     def as_json(self) -> dict[str, object]:
         return {
             "root": self.root,
             "duration_s": self.duration_s,
             "services": self.services,
+            "nav_status": None if self.nav_status is None else message_fields(self.nav_status),
             "keys": {
                 key: {
                     "type": t.type_name,
@@ -325,12 +348,20 @@ def collect_list(
             (alive.add if is_alive else alive.discard)(service)
 
     def on_sample(sample: Sample) -> None:
+        status = None
+        if sample.key == keys.nav_status:
+            try:
+                status = decode(NavStatus, sample.payload)
+            except CodecError as error:
+                logger.warning("refused a nav status: %s", error)
         with lock:
             tally = result.keys.get(sample.key)
             if tally is None:
                 tally = result.keys[sample.key] = KeyTally(_type_name_of(keys, sample.key))
             tally.messages += 1
             tally.bytes += len(sample.payload)
+            if status is not None:
+                result.nav_status = status
 
     waiter = stop if stop is not None else threading.Event()
     with bus.watch_liveliness(keys.liveliness_all, on_token), bus.subscribe(keys.all, on_sample):
@@ -363,10 +394,28 @@ def _table(headers: Sequence[str], rows: Sequence[Sequence[str]], *, left: int =
     return [line(headers), *(line(r) for r in rows)]
 
 
+def format_nav_status(status: NavStatus) -> str:
+    """One line: state, reason, goal, distance left and for how long (as the planner said)."""
+    x, y = status.goal_m
+    goal = "the scenario's goal" if status.goal_seq < 0 else f"goal seq {status.goal_seq}"
+    left = (
+        "distance unknown"
+        if not math.isfinite(status.remaining_m)
+        else f"{status.remaining_m:.2f} m to go"
+    )
+    held_s = max(0, status.stamp_ns - status.since_ns) / NS_PER_S
+    return (
+        f"{status.state} ({status.reason}) for {held_s:.1f} s; {goal} at ({x:.2f}, {y:.2f}) m "
+        f"in odom, {left}"
+    )
+
+
 def format_list(result: ListResult, keys: Keys) -> str:
     lines = [f"{result.root}: listened {result.duration_s:g} s", ""]
     lines.append(f"services alive ({len(result.services)}):")
     lines += [f"  {s}" for s in result.services] or ["  (none)"]
+    if result.nav_status is not None:
+        lines += ["", "navigation:", f"  {format_nav_status(result.nav_status)}"]
     lines += ["", f"keys heard ({len(result.keys)}):"]
     if result.keys:
         rows = [
@@ -772,6 +821,105 @@ def send_estop(
     )
 
 
+# --- goal ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class GoalOutcome:
+    """How sending a goal went.
+
+    Attributes:
+        goal: what was sent.
+        confirmed: the planner's status follows it (its ``goal_seq`` and ``goal_m``).
+        status: that status when confirmed; else the last heard (None if none).
+        sent: Goal messages published (repeats of one goal, same ``seq``).
+        elapsed_s: from the first message to the confirmation (or the end of the wait).
+    """
+
+    goal: Goal
+    confirmed: bool
+    status: NavStatus | None
+    sent: int
+    elapsed_s: float
+
+    @property
+    def superseded(self) -> bool:
+        """The planner follows a newer goal (a higher ``seq``) than this one."""
+        return self.status is not None and self.status.goal_seq > self.goal.seq
+
+
+def _follows(status: NavStatus, goal: Goal) -> bool:
+    return status.goal_seq == goal.seq and status.goal_m == goal.position_m
+
+
+def send_goal(
+    bus: Bus,
+    keys: Keys,
+    *,
+    goal: Goal,
+    wait_s: float | None,
+    repeat_s: float = GOAL_REPEAT_S,
+    clock: Clock | None = None,
+    stop: threading.Event | None = None,
+) -> GoalOutcome:
+    """Publish ``goal`` every ``repeat_s`` until the planner's status follows it, a newer
+    goal supersedes it, ``wait_s`` passes or ``stop`` is set; ``wait_s`` None: publish it
+    once and return unconfirmed.
+    """
+    clock = clock or SystemClock()
+    stop = stop or threading.Event()
+    cond = threading.Condition()
+    latest: NavStatus | None = None
+
+    def on_status(sample: Sample) -> None:
+        nonlocal latest
+        try:
+            status = decode(NavStatus, sample.payload)
+        except CodecError as error:
+            logger.warning("refused a nav status: %s", error)
+            return
+        with cond:
+            latest = status
+            cond.notify_all()
+
+    def settled() -> bool:
+        return latest is not None and (_follows(latest, goal) or latest.goal_seq > goal.seq)
+
+    payload = encode(goal)
+    sent = 0
+    with (
+        bus.subscribe(keys.nav_status, on_status),
+        bus.publisher(keys.goal, block_when_congested=True) as publisher,
+    ):
+        start_ns = clock.now_ns()
+        deadline_ns = start_ns + round((wait_s or 0.0) * NS_PER_S)
+        repeat_ns = round(repeat_s * NS_PER_S)
+        while True:
+            publisher.put(payload)
+            sent += 1
+            if wait_s is None:
+                break
+            next_ns = min(clock.now_ns() + repeat_ns, deadline_ns)
+            with cond:
+                while not settled() and not stop.is_set():
+                    remaining_s = (next_ns - clock.now_ns()) / NS_PER_S
+                    if remaining_s <= 0:
+                        break
+                    cond.wait(min(remaining_s, 0.05))
+                done = settled()
+            if done or stop.is_set() or clock.now_ns() >= deadline_ns:
+                break
+    with cond:
+        last = latest
+    return GoalOutcome(
+        goal=goal,
+        confirmed=last is not None and _follows(last, goal),
+        status=last,
+        sent=sent,
+        elapsed_s=(clock.now_ns() - start_ns) / NS_PER_S,
+    )
+
+
 # --- sub-commands ------------------------------------------------------------------------------
 
 
@@ -792,6 +940,23 @@ def positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"{text} must be >= 1")
+    return value
+
+
+def finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text} must be a finite number")
+    return value
+
+
+def yaw_rad(text: str) -> float:
+    value = finite_float(text)
+    if not -math.pi <= value <= math.pi:
+        raise argparse.ArgumentTypeError(f"{text} must be in [-pi, pi] rad")
     return value
 
 
@@ -833,18 +998,63 @@ def _add_common(p: argparse.ArgumentParser) -> None:
 _KEY_HELP = (
     "a full key (pvonav/r0/sensor/scan), a key under <prefix>/<robot> (sensor/scan), or a "
     "short name: scan, odometry, grid, proposal, route, cmd_vel, estop, state, ground_truth, "
-    "stats"
+    "goal, nav_status, stats"
 )
 
 
+def _add_goal_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "goal",
+        help="send the robot to a point",
+        description="Publish a Goal at (X, Y) m on nav/goal every "
+        f"{GOAL_REPEAT_S:g} s until the planner's nav/status follows it or --wait-s passes; "
+        "print that status; exit 1 if it was not confirmed. Its seq is the wall clock in ns, "
+        "so a later command wins. The map and odom frames are the same frame: pvonav has no "
+        "localisation.",
+    )
+    p.add_argument("x_m", metavar="X", type=finite_float, help="goal x in metres")
+    p.add_argument("y_m", metavar="Y", type=finite_float, help="goal y in metres")
+    p.add_argument(
+        "--yaw",
+        dest="yaw_rad",
+        metavar="RAD",
+        type=yaw_rad,
+        help="heading wanted at the goal, in [-pi, pi] rad (default: any; logged by the "
+        "planner, which does not turn to it)",
+    )
+    p.add_argument(
+        "--frame",
+        choices=GOAL_FRAMES,
+        default="odom",
+        help="frame of X and Y (default odom; map is the same frame)",
+    )
+    _add_common(p)
+    p.add_argument(
+        "--source",
+        help="who asks, for the planner's log (default pvonav-cli@<host>:<pid>)",
+    )
+    wait = p.add_mutually_exclusive_group()
+    wait.add_argument(
+        "--wait-s",
+        type=positive_float,
+        default=3.0,
+        help="give up without confirmation after this long (default 3)",
+    )
+    wait.add_argument(
+        "--no-wait",
+        action="store_true",
+        help="publish the goal once and return without waiting for the planner",
+    )
+
+
 def add_tool_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Add ``list``, ``echo``, ``hz``, ``estop`` and ``release`` to a sub-parser set."""
+    """Add ``list``, ``echo``, ``hz``, ``estop``, ``release`` and ``goal`` to a sub-parser set."""
     p = sub.add_parser(
         "list",
-        help="services alive and keys heard on a running stack",
+        help="services alive, keys heard and the navigation status of a running stack",
         description="Listen for --duration-s: print the services whose liveliness token is "
-        "up and every key heard under <prefix>/<robot>/** with its message type, count, rate "
-        "and bytes/s.",
+        "up, every key heard under <prefix>/<robot>/** with its message type, count, rate "
+        "and bytes/s, and the latest navigation status (nav/status) when one was heard.",
     )
     _add_common(p)
     p.add_argument(
@@ -929,6 +1139,8 @@ def add_tool_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
             default=5.0,
             help="give up without confirmation after this long (default 5)",
         )
+
+    _add_goal_parser(sub)
 
 
 @contextmanager
@@ -1085,20 +1297,67 @@ def _estop_command(*, engaged: bool) -> Callable[[argparse.Namespace], int]:
     return command
 
 
+def cmd_goal(args: argparse.Namespace) -> int:
+    def body() -> int:
+        keys = _keys_of(args)
+        source = args.source or f"pvonav-cli@{socket.gethostname()}:{os.getpid()}"
+        clock = SystemClock()
+        now_ns = clock.wall_ns()
+        goal = Goal(
+            seq=now_ns,  # a later command's is higher: the planner follows the newest
+            stamp_ns=now_ns,
+            frame_id=args.frame,
+            position_m=(args.x_m, args.y_m),
+            yaw_rad=args.yaw_rad,
+            source=source[:256],
+        )
+        wait_s = None if args.no_wait else args.wait_s
+        with open_tool_bus(args) as bus, _interruptible() as stop:
+            outcome = send_goal(bus, keys, goal=goal, wait_s=wait_s, clock=clock, stop=stop)
+        where = f"goal ({args.x_m:g}, {args.y_m:g}) m in {args.frame} (seq {goal.seq})"
+        if wait_s is None:
+            _print(f"{where} sent, not waiting for the planner")
+            return EXIT_OK
+        if outcome.confirmed:
+            assert outcome.status is not None
+            _print(
+                f"{where} followed after {outcome.elapsed_s:.2f} s, {outcome.sent} message(s) "
+                f"sent: {format_nav_status(outcome.status)}"
+            )
+            return EXIT_OK
+        status = outcome.status
+        if outcome.superseded:
+            assert status is not None
+            heard = f"the planner follows a newer goal: {format_nav_status(status)}"
+        elif status is not None:
+            heard = f"last nav status heard: {format_nav_status(status)}"
+        else:
+            heard = "no nav status heard: is the planner running, with this --prefix and --robot?"
+        _print(
+            f"pvonav: {where} NOT confirmed after {outcome.elapsed_s:.1f} s "
+            f"({outcome.sent} message(s) sent); {heard}",
+            file=sys.stderr,
+        )
+        return EXIT_FAILED
+
+    return _run(body)
+
+
 TOOL_COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "list": cmd_list,
     "echo": cmd_echo,
     "hz": cmd_hz,
     "estop": _estop_command(engaged=True),
     "release": _estop_command(engaged=False),
+    "goal": cmd_goal,
 }
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m services.launcher.tools",
-        description="Look at a running pvonav stack, and stop it (the same sub-commands as "
-        "`pvonav list|echo|hz|estop|release`).",
+        description="Look at a running pvonav stack, stop it, send it somewhere (the same "
+        "sub-commands as `pvonav list|echo|hz|estop|release|goal`).",
     )
     parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
     add_tool_parsers(parser.add_subparsers(dest="command", required=True))

@@ -1,17 +1,34 @@
-"""The planner as a service: the dynamic grid in, a velocity proposal out.
+"""The planner as a service: the dynamic grid and goals in, a velocity proposal and the
+navigation status out.
 
 Grids are read keep-the-latest: the planner always answers the newest grid.
 The grid carries the odometry it was built with (pose and velocity), which
 is the robot state the plan must start from. A grid that does not decode, is
 stale, or whose ``seq`` does not increase is refused and counted.
+
+Goals (``nav/goal``): the planner starts on the scenario's goal and follows
+the newest :class:`~shared.messages.Goal` from then on, at once (the route is
+planned at the next grid). Newest is by ``seq``: ``pvonav goal`` and the ROS 2
+bridge number their goals by the wall clock, so a later command wins. A goal
+with the ``seq`` of the one followed is a repeat (``pvonav goal`` repeats
+until the status confirms it) and changes nothing; one with a lower ``seq``
+is refused and counted, as is one that does not decode. ``"map"`` and
+``"odom"`` goals are followed alike: pvonav has no localisation, the map is
+given in the odometry frame. A goal's ``yaw_rad`` is logged, not steered to:
+``arrived`` is about the position only.
+
+The navigation status (``nav/status``, :class:`~shared.messages.NavStatus`)
+goes out on every change of state or goal and at least every
+:data:`NAV_STATUS_PERIOD_S`; see :func:`nav_state` for the states.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import math
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -19,15 +36,36 @@ import torch
 
 from services.pvo_planner.config import PlannerConfig
 from services.pvo_planner.planner import Planner, applied_diagnostics
+from shared.bus import Sample, Subscriber
 from shared.clock import NS_PER_S, Clock
 from shared.config import load_config_file
 from shared.grid import DynamicGrid
-from shared.messages import CodecError, GridMsg, Proposal, RouteMsg, decode, encode
+from shared.messages import (
+    CodecError,
+    Goal,
+    GridMsg,
+    NavStateName,
+    NavStatus,
+    Proposal,
+    RouteMsg,
+    decode,
+    encode,
+)
 from shared.scenario import Scenario, load_scenario
 from shared.service import ServiceContext, common_parser, run_service
 from shared.static_map import StaticMap, load_map_server
 
-__all__ = ["main", "plan"]
+__all__ = [
+    "ARRIVED_HOLD",
+    "NAV_STATUS_PERIOD_S",
+    "SCENARIO_GOAL_SEQ",
+    "NavReporter",
+    "main",
+    "nav_state",
+    "nav_status",
+    "newer_goal",
+    "plan",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -36,26 +74,166 @@ SERVICE = "pvo_planner"
 ROUTE_PERIOD_S = 1.0
 """The route is published on every change and at least this often."""
 
+NAV_STATUS_PERIOD_S = 1.0
+"""The navigation status is published on every change and at least this often."""
+
+SCENARIO_GOAL_SEQ = -1
+"""``NavStatus.goal_seq`` while the planner follows the scenario's own goal."""
+
+ARRIVED_HOLD = 2.0
+"""Once arrived, the robot stays ``arrived`` until it is this many goal tolerances
+away: a robot holding position at the goal wavers by a cell or so, and the status
+should not flicker between ``arrived`` and ``moving`` with it."""
+
+_GOAL_QUEUE = 16
+
 _NOT_SENT = object()
+
+
+# --- the navigation status ---------------------------------------------------------
+
+
+def nav_state(
+    *,
+    robot_position_m: tuple[float, float] | None,
+    goal_m: tuple[float, float],
+    tolerance_m: float,
+    route_found: bool,
+    stalled: bool,
+    was_arrived: bool = False,
+) -> tuple[NavStateName, str]:
+    """The navigation state and its reason, from what the planner knows after a decision.
+
+    In this order: ``idle`` without a fresh grid (``robot_position_m`` None: no
+    grid yet, or none for the planner's ``max_grid_age_s``); ``arrived`` within
+    ``tolerance_m`` of the goal (``ARRIVED_HOLD`` times that while ``was_arrived``);
+    ``blocked`` without a route to the goal (``route_found`` False: pvonav's rule
+    found none through the known map); ``stalled`` (the planner's stall flag);
+    else ``moving``.
+    """
+    if robot_position_m is None:
+        return "idle", "no fresh grid: not planning"
+    distance_m = math.hypot(robot_position_m[0] - goal_m[0], robot_position_m[1] - goal_m[1])
+    reach_m = tolerance_m * (ARRIVED_HOLD if was_arrived else 1.0)
+    if distance_m <= reach_m:
+        return "arrived", f"within the goal tolerance ({tolerance_m:g} m)"
+    if not route_found:
+        return "blocked", "no route to the goal through the known map"
+    if stalled:
+        return "stalled", "no progress along the route: replanning round what stands still"
+    return "moving", "on the way to the goal"
+
+
+def nav_status(
+    previous: NavStatus | None,
+    *,
+    seq: int,
+    stamp_ns: int,
+    state: NavStateName,
+    reason: str,
+    goal_m: tuple[float, float],
+    goal_seq: int,
+    remaining_m: float,
+) -> NavStatus:
+    """The status at ``stamp_ns``; ``since_ns`` carries over from ``previous`` while the
+    state and the goal are the same, and is ``stamp_ns`` when either changes."""
+    same = previous is not None and (previous.state, previous.goal_seq) == (state, goal_seq)
+    return NavStatus(
+        seq=seq,
+        stamp_ns=stamp_ns,
+        state=state,
+        reason=reason,
+        goal_m=goal_m,
+        goal_seq=goal_seq,
+        remaining_m=remaining_m,
+        since_ns=previous.since_ns if same and previous is not None else stamp_ns,
+    )
+
+
+class NavReporter:
+    """Keeps the navigation status and says when it is due on the bus.
+
+    :meth:`update` returns the new status on a change of state or goal, and
+    again once ``period_s`` (monotonic) has passed since the last one sent;
+    None otherwise. Stamps and ``since_ns`` are the clock's wall time, the one
+    a reader in another process can compare.
+    """
+
+    def __init__(self, *, clock: Clock, period_s: float = NAV_STATUS_PERIOD_S) -> None:
+        self._clock = clock
+        self._period_ns = round(period_s * NS_PER_S)
+        self._seq = 0
+        self._sent_ns: int | None = None
+        self.latest: NavStatus | None = None
+
+    def update(
+        self,
+        *,
+        state: NavStateName,
+        reason: str,
+        goal_m: tuple[float, float],
+        goal_seq: int,
+        remaining_m: float,
+    ) -> NavStatus | None:
+        previous = self.latest
+        status = nav_status(
+            previous,
+            seq=self._seq,
+            stamp_ns=self._clock.wall_ns(),
+            state=state,
+            reason=reason,
+            goal_m=goal_m,
+            goal_seq=goal_seq,
+            remaining_m=remaining_m,
+        )
+        self.latest = status
+        now_ns = self._clock.now_ns()
+        changed = previous is None or (previous.state, previous.goal_seq) != (state, goal_seq)
+        if not changed and self._sent_ns is not None and now_ns - self._sent_ns < self._period_ns:
+            return None
+        self._sent_ns = now_ns
+        self._seq += 1
+        return status
+
+
+def _remaining_m(planner: Planner, robot_position_m: tuple[float, float] | None) -> float:
+    """Along the route (the planner's progress), else the straight line; +inf unknown."""
+    remaining = planner.progress.remaining_m
+    if math.isfinite(remaining):
+        return float(remaining)
+    if robot_position_m is None:
+        return math.inf
+    goal = planner.goal_m
+    return math.hypot(robot_position_m[0] - goal[0], robot_position_m[1] - goal[1])
+
+
+def _drain(inbox: Subscriber) -> Iterator[Sample]:
+    while (sample := inbox.recv(0.0)) is not None:
+        yield sample
 
 
 def propose(planner: Planner, message: GridMsg, *, seq: int, clock: Clock) -> Proposal:
     """The proposal answering one grid message, stamped when it is ready."""
     started = time.perf_counter()
     grid = message.to_grid()
-    decision = planner.decide(
+    decision = planner.decide_at(
         grid,
         robot_position_m=message.robot_position_m,
-        current_cells_per_step=planner.to_cells_per_step(message.robot_velocity_mps),
+        robot_yaw_rad=message.robot_yaw_rad,
+        velocity_mps=message.robot_velocity_mps,
+        angular_radps=message.robot_angular_radps,
         # The stall timer runs on the grids' stamps (when each grid was ready).
         time_s=message.stamp_ns / NS_PER_S,
     )
     compute_ms = (time.perf_counter() - started) * 1e3
     p_collision, t_coll_s = applied_diagnostics(decision, step_s=planner.geometry.step_s)
+    command = planner.command(decision)
     return Proposal(
         seq=seq,
         stamp_ns=clock.wall_ns(),
-        velocity_mps=planner.to_mps(decision.velocity_cells_per_step),
+        velocity_mps=command.linear_mps,
+        frame_id=command.frame_id,
+        angular_radps=command.angular_radps,
         braking=decision.braked,
         t_coll_s=t_coll_s,
         p_collision=p_collision,
@@ -99,14 +277,48 @@ def _warm_up(planner: Planner, scenario: Scenario) -> None:
         labels=torch.zeros((x, y), dtype=torch.int64),
         num_objects=0,
     )
-    start = scenario.robot.start_velocity_mps
     started = time.perf_counter()
-    planner.decide(
+    planner.decide_at(
         unknown,
         robot_position_m=scenario.robot.start_m,
-        current_cells_per_step=planner.to_cells_per_step(start),
+        robot_yaw_rad=scenario.robot.start_yaw_rad,
+        velocity_mps=scenario.robot.start_velocity_mps,
+        angular_radps=0.0,
     )
     logger.info("warmed up in %.0f ms", (time.perf_counter() - started) * 1e3)
+
+
+def _describe(goal: Goal) -> str:
+    x, y = goal.position_m
+    frame = goal.frame_id if goal.frame_id == "odom" else f"{goal.frame_id} (= odom)"
+    heading = "any heading" if goal.yaw_rad is None else f"yaw {goal.yaw_rad:.2f} rad"
+    return f"({x:.2f}, {y:.2f}) m in {frame}, {heading}, from {goal.source!r}, seq {goal.seq}"
+
+
+def newer_goal(payload: bytes, *, followed_seq: int) -> Goal | None:
+    """The goal in ``payload`` if it is newer than the one followed; None for a repeat.
+
+    Raises:
+        CodecError: it does not decode, or it is older (a lower ``seq``).
+    """
+    goal = decode(Goal, payload)
+    if goal.seq < followed_seq:
+        raise CodecError(f"Goal.seq: {goal.seq} before {followed_seq}, the goal followed")
+    return None if goal.seq == followed_seq else goal
+
+
+def _check_grid(
+    message: GridMsg, *, last_seq: int | None, age_ns: int, max_age_ns: int, planner: Planner
+) -> None:
+    """Raises :class:`CodecError` for a grid the planner must not plan on."""
+    if last_seq is not None and message.seq <= last_seq:
+        raise CodecError(f"GridMsg.seq: {message.seq} not after {last_seq}")
+    if age_ns > max_age_ns:
+        raise CodecError(f"GridMsg.stamp_ns: {age_ns / 1e6:.0f} ms old, stale grid")
+    if message.geometry != planner.geometry:
+        raise CodecError(
+            f"GridMsg.geometry: {message.geometry} is not the planner's {planner.geometry}"
+        )
 
 
 def plan(
@@ -118,53 +330,123 @@ def plan(
 ) -> None:
     """The planner's loop (see the module doc)."""
     planner = Planner(scenario, static_map=static_map)
+    reporter = NavReporter(clock=ctx.clock)
     last_grid_seq: int | None = None
     seq = 0
     route_seq = 0
     published_route: object = _NOT_SENT
     route_sent_ns = 0
     max_age_ns = round(config.max_grid_age_s * NS_PER_S)
+    goal_seq = SCENARIO_GOAL_SEQ
+    # Where the robot was at the last decision, when that grid came (monotonic), and
+    # whether a decision has been made for the goal followed now.
+    position_m: tuple[float, float] | None = None
+    grid_ns: int | None = None
+    decided_for_goal = False
     with (
         ctx.bus.subscriber(ctx.keys.grid, latest_only=True) as grids,
+        ctx.bus.subscriber(ctx.keys.goal, capacity=_GOAL_QUEUE) as goals,
         ctx.bus.publisher(ctx.keys.proposal) as proposals,
         ctx.bus.publisher(ctx.keys.route) as routes,
+        ctx.bus.publisher(ctx.keys.nav_status) as statuses,
         torch.inference_mode(),
     ):
         _warm_up(planner, scenario)
+        # The warm-up decided at time 0 on no real grid: forget its route and progress,
+        # or the first grid (stamped in wall time) finds the stall timer long run out.
+        planner.set_goal(planner.goal_m)
         ctx.ready()
         while not ctx.stop.is_set():
             sample = grids.recv(timeout_s=0.1)
-            if sample is None:
-                continue
-            try:
-                message = decode(GridMsg, sample.payload)
-                if last_grid_seq is not None and message.seq <= last_grid_seq:
-                    raise CodecError(f"GridMsg.seq: {message.seq} not after {last_grid_seq}")
-                age_ns = ctx.clock.wall_ns() - message.stamp_ns
-                if age_ns > max_age_ns:
-                    raise CodecError(f"GridMsg.stamp_ns: {age_ns / 1e6:.0f} ms old, stale grid")
-                if message.geometry != planner.geometry:
-                    raise CodecError(
-                        f"GridMsg.geometry: {message.geometry} is not the planner's "
-                        f"{planner.geometry}"
+            # Goals after the wait, so that one sent before a grid is planned on at once.
+            for goal_sample in _drain(goals):
+                try:
+                    goal = newer_goal(goal_sample.payload, followed_seq=goal_seq)
+                except CodecError as error:
+                    ctx.counters.reject(goal_sample.key, error)
+                    continue
+                ctx.counters.count_in()
+                if goal is not None:
+                    goal_seq = goal.seq
+                    planner.set_goal(goal.position_m)
+                    decided_for_goal = False
+                    logger.info("new goal %s", _describe(goal))
+            message = None
+            if sample is not None:
+                try:
+                    message = decode(GridMsg, sample.payload)
+                    _check_grid(
+                        message,
+                        last_seq=last_grid_seq,
+                        age_ns=ctx.clock.wall_ns() - message.stamp_ns,
+                        max_age_ns=max_age_ns,
+                        planner=planner,
                     )
-            except CodecError as error:
-                ctx.counters.reject(sample.key, error)
-                continue
-            ctx.counters.count_in()
-            last_grid_seq = message.seq
-            proposal = propose(planner, message, seq=seq, clock=ctx.clock)
-            ctx.publish(proposals, encode(proposal))
-            seq += 1
-            # On every change (an empty route when there is none), and again every
-            # ROUTE_PERIOD_S for those who join later.
-            now_ns = ctx.clock.wall_ns()
-            due = now_ns - route_sent_ns >= ROUTE_PERIOD_S * NS_PER_S
-            if planner.rule == "pvonav" and (planner.route is not published_route or due):
-                published_route = planner.route
-                route_sent_ns = now_ns
-                ctx.publish(routes, encode(route_message(planner, seq=route_seq, clock=ctx.clock)))
-                route_seq += 1
+                except CodecError as error:
+                    ctx.counters.reject(sample.key, error)
+                    message = None
+            if message is not None:
+                ctx.counters.count_in()
+                last_grid_seq = message.seq
+                proposal = propose(planner, message, seq=seq, clock=ctx.clock)
+                ctx.publish(proposals, encode(proposal))
+                seq += 1
+                position_m = message.robot_position_m
+                grid_ns = ctx.clock.now_ns()
+                decided_for_goal = True
+                # On every change (an empty route when there is none), and again every
+                # ROUTE_PERIOD_S for those who join later.
+                now_ns = ctx.clock.wall_ns()
+                due = now_ns - route_sent_ns >= ROUTE_PERIOD_S * NS_PER_S
+                if planner.rule == "pvonav" and (planner.route is not published_route or due):
+                    published_route = planner.route
+                    route_sent_ns = now_ns
+                    route = route_message(planner, seq=route_seq, clock=ctx.clock)
+                    ctx.publish(routes, encode(route))
+                    route_seq += 1
+            fresh = grid_ns is not None and ctx.clock.now_ns() - grid_ns <= max_age_ns
+            if fresh and not decided_for_goal:
+                continue  # a new goal while grids come: its status after the next decision
+            status = _report(
+                reporter,
+                planner,
+                robot_position_m=position_m if fresh else None,
+                tolerance_m=scenario.goal.tolerance_m,
+                goal_seq=goal_seq,
+            )
+            if status is not None:
+                ctx.publish(statuses, encode(status))
+
+
+def _report(
+    reporter: NavReporter,
+    planner: Planner,
+    *,
+    robot_position_m: tuple[float, float] | None,
+    tolerance_m: float,
+    goal_seq: int,
+) -> NavStatus | None:
+    """The status after a decision (or without a fresh grid), when it is due."""
+    previous = reporter.latest
+    same_goal = previous if previous is not None and previous.goal_seq == goal_seq else None
+    state, reason = nav_state(
+        robot_position_m=robot_position_m,
+        goal_m=planner.goal_m,
+        tolerance_m=tolerance_m,
+        route_found=planner.rule != "pvonav" or planner.route is not None,
+        stalled=planner.progress.stalled,
+        was_arrived=same_goal is not None and same_goal.state == "arrived",
+    )
+    status = reporter.update(
+        state=state,
+        reason=reason,
+        goal_m=planner.goal_m,
+        goal_seq=goal_seq,
+        remaining_m=_remaining_m(planner, robot_position_m),
+    )
+    if status is not None and (same_goal is None or same_goal.state != state):
+        logger.info("navigation %s: %s", state, reason)
+    return status
 
 
 def main(argv: Sequence[str] | None = None) -> int:

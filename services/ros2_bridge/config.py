@@ -22,6 +22,7 @@ from typing import Final, Literal
 from services.ros2_bridge.ros_codec import (
     LASER_SCAN,
     ODOMETRY,
+    POSE_STAMPED,
     ROS_DISTROS,
     TWIST,
     TYPE_HASH_NOT_SUPPORTED,
@@ -59,6 +60,8 @@ class BridgeConfig:
     domain_id: ROS domain id (rmw_zenoh keys start with it), 0..232.
     namespace: the robot's ROS namespace (``""`` or e.g. ``robot1``).
     scan_topic, odom_topic, cmd_vel_topic: topic names relative to ``namespace``.
+    goal_topic: the ``geometry_msgs/msg/PoseStamped`` goals come on (RViz's "2D
+        Goal Pose" publishes ``/goal_pose``), relative to ``namespace`` too.
     ros_distro: message definitions and type hashes of this distribution.
     type_hash_mode: ``rihs01`` (Iron and later) or ``not_supported`` (Humble).
     odom_frame_id: an Odometry whose ``header.frame_id`` differs is refused
@@ -78,6 +81,7 @@ class BridgeConfig:
     scan_topic: str = "scan"
     odom_topic: str = "odom"
     cmd_vel_topic: str = "cmd_vel"
+    goal_topic: str = "goal_pose"
     ros_distro: str = "jazzy"
     type_hash_mode: str = "rihs01"
     odom_frame_id: str = "odom"
@@ -95,7 +99,7 @@ class BridgeConfig:
         if not isinstance(self.domain_id, int) or not 0 <= self.domain_id <= _MAX_DOMAIN_ID:
             raise ValueError(f"domain_id must be an integer in [0, 232], got {self.domain_id!r}")
         _check_name("namespace", self.namespace, empty_ok=True)
-        for field in ("scan_topic", "odom_topic", "cmd_vel_topic"):
+        for field in ("scan_topic", "odom_topic", "cmd_vel_topic", "goal_topic"):
             _check_name(field, getattr(self, field), empty_ok=False)
         if self.ros_distro not in ROS_DISTROS:
             raise ValueError(
@@ -119,18 +123,20 @@ class RosKeys:
     """The ROS-side key expressions of one configuration.
 
     Attributes:
-        scan, odometry: what the bridge subscribes to (``*`` in the hash chunk
-            for rmw_zenoh, so a wrong hash is heard and refused).
+        scan, odometry, goal: what the bridge subscribes to (``*`` in the hash
+            chunk for rmw_zenoh, so a wrong hash is heard and refused).
         cmd_vel: the concrete key the Twist goes out on.
-        scan_hash, odometry_hash: the type hash an rmw_zenoh key must carry
-            (``None`` for ros2dds: its keys carry none).
+        scan_hash, odometry_hash, goal_hash: the type hash an rmw_zenoh key must
+            carry (``None`` for ros2dds: its keys carry none).
     """
 
     scan: str
     odometry: str
     cmd_vel: str
+    goal: str
     scan_hash: str | None
     odometry_hash: str | None
+    goal_hash: str | None
 
 
 def _topic(config: BridgeConfig, topic: str) -> str:
@@ -143,9 +149,16 @@ def ros_keys(config: BridgeConfig) -> RosKeys:
     scan = _topic(config, config.scan_topic)
     odometry = _topic(config, config.odom_topic)
     cmd_vel = _topic(config, config.cmd_vel_topic)
+    goal = _topic(config, config.goal_topic)
     if config.key_convention == "ros2dds":
         return RosKeys(
-            scan=scan, odometry=odometry, cmd_vel=cmd_vel, scan_hash=None, odometry_hash=None
+            scan=scan,
+            odometry=odometry,
+            cmd_vel=cmd_vel,
+            goal=goal,
+            scan_hash=None,
+            odometry_hash=None,
+            goal_hash=None,
         )
     codec = RosCodec(config.ros_distro)
 
@@ -161,6 +174,8 @@ def ros_keys(config: BridgeConfig) -> RosKeys:
         scan=key(scan, LASER_SCAN, "*"),
         odometry=key(odometry, ODOMETRY, "*"),
         cmd_vel=key(cmd_vel, TWIST, hash_of(TWIST)),
+        goal=key(goal, POSE_STAMPED, "*"),
         scan_hash=hash_of(LASER_SCAN),
         odometry_hash=hash_of(ODOMETRY),
+        goal_hash=hash_of(POSE_STAMPED),
     )

@@ -1,5 +1,5 @@
 """The ROS 2 bridge as a service: a ROS 2 robot's scan and odometry in, its velocity commands out,
-all in CDR over Zenoh (rmw_zenoh's keys, or zenoh-bridge-ros2dds's).
+and goals from ROS tools in, all in CDR over Zenoh (rmw_zenoh's keys, or zenoh-bridge-ros2dds's).
 
 In: each CDR ``LaserScan`` is numbered ``seq`` = 0, 1, 2, ... in arrival
 order; when it arrives, the latest CDR ``Odometry`` is published on the
@@ -9,7 +9,12 @@ odometry is older than ``max_odometry_lag_s``, is not forwarded (a fault is
 counted). Out: the supervisor's signed ``cmd_vel`` (refused unless correctly
 signed, fresh and in order) is rotated from the odometry frame into the
 body frame by the latest odometry yaw and sent as a CDR
-``geometry_msgs/msg/Twist``. Anything malformed is refused and counted.
+``geometry_msgs/msg/Twist``. Goals: a CDR ``geometry_msgs/msg/PoseStamped``
+on ``goal_topic`` (RViz's "2D Goal Pose", ``/goal_pose``) in the ``map`` or
+``odom`` frame is published on the stack's ``nav/goal``, numbered as ``pvonav
+goal`` numbers its goals, by the wall clock in ns (and above the last), so
+the planner follows whichever was sent last. Anything malformed is refused
+and counted.
 """
 
 from __future__ import annotations
@@ -42,7 +47,7 @@ def _hash_chunk(key: str) -> str:
 
 
 class Bridge:
-    """The bridge's state and its three callbacks (they run on Zenoh's threads)."""
+    """The bridge's state and its four callbacks (they run on Zenoh's threads)."""
 
     def __init__(
         self,
@@ -53,6 +58,7 @@ class Bridge:
         scan_out: Publisher,
         odometry_out: Publisher,
         twist_out: Publisher,
+        goal_out: Publisher | None = None,
     ) -> None:
         self._ctx = ctx
         self._config = config
@@ -62,6 +68,8 @@ class Bridge:
         self._scan_out = scan_out
         self._odometry_out = odometry_out
         self._twist_out = twist_out
+        self._goal_out = goal_out
+        self._last_goal_seq = -1
         self._lock = threading.Lock()
         self._odometry: Odometry | None = None
         self._next_scan_seq = 0
@@ -128,6 +136,22 @@ class Bridge:
             self._ctx.publish(self._odometry_out, encode(paired))
             self._ctx.publish(self._scan_out, encode(scan))
 
+    def on_goal(self, sample: Sample) -> None:
+        with self._lock:
+            seq = max(self._ctx.clock.wall_ns(), self._last_goal_seq + 1)
+            try:
+                self._check_hash(sample.key, self._keys.goal_hash, what="PoseStamped")
+                goal = self._codec.decode_goal(sample.payload, seq=seq, source=SERVICE)
+            except CodecError as error:
+                self._ctx.counters.reject(sample.key, error)
+                return
+            self._last_goal_seq = seq
+        self._ctx.counters.count_in()
+        x, y = goal.position_m
+        logger.info("goal from ROS: (%.2f, %.2f) m in %s, seq %d", x, y, goal.frame_id, seq)
+        if self._goal_out is not None:
+            self._ctx.publish(self._goal_out, encode(goal))
+
     def on_command(self, sample: Sample) -> None:
         try:
             twist = decode(Twist, self._signer.verify(sample.payload))
@@ -164,16 +188,18 @@ def bridge(ctx: ServiceContext, *, config: BridgeConfig, key: bytes) -> None:
     """The bridge's loop: declare everything, say ready, serve until stopped."""
     keys = ros_keys(config)
     logger.info(
-        "%s keys: scan %s, odometry %s, cmd_vel %s",
+        "%s keys: scan %s, odometry %s, cmd_vel %s, goal %s",
         config.key_convention,
         keys.scan,
         keys.odometry,
         keys.cmd_vel,
+        keys.goal,
     )
     with (
         ctx.bus.publisher(ctx.keys.scan) as scan_out,
         ctx.bus.publisher(ctx.keys.odometry) as odometry_out,
         ctx.bus.publisher(keys.cmd_vel) as twist_out,
+        ctx.bus.publisher(ctx.keys.goal) as goal_out,
     ):
         state = Bridge(
             ctx,
@@ -182,10 +208,12 @@ def bridge(ctx: ServiceContext, *, config: BridgeConfig, key: bytes) -> None:
             scan_out=scan_out,
             odometry_out=odometry_out,
             twist_out=twist_out,
+            goal_out=goal_out,
         )
         with (
             ctx.bus.subscribe(keys.odometry, state.on_odometry),
             ctx.bus.subscribe(keys.scan, state.on_scan),
+            ctx.bus.subscribe(keys.goal, state.on_goal),
             ctx.bus.subscribe(ctx.keys.cmd_vel, state.on_command),
         ):
             ctx.ready()

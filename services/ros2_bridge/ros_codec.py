@@ -16,6 +16,11 @@ Mappings (ROS -> stack):
 * ``nav_msgs/msg/Odometry`` -> :class:`shared.messages.Odometry`, field for
   field (pose in ``header.frame_id``, twist in ``child_frame_id``).
 * the stack's velocity ``(vx, vy)`` and yaw rate -> ``geometry_msgs/msg/Twist``.
+* ``geometry_msgs/msg/PoseStamped`` (RViz's "2D Goal Pose" on ``/goal_pose``)
+  -> :class:`shared.messages.Goal`: ``header.frame_id`` must be ``map`` or
+  ``odom`` (one frame in pvonav, which has no localisation); the position's
+  ``x, y``; the yaw of the orientation (an all-zero quaternion: any heading;
+  any other must be a unit one).
 """
 
 from __future__ import annotations
@@ -32,12 +37,20 @@ from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
-from shared.messages import CodecError, LaserScan, Odometry
+from shared.messages import (
+    GOAL_FRAMES,
+    CodecError,
+    Goal,
+    LaserScan,
+    Odometry,
+    yaw_from_quaternion,
+)
 
 __all__ = [
     "LASER_SCAN",
     "MAX_CDR_BYTES",
     "ODOMETRY",
+    "POSE_STAMPED",
     "ROS_DISTROS",
     "TWIST",
     "TYPE_HASH_NOT_SUPPORTED",
@@ -51,6 +64,7 @@ __all__ = [
 LASER_SCAN: Final = "sensor_msgs/msg/LaserScan"
 ODOMETRY: Final = "nav_msgs/msg/Odometry"
 TWIST: Final = "geometry_msgs/msg/Twist"
+POSE_STAMPED: Final = "geometry_msgs/msg/PoseStamped"
 
 # 8192 float32 ranges and intensities plus header: well under 128 KiB.
 MAX_CDR_BYTES: Final = 128 * 1024
@@ -67,6 +81,8 @@ ROS_DISTROS: Final[dict[str, Stores]] = {
 TYPE_HASH_NOT_SUPPORTED: Final = "TypeHashNotSupported"
 
 _NS_PER_S: Final = 1_000_000_000
+# As the stack's Odometry: a unit quaternion to within this.
+_QUATERNION_NORM_TOLERANCE: Final = 1e-3
 
 # Everything rosbags' deserialiser or our field checks raise on bad bytes.
 _DECODE_ERRORS: Final = (
@@ -124,7 +140,7 @@ def _triple(v: Any) -> tuple[float, float, float]:
 
 @dataclass(frozen=True, slots=True)
 class RosCodec:
-    """The three message types of one ROS 2 distribution.
+    """The four message types of one ROS 2 distribution.
 
     Attributes:
         distro: key of :data:`ROS_DISTROS`.
@@ -204,6 +220,41 @@ class RosCodec:
             raise
         except _DECODE_ERRORS as error:
             raise RosCodecError(f"{ODOMETRY}: {error}") from error
+
+    def decode_goal(self, payload: bytes, *, seq: int, source: str) -> Goal:
+        """A CDR ``geometry_msgs/msg/PoseStamped`` as the stack's goal numbered ``seq``."""
+        ros = self._deserialize(payload, POSE_STAMPED)
+        try:
+            frame = str(ros.header.frame_id)
+            if frame not in GOAL_FRAMES:
+                raise RosCodecError(
+                    f"{POSE_STAMPED}.header.frame_id: {frame!r}, expected one of "
+                    f"{', '.join(GOAL_FRAMES)} (pvonav has no other fixed frame)"
+                )
+            q = ros.pose.orientation
+            q_xyzw = (float(q.x), float(q.y), float(q.z), float(q.w))
+            yaw_rad = None
+            if any(c != 0.0 for c in q_xyzw):
+                norm = math.sqrt(sum(c * c for c in q_xyzw))
+                if not abs(norm - 1.0) <= _QUATERNION_NORM_TOLERANCE:
+                    raise RosCodecError(
+                        f"{POSE_STAMPED}.pose.orientation: norm {norm:.6f}, expected a unit "
+                        "quaternion (or all zero: any heading)"
+                    )
+                yaw_rad = yaw_from_quaternion(q_xyzw)
+            position = ros.pose.position
+            return Goal(
+                seq=seq,
+                stamp_ns=_stamp_ns(ros.header, what=POSE_STAMPED),
+                frame_id=frame,
+                position_m=(float(position.x), float(position.y)),
+                yaw_rad=yaw_rad,
+                source=source,
+            )
+        except RosCodecError:
+            raise
+        except _DECODE_ERRORS as error:
+            raise RosCodecError(f"{POSE_STAMPED}: {error}") from error
 
     def encode_twist(
         self,

@@ -36,6 +36,7 @@ from shared.clock import NS_PER_S, Pacer
 from shared.config import load_config_file
 from shared.messages import (
     CodecError,
+    Goal,
     GridMsg,
     GroundTruth,
     LaserScan,
@@ -48,7 +49,7 @@ from shared.messages import (
 from shared.scenario import Scenario, load_scenario, with_overrides
 from shared.service import ServiceContext, common_parser, run_service
 
-__all__ = ["CommandInbox", "main", "scan_message"]
+__all__ = ["CommandInbox", "GoalInbox", "apply_command", "main", "scan_message"]
 
 logger = logging.getLogger(__name__)
 
@@ -57,10 +58,72 @@ SERVICE = "sensor_sim"
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ReceivedCommand:
-    velocity_mps: tuple[float, float]
+    """A checked command: ``linear_mps`` ``(x, y)`` and ``angular_radps`` in ``frame_id``."""
+
+    frame_id: str
+    linear_mps: tuple[float, float]
+    angular_radps: float
     scan_seq: int
     braking: bool
     received_ns: int
+
+    @property
+    def velocity_mps(self) -> tuple[float, float]:
+        """The linear part (what the log and the tests look at)."""
+        return self.linear_mps
+
+
+COMMAND_FRAMES = ("odom", "base_link")
+
+
+def apply_command(world: World, command: ReceivedCommand) -> None:
+    """Drive the simulated robot as a real base would take the command.
+
+    A differential-drive base takes ``linear.x`` and ``angular.z`` of a body-frame
+    (``base_link``) command and drops ``linear.y``; an odometry-frame command
+    is rotated into the body first. A holonomic base takes ``(x, y)``, rotated
+    into the odometry frame by its yaw (0) when it is a body-frame one.
+    """
+    x, y = command.linear_mps
+    yaw = world.robot_yaw_rad
+    c, s = math.cos(yaw), math.sin(yaw)
+    if command.frame_id == "base_link":
+        if world.scenario.robot.diff_drive is not None:
+            world.apply_unicycle_command(x, command.angular_radps)
+        else:
+            world.apply_command((c * x - s * y, s * x + c * y))
+    else:
+        world.apply_command((x, y))
+
+
+class GoalInbox:
+    """Goals on ``nav/goal`` (Zenoh's thread): the simulator scores the run against the
+    newest, as the planner follows it."""
+
+    def __init__(self, ctx: ServiceContext) -> None:
+        self._ctx = ctx
+        self._lock = threading.Lock()
+        self._latest: Goal | None = None
+        self._taken_seq: int | None = None
+
+    def offer(self, sample: Sample) -> None:
+        try:
+            goal = decode(Goal, sample.payload)
+        except CodecError as error:
+            self._ctx.counters.reject(sample.key, error)
+            return
+        with self._lock:
+            if self._latest is None or goal.seq > self._latest.seq:
+                self._latest = goal
+
+    def take_new(self) -> Goal | None:
+        """The newest goal if it has not been taken yet."""
+        with self._lock:
+            goal = self._latest
+            if goal is None or goal.seq == self._taken_seq:
+                return None
+            self._taken_seq = goal.seq
+            return goal
 
 
 class CommandInbox:
@@ -88,13 +151,19 @@ class CommandInbox:
                 raise CodecError(f"Twist.stamp_ns: {age_ns / 1e6:.0f} ms old, stale command")
             if self._last_seq is not None and twist.seq <= self._last_seq:
                 raise CodecError(f"Twist.seq: {twist.seq} not after {self._last_seq}")
+            if twist.frame_id not in COMMAND_FRAMES:
+                raise CodecError(
+                    f"Twist.frame_id: {twist.frame_id!r}, the robot takes {COMMAND_FRAMES}"
+                )
             vx, vy = twist.linear_mps[0], twist.linear_mps[1]
         except (AuthError, CodecError) as error:
             self._ctx.counters.reject(key, error)
             return
         self._ctx.counters.count_in()
         command = ReceivedCommand(
-            velocity_mps=(vx, vy),
+            frame_id=twist.frame_id,
+            linear_mps=(vx, vy),
+            angular_radps=twist.angular_radps[2],
             scan_seq=twist.scan_seq,
             braking=twist.braking,
             received_ns=self._ctx.clock.now_ns(),
@@ -159,15 +228,18 @@ def scan_message(scan: Scan, *, seq: int, stamp_ns: int, scan_time_s: float) -> 
 def _odometry(world: World, *, seq: int, stamp_ns: int) -> Odometry:
     x, y = (float(v) for v in world.robot_position_m)
     vx, vy = (float(v) for v in world.robot_velocity_mps)
+    yaw = world.robot_yaw_rad
+    # The twist in the body frame, as ROS has it (a holonomic robot's yaw is 0).
+    c, s = math.cos(yaw), math.sin(yaw)
     return Odometry(
         seq=seq,
         stamp_ns=stamp_ns,
         frame_id="odom",
         child_frame_id="base_link",
         position_m=(x, y, 0.0),
-        orientation_xyzw=quaternion_from_yaw(0.0),
-        linear_mps=(vx, vy, 0.0),  # yaw is 0: the body frame is the odometry frame
-        angular_radps=(0.0, 0.0, 0.0),
+        orientation_xyzw=quaternion_from_yaw(yaw),
+        linear_mps=(c * vx + s * vy, -s * vx + c * vy, 0.0),
+        angular_radps=(0.0, 0.0, world.robot_angular_radps),
     )
 
 
@@ -224,7 +296,7 @@ def _publish_step(pubs: _Publishers, world: World, scenario: Scenario, *, done: 
     scan = world.scan()
     message = scan_message(scan, seq=step, stamp_ns=stamp_ns, scan_time_s=scenario.planner.step_s)
     ctx.publish(pubs.scan, encode(message))
-    if pubs.grid is not None and not done:
+    if pubs.grid is not None:  # the last step too: the planner sees the robot arrive
         position = (float(world.robot_position_m[0]), float(world.robot_position_m[1]))
         velocity = (float(world.robot_velocity_mps[0]), float(world.robot_velocity_mps[1]))
         grid = oracle_grid(
@@ -240,8 +312,9 @@ def _publish_step(pubs: _Publishers, world: World, scenario: Scenario, *, done: 
             seq=step,
             stamp_ns=ctx.clock.wall_ns(),
             robot_position_m=position,
-            robot_yaw_rad=0.0,
+            robot_yaw_rad=world.robot_yaw_rad,
             robot_velocity_mps=velocity,
+            robot_angular_radps=world.robot_angular_radps,
             scan_seq=step,
             scan_stamp_ns=stamp_ns,
         )
@@ -279,6 +352,7 @@ def simulate(
     world = World(scenario, seed=scenario.seed)
     oracle = scenario.input in ("perfect", "gaussian")
     inbox = CommandInbox(ctx, signer=CommandSigner(key), max_age_s=config.max_command_age_s)
+    goals = GoalInbox(ctx)
     step_s = scenario.planner.step_s
     required = list(config.required_services)
     if not oracle and "bof_estimator" not in required:
@@ -294,6 +368,7 @@ def simulate(
             ctx.keys.grid, block_when_congested=config.clock == "lockstep"
         ) as grid_pub,
         ctx.bus.subscribe(ctx.keys.cmd_vel, inbox.offer),
+        ctx.bus.subscribe(ctx.keys.goal, goals.offer),
         ctx.bus.watch_liveliness(
             ctx.keys.liveliness("supervisor"), inbox.on_supervisor, history=False
         ),
@@ -318,6 +393,10 @@ def simulate(
         pacer = Pacer(step_s * config.realtime_factor, clock=ctx.clock)
         deadman = False
         while not ctx.stop.is_set():
+            goal = goals.take_new()
+            if goal is not None:
+                world.set_goal(goal.position_m)
+                logger.info("goal (%.2f, %.2f) from %s", *goal.position_m, goal.source)
             done = world.reached_goal() or world.step_index >= scenario.max_steps
             _publish_step(pubs, world, scenario, done=done)
             if done:
@@ -347,7 +426,7 @@ def simulate(
                 if deadman:
                     logger.info("commands back at step %d", world.step_index)
                 deadman = False
-                world.apply_command(command.velocity_mps)
+                apply_command(world, command)
             world.advance()
         ctx.stop.wait()
 
