@@ -18,10 +18,15 @@ import sys
 import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from shared.logs import init_logging
 from shared.scenario import Scenario, ScenarioError, load_scenario, with_overrides
 from shared.static_map import MapError, StaticMap, load_map_server
+
+if TYPE_CHECKING:
+    from services.launcher.stack import StackOptions
+    from services.launcher.stack_file import HostSpec, StackFile
 
 __all__ = ["main"]
 
@@ -31,12 +36,14 @@ EXIT_BAD_INPUT = 2
 EXIT_BROKEN_PIPE = 128 + 13  # 128 + SIGPIPE, what a shell reports for `yes | head -1`
 
 
-def _add_scenario_arguments(p: argparse.ArgumentParser) -> None:
-    """``--scenario`` and its overrides, the same for ``run`` and ``up``."""
+def _add_scenario_arguments(p: argparse.ArgumentParser, *, scenario_required: bool = True) -> None:
+    """``--scenario`` and its overrides, the same for ``run`` and ``up`` (where a stack file
+    may name the scenario instead)."""
     p.add_argument(
         "--scenario",
-        required=True,
-        help="a shipped scenario name (occlusion, crossroad) or a path to a TOML file",
+        required=scenario_required,
+        help="a shipped scenario name (occlusion, crossroad) or a path to a TOML file"
+        + ("" if scenario_required else " (default: the stack file's scenario)"),
     )
     p.add_argument(
         "--input",
@@ -212,31 +219,55 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     )
 
 
+UP_DEFAULT_PORT = 7447  # where pvonav list, echo, hz, estop and view connect by default
+UP_DEFAULT_TIMEOUT_S = 300.0  # a run with the simulator; without it, none
+
+
 def _add_up(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "up",
-        help="run the whole stack, each service its own process, over Zenoh on loopback",
+        help="run the stack, each service its own process, over Zenoh (on one host or several)",
         description=(
             "Starts a Zenoh router session on 127.0.0.1 (multicast scouting off) and the "
             "services as processes (sensor_sim, bof_estimator in sensor mode, pvo_planner, "
             "supervisor), waits until all are alive, runs to the goal or the step limit, prints "
-            "the same summary as `pvonav run` plus per-service counters, and stops everything."
+            "the same summary as `pvonav run` plus per-service counters, and stops everything. "
+            "--stack FILE says which services run on which host, with which configuration and "
+            "parameters, over which endpoints; --only runs one host's part of it. Without the "
+            "simulator (--without sensor_sim, a real robot, or a part without it) there is no "
+            "ground truth: it runs until Ctrl-C or SIGTERM, then prints what it can (run time, "
+            "the services' and the supervisor's counters) and exits 0."
         ),
     )
-    _add_scenario_arguments(p)
+    _add_scenario_arguments(p, scenario_required=False)
+    p.add_argument(
+        "--stack",
+        metavar="FILE",
+        help="a stack file (TOML): the services, their hosts, config files and parameters, "
+        "the Zenoh endpoints; a path, or a shipped stack's name (local, robot_and_laptop, "
+        "ros2_robot_and_laptop in deploy/stacks/; default: local, every service here)",
+    )
+    p.add_argument(
+        "--only",
+        action="append",
+        metavar="NAMES",
+        help="run only one host's part of the stack: a host of the stack file, or "
+        "comma-separated services on one host (planner, estimator, supervisor, sensor_sim, "
+        "ros2_bridge, or the full names pvo_planner, bof_estimator); repeatable",
+    )
     p.add_argument(
         "--clock",
         choices=("lockstep", "realtime"),
-        default="lockstep",
         help="lockstep: deterministic, the world waits for each command; realtime: the "
-        "world steps in wall time (default lockstep)",
+        "world steps in wall time (default: the stack file's, else lockstep)",
     )
     p.add_argument(
         "--without",
         action="append",
         default=[],
         choices=("sensor_sim",),
-        help="do not start this service (real sensor publishers replace the simulator)",
+        help="do not start this service (real sensor publishers replace the simulator; "
+        "then it runs until Ctrl-C or SIGTERM)",
     )
     p.add_argument(
         "--with",
@@ -246,50 +277,276 @@ def _add_up(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         choices=("ros2_bridge",),
         help="also start this service (ros2_bridge: a ROS 2 robot over Zenoh; see README)",
     )
-    p.add_argument("--robot", default="r0", help="robot name in the keys (default r0)")
-    p.add_argument("--prefix", default="pvonav", help="key prefix (default pvonav)")
+    p.add_argument("--robot", help="robot name in the keys (default: the stack file's, r0)")
+    p.add_argument("--prefix", help="key prefix (default: the stack file's, pvonav)")
     p.add_argument("--out", type=Path, help="directory for logs, trajectory.json and run.png")
     p.add_argument(
         "--port",
         type=int,
-        default=7447,
-        help="the launcher's router listens on tcp/127.0.0.1:PORT (default 7447, where "
-        "pvonav list/echo/hz/estop/view connect by default; 0: any free port)",
+        help=f"the launcher's router listens on tcp/127.0.0.1:PORT for this machine's services "
+        f"and tools (default: the stack host's port, else {UP_DEFAULT_PORT}, where pvonav "
+        "list/echo/hz/estop/view connect by default; 0: any free port)",
     )
-    p.add_argument("--timeout-s", type=float, default=300.0, help="give up after this long")
+    p.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="where the router also listens, for the other hosts' parts "
+        "(e.g. tcp/0.0.0.0:7447; repeatable; replaces the stack host's listen). Beyond "
+        "loopback there is no authentication: anyone on that network can reach the stack",
+    )
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="join the router at ENDPOINT (another host's pvonav up, or a robot's rmw_zenohd) "
+        "instead of listening for other hosts (repeatable; replaces the stack host's connect, "
+        "and its listen unless --listen is given)",
+    )
+    p.add_argument(
+        "--command-key-file",
+        type=Path,
+        metavar="PATH",
+        help="sign and check commands with this key (hex, at least 16 bytes; shared/auth.py) "
+        "instead of a fresh one per run, so the robot's side keeps it across runs; the same "
+        "file on every host when the supervisor and the robot's side run on different hosts "
+        "(default: the stack file's command_key_file, else a fresh key in the logs folder)",
+    )
+    p.add_argument(
+        "--timeout-s",
+        type=float,
+        help=f"stop after this long (default: {UP_DEFAULT_TIMEOUT_S:.0f} s where this part runs "
+        "the simulator; without it, no limit: until Ctrl-C or SIGTERM)",
+    )
     p.add_argument("--threads", type=int, default=1, help="torch threads per service")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
 
 
-def _cmd_up(args: argparse.Namespace) -> int:
-    from services.launcher.report import write_report
-    from services.launcher.stack import StackOptions, port_in_use, run_stack
+class _UpRefused(Exception):
+    """An argument of ``pvonav up`` refused before anything starts: one line, exit status 2."""
 
-    scenario = _scenario_from(args)
-    if args.port and port_in_use(args.port):
-        print(f"pvonav up: port {args.port} is in use (use --port)", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    run_dir = args.out if args.out is not None else Path(tempfile.mkdtemp(prefix="pvonav-up-"))
+
+def _up_names(values: Sequence[str]) -> list[str]:
+    """``--only a,b --only c``: the names, in order."""
+    return [name.strip() for value in values for name in value.split(",") if name.strip()]
+
+
+def _up_part(args: argparse.Namespace, stack: StackFile) -> tuple[HostSpec, frozenset[str] | None]:
+    """The host whose part this launcher runs, and the services of it (None: all of the file)."""
+    if args.only:
+        names = _up_names(args.only)
+        if not names:
+            raise _UpRefused("--only: give a host or services, e.g. --only planner,estimator")
+        try:
+            host, services = stack.select(names)
+        except ValueError as error:
+            raise _UpRefused(f"--only: {error}") from None
+        return host, frozenset(services) | frozenset(args.with_services)
+    if len(stack.hosts) > 1:
+        parts = "; ".join(
+            f"{h.name}: {', '.join(stack.services_on(h.name)) or 'the router only'}"
+            for h in stack.hosts
+        )
+        raise _UpRefused(
+            f"{stack.source} spans {len(stack.hosts)} hosts ({parts}): run each host's part "
+            "there with --only HOST"
+        )
+    return stack.hosts[0], None
+
+
+def _up_key_file(args: argparse.Namespace, stack: StackFile) -> Path | None:
+    """The command key file given (checked), or None for a fresh key per run."""
+    from shared.auth import load_key
+
+    path: Path | None = args.command_key_file
+    given = "--command-key-file"
+    if path is None and stack.command_key_file is not None:
+        path, given = stack.command_key_file, f"command_key_file of {stack.source}"
+    if path is None:
+        return None
+    try:
+        load_key(path)
+    except ValueError as error:
+        raise _UpRefused(f"{given} refused: {error}") from None
+    return path.resolve()
+
+
+def _up_check_key_shared(
+    stack: StackFile, services: Sequence[str], *, host: HostSpec, key_file: Path | None
+) -> None:
+    """A supervisor and a robot side on different hosts need one key file, given on both."""
+    from services.launcher.stack import COMMAND_KEY_USERS
+
+    where = {
+        s: stack.host_of(s) if s in stack.service_names else host.name
+        for s in services
+        if s in COMMAND_KEY_USERS
+    }
+    if key_file is None and len(set(where.values())) > 1:
+        spread = ", ".join(f"{s} on {h}" for s, h in where.items())
+        raise _UpRefused(
+            f"{spread} share the command key: give the same --command-key-file on each host "
+            f"(or command_key_file in {stack.source})"
+        )
+
+
+def _up_endpoints(
+    args: argparse.Namespace, host: HostSpec
+) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """Where this part's router listens for other hosts, and which routers it joins."""
+    from services.launcher.stack_file import endpoint_problem
+
+    for flag, values in (("--listen", args.listen), ("--connect", args.connect)):
+        for endpoint in values:
+            problem = endpoint_problem(endpoint)
+            if problem is not None:
+                raise _UpRefused(f"{flag} {endpoint!r}: {problem}")
+    connect = tuple(args.connect) or host.connect
+    listen = host.listen if not args.connect else ()  # --connect alone: joining, not listening
+    return tuple(args.listen) or listen, connect
+
+
+def _up_options(args: argparse.Namespace, stack: StackFile) -> tuple[StackOptions, float | None]:
+    """What ``pvonav up`` runs, from the stack file and the flags (flags win), and its timeout.
+
+    Raises:
+        _UpRefused: an argument is wrong (one line).
+        ScenarioError, MapError: the scenario or the map is refused.
+    """
+    from services.launcher.stack import StackOptions
+    from shared.keys import Keys
+
+    host, only = _up_part(args, stack)
+    bridge = "ros2_bridge" in args.with_services and "ros2_bridge" not in stack.service_names
+    if bridge and len(stack.hosts) > 1:
+        raise _UpRefused(
+            f"--with ros2_bridge: {stack.source} spans hosts; name the bridge's host there "
+            "([services.ros2_bridge] host = ...)"
+        )
+    key_file = _up_key_file(args, stack)
+    listen, connect = _up_endpoints(args, host)
+    port = args.port if args.port is not None else host.port
+    port = UP_DEFAULT_PORT if port is None else port
+    if not 0 <= port <= 65535:
+        raise _UpRefused(f"--port {port}: must be in [0, 65535] (0: any free port)")
+    if args.timeout_s is not None and not args.timeout_s > 0:
+        raise _UpRefused(f"--timeout-s {args.timeout_s}: must be > 0")
+    robot = args.robot if args.robot is not None else stack.robot
+    prefix = args.prefix if args.prefix is not None else stack.prefix
+    try:
+        Keys(prefix=prefix, robot=robot)
+    except ValueError as error:
+        raise _UpRefused(f"--robot/--prefix: {error}") from None
+    scenario_arg = args.scenario if args.scenario is not None else stack.scenario
+    if scenario_arg is None:
+        raise _UpRefused(
+            f"give --scenario (a shipped name such as crossroad, or a TOML file), or "
+            f"scenario = ... in {stack.source}"
+        )
+    scenario = with_overrides(
+        load_scenario(scenario_arg),
+        input=args.input if args.input is not None else stack.input,
+        sensor_range_m=args.sensor_range_m,
+        seed=args.seed,
+    )
     options = StackOptions(
         scenario=scenario,
-        scenario_arg=args.scenario,
-        clock=args.clock,
+        scenario_arg=scenario_arg,
+        clock=args.clock or stack.clock or "lockstep",
         without=frozenset(args.without),
         with_services=frozenset(args.with_services),
-        prefix=args.prefix,
-        robot=args.robot,
+        prefix=prefix,
+        robot=robot,
         threads=args.threads,
-        run_dir=run_dir,
-        port=args.port or None,
+        port=port or None,
         map_path=_checked_map_path(args),
+        stack_services=stack.service_names,
+        only=only,
+        host=host.name,
+        listen=listen,
+        connect=connect,
+        key_file=key_file,
+        configs={s.name: s.config for s in stack.services},
+        parameters={s.name: s.parameters for s in stack.services if s.parameters},
     )
+    _up_check_key_shared(stack, options.all_services, host=host, key_file=key_file)
+    if args.timeout_s is not None:
+        timeout_s: float | None = args.timeout_s
+    else:
+        timeout_s = UP_DEFAULT_TIMEOUT_S if options.has_simulator else None
+    return options, timeout_s
+
+
+def _up_check_listen(options: StackOptions) -> None:
+    """Refuse, before anything starts, a port in use or an address not on this machine."""
+    from services.launcher.stack import listen_problem, port_in_use, router_endpoints
+
+    if options.port is None:
+        listen: tuple[str, ...] = options.listen  # the loopback one: a free port, found later
+    else:
+        local, listen = router_endpoints(options.port, options.listen)
+        if local in listen and port_in_use(options.port):
+            raise _UpRefused(f"port {options.port} is in use (use --port)")
+        listen = tuple(e for e in listen if e != local)
+    for endpoint in listen:
+        problem = listen_problem(endpoint)
+        if problem is not None:
+            raise _UpRefused(f"cannot listen on {endpoint}: {problem}")
+
+
+def _cmd_up(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from services.launcher.report import write_report
+    from services.launcher.stack import is_loopback, run_stack
+    from services.launcher.stack_file import DEFAULT_STACK, StackFileError, load_stack
+
+    try:
+        stack = load_stack(args.stack if args.stack is not None else DEFAULT_STACK)
+    except StackFileError as error:
+        print(f"pvonav up: stack file refused:\n{error}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        options, timeout_s = _up_options(args, stack)
+        _up_check_listen(options)
+    except _UpRefused as error:
+        print(f"pvonav up: {error}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    run_dir = args.out if args.out is not None else Path(tempfile.mkdtemp(prefix="pvonav-up-"))
+    options = dataclasses.replace(options, run_dir=run_dir)
+    for endpoint in options.listen:
+        if not is_loopback(endpoint):
+            print(
+                f"pvonav up: warning: the router listens on {endpoint}, beyond this machine, "
+                "without authentication: anyone on that network can publish and subscribe on "
+                "the stack's keys (commands stay signed); keep it to a network you control",
+                file=sys.stderr,
+            )
     where = f"tcp/127.0.0.1:{options.port}" if options.port is not None else "a free port"
-    print(
-        f"pvonav up: router on {where}; logs and the command key (for pvonav release "
-        f"--command-key-file) in {run_dir}",
-        file=sys.stderr,
+    others = "".join(
+        [
+            f", listening for other hosts on {', '.join(options.listen)}" if options.listen else "",
+            f", joining {', '.join(options.connect)}" if options.connect else "",
+        ]
     )
-    result, summary = run_stack(options, timeout_s=args.timeout_s, on_ready=_print_ready)
+    if options.key_file is None:
+        files = f"logs and the command key (for pvonav release --command-key-file) in {run_dir}"
+    else:
+        files = f"logs in {run_dir}, command key {options.key_file}"
+    print(f"pvonav up: router on {where}{others}; {files}", file=sys.stderr)
+    if len(stack.hosts) > 1 or options.only is not None:
+        elsewhere = [s for s in options.all_services if s not in options.services]
+        print(
+            f"pvonav up: host {options.host} of {stack.source}: "
+            f"{', '.join(options.services) or 'the router only'}"
+            + (f" (elsewhere: {', '.join(elsewhere)})" if elsewhere else ""),
+            file=sys.stderr,
+        )
+    if not options.has_simulator and timeout_s is None:
+        print("pvonav up: no simulator here: running until Ctrl-C or SIGTERM", file=sys.stderr)
+    result, summary = run_stack(options, timeout_s=timeout_s, on_ready=_print_ready)
     if result.steps:
         brakes = summary.get("supervisor_brakes")
         paths = write_report(

@@ -108,7 +108,9 @@ class RunResult:
 
     def summary(self) -> dict[str, object]:
         """The run's summary as plain JSON-able values (the ``--json`` line)."""
-        positions = np.array([s.robot_position_m for s in self.steps], dtype=np.float64)
+        # [S, 2]; (0, 2) for a run with no step (stopped before its first, or no simulator).
+        points = [s.robot_position_m for s in self.steps]
+        positions = np.array(points, dtype=np.float64).reshape(-1, 2)
         if self.steps:
             last = self.steps[-1]
             final = np.array(last.robot_position_m) + np.array(last.command_mps) * (
@@ -210,7 +212,7 @@ class GridSource:
             range_min_m=scan.range_min_m,
             range_max_m=scan.range_max_m,
             robot_position_m=position,
-            robot_yaw_rad=0.0,
+            robot_yaw_rad=world.robot_yaw_rad,
         )
 
 
@@ -247,17 +249,21 @@ def run_closed_loop(
                 break
             # The planner reads the robot's velocity as odometry reports it, as the
             # distributed planner does, not the velocity it asked for.
-            current = planner.to_cells_per_step(velocity)
             grid = source.grid(world)
             started = time.perf_counter()
-            decision = planner.decide(
-                grid, robot_position_m=position, current_cells_per_step=current, time_s=world.time_s
+            decision = planner.decide_at(
+                grid,
+                robot_position_m=position,
+                robot_yaw_rad=world.robot_yaw_rad,
+                velocity_mps=velocity,
+                angular_radps=world.robot_angular_radps,
+                time_s=world.time_s,
             )
             planner_ms = (time.perf_counter() - started) * 1e3
             progress = planner.progress
             if result.route_length_m is None and planner.route is not None:
                 result.route_length_m = planner.route.length_m
-            command = planner.to_mps(decision.velocity_cells_per_step)
+            order = planner.command(decision)
             p_coll, t_coll_s = applied_diagnostics(decision, step_s=step_s)
             obstacles = tuple(
                 ObstacleRecord(
@@ -268,7 +274,16 @@ def run_closed_loop(
                 for o in world.obstacle_states()
                 if o.moving
             )
-            world.apply_command(command)
+            if order.frame_id == "base_link":
+                world.apply_unicycle_command(order.linear_mps[0], order.angular_radps)
+            else:
+                world.apply_command(order.linear_mps)
+            # What the robot was told, in the odometry frame (a unicycle's along its heading).
+            command = (
+                _along(order.linear_mps[0], world.robot_yaw_rad)
+                if order.frame_id == "base_link"
+                else order.linear_mps
+            )
             world.advance()
             result.steps.append(
                 StepRecord(
@@ -302,6 +317,10 @@ def run_closed_loop(
                 result.end_reason = "goal"
     record_obstacle_tracks(result, world, tail_steps=tail_steps)
     return result
+
+
+def _along(speed_mps: float, yaw_rad: float) -> tuple[float, float]:
+    return (speed_mps * math.cos(yaw_rad), speed_mps * math.sin(yaw_rad))
 
 
 def record_obstacle_tracks(result: RunResult, world: World, *, tail_steps: int) -> None:

@@ -1,17 +1,28 @@
-"""``pvonav up``: the whole stack as processes on this machine, over Zenoh on loopback.
+"""``pvonav up``: the stack (or one host's part of it) as processes, over Zenoh.
 
-The launcher opens a Zenoh session in router mode on ``127.0.0.1:<free
-port>`` (multicast scouting off; no external router), starts each service as
-its own process connecting to it, waits until all are alive, follows the run
-through the simulator's ground truth until it is over, then stops everything
-(SIGTERM, then SIGKILL after a grace period). Every child is started with
-``PR_SET_PDEATHSIG = SIGKILL``, so none is left behind even when the
-launcher itself is killed hard.
+The launcher opens a Zenoh session in router mode on ``127.0.0.1:<port>``
+(multicast scouting off), starts each service as its own process connecting
+to it, waits until all are alive, follows the run through the simulator's
+ground truth until it is over, then stops everything (SIGTERM, then SIGKILL
+after a grace period). Every child is started with ``PR_SET_PDEATHSIG =
+SIGKILL``, so none is left behind even when the launcher itself is killed
+hard.
+
+A stack across hosts (:mod:`services.launcher.stack_file`) runs as one part
+per host, each with its own launcher and router: one router also listens
+where the other hosts reach it (``listen``), the others join it
+(``connect``), and the routers route between them; a part can also join a
+router that is not ours (a robot's ``rmw_zenohd``). The services stay peers
+on their host's loopback. A part without the simulator has no ground truth:
+it runs until it is signalled (or its timeout) and reports what it can
+(run time, the services' counters, the supervisor's).
 """
 
 from __future__ import annotations
 
 import ctypes
+import errno
+import ipaddress
 import logging
 import math
 import os
@@ -23,14 +34,18 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+import tomllib
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from services.launcher import stack_file
 from services.launcher.closed_loop import InputMode, ObstacleRecord, RunResult, StepRecord
+from services.launcher.stack_file import tcp_address
 from shared.auth import new_key_file
 from shared.bus import Bus, Sample, ZenohBus
+from shared.config import toml_text
 from shared.keys import Keys
 from shared.messages import (
     CodecError,
@@ -44,15 +59,32 @@ from shared.resources import deploy_dir
 from shared.scenario import Scenario
 from shared.zenoh_config import ZenohOptions, build_zenoh_config
 
-__all__ = ["Stack", "StackOptions", "StackRun", "free_port", "port_in_use", "run_stack"]
+__all__ = [
+    "Stack",
+    "StackOptions",
+    "StackRun",
+    "free_port",
+    "is_loopback",
+    "listen_problem",
+    "port_in_use",
+    "router_endpoints",
+    "run_stack",
+]
 
 logger = logging.getLogger(__name__)
 
-ALL_SERVICES = ("supervisor", "pvo_planner", "bof_estimator", "sensor_sim")
-OPTIONAL_SERVICES = ("ros2_bridge",)
+# The services in start order (defined once, in the stack file's module): the default stack's
+# four, and the ones started only on request (--with, or a stack file naming them).
+OPTIONAL_SERVICES: tuple[str, ...] = stack_file.OPTIONAL_SERVICES
+ALL_SERVICES: tuple[str, ...] = tuple(
+    s for s in stack_file.SERVICE_NAMES if s not in OPTIONAL_SERVICES
+)
 DEPLOY_DIR = deploy_dir("services")
 STOP_GRACE_S = 3.0
+# Who reads the command key: the supervisor signs with it, the robot's side checks with it.
+COMMAND_KEY_USERS = ("supervisor", "sensor_sim", "ros2_bridge")
 _PR_SET_PDEATHSIG = 1
+_WILDCARDS = ("0.0.0.0", "::")
 
 
 def free_port() -> int:
@@ -76,6 +108,61 @@ def port_in_use(port: int) -> bool:
         except OSError:
             return True
         return False
+
+
+def is_loopback(endpoint: str) -> bool:
+    """Whether ``endpoint`` is reachable from this machine only (127.0.0.0/8, ::1, localhost)."""
+    address = tcp_address(endpoint)
+    if address is None:
+        return False
+    host = address[0]
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def listen_problem(endpoint: str) -> str | None:
+    """Why a router could not listen on ``endpoint`` here (port taken, address not on this
+    machine), or None; only ``tcp/HOST:PORT`` endpoints are probed.
+
+    The probe sets ``SO_REUSEADDR``, as Zenoh's listener does (see :func:`port_in_use`).
+    """
+    address = tcp_address(endpoint)
+    if address is None:
+        return None
+    host, port = address
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except socket.gaierror as error:
+        return f"cannot resolve {host!r}: {error.strerror}"
+    family, _, _, _, sockaddr = infos[0]
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(sockaddr)
+        except OSError as error:
+            if error.errno == errno.EADDRINUSE:
+                return f"port {port} is in use"
+            if error.errno == errno.EADDRNOTAVAIL:
+                return f"{host} is not an address of this machine"
+            return f"cannot bind {host}:{port}: {error.strerror}"
+    return None
+
+
+def router_endpoints(port: int, listen: Sequence[str]) -> tuple[str, tuple[str, ...]]:
+    """The loopback endpoint of this machine's services and tools, and every endpoint the
+    router listens on: ``listen`` and that loopback one, unless a listener on every
+    interface (``0.0.0.0``, ``::``) at the same port already covers it."""
+    local = f"tcp/127.0.0.1:{port}"
+    covered = False
+    for endpoint in listen:
+        address = tcp_address(endpoint)
+        if address is not None and address[1] == port and address[0] in (*_WILDCARDS, "127.0.0.1"):
+            covered = True
+    return local, tuple(listen) if covered else (local, *listen)
 
 
 def _die_with_parent() -> None:  # runs in the child between fork and exec
@@ -106,6 +193,17 @@ class StackOptions:
         run_dir: where logs and the command key go (a temporary folder if None).
         extra_args: per-service extra command-line arguments.
         map_path: a ``map_server`` map for the planner (``--map``); None: the scenario's.
+        stack_services: the whole stack's services, on every host (None: the four of
+            :data:`ALL_SERVICES`); ``without`` and ``with_services`` apply to them.
+        only: the services this launcher runs, its host's part (None: all of them).
+        host: the name of this part's host (in the summary).
+        listen: endpoints where the router also listens, for other hosts.
+        connect: routers the router joins (another host's, or one such as rmw_zenohd).
+        key_file: the command key file to use (None: a fresh one in ``run_dir``).
+        configs: per-service config file (None: the code defaults; a service not named
+            here gets ``deploy/services/<name>.toml``).
+        parameters: per-service values written over its config file, into
+            ``run_dir/config/<name>.toml``, which the service then reads.
     """
 
     scenario: Scenario
@@ -120,14 +218,37 @@ class StackOptions:
     port: int | None = None
     extra_args: dict[str, tuple[str, ...]] = field(default_factory=dict)
     map_path: Path | None = None
+    stack_services: tuple[str, ...] | None = None
+    only: frozenset[str] | None = None
+    host: str = "local"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    key_file: Path | None = None
+    configs: Mapping[str, Path | None] = field(default_factory=dict)
+    parameters: Mapping[str, Mapping[str, object]] = field(default_factory=dict)
 
     @property
-    def services(self) -> tuple[str, ...]:
-        wanted = [s for s in ALL_SERVICES if s not in self.without]
-        wanted += [s for s in OPTIONAL_SERVICES if s in self.with_services]
+    def all_services(self) -> tuple[str, ...]:
+        """The whole stack's services, on every host, in start order."""
+        base = ALL_SERVICES if self.stack_services is None else self.stack_services
+        wanted = [
+            s
+            for s in stack_file.SERVICE_NAMES
+            if (s in base or s in self.with_services) and s not in self.without
+        ]
         if self.scenario.input != "sensor":
             wanted = [s for s in wanted if s != "bof_estimator"]  # the simulator is the oracle
         return tuple(wanted)
+
+    @property
+    def services(self) -> tuple[str, ...]:
+        """The services this launcher runs, in start order."""
+        return tuple(s for s in self.all_services if self.only is None or s in self.only)
+
+    @property
+    def has_simulator(self) -> bool:
+        """Whether this part runs the simulator, and so sees ground truth and an end."""
+        return "sensor_sim" in self.services
 
 
 @dataclass(slots=True)
@@ -145,11 +266,12 @@ class Stack:
         self.options = options
         self.keys = Keys(prefix=options.prefix, robot=options.robot)
         self.port = options.port if options.port is not None else free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        # The loopback endpoint this machine's services and tools connect to.
+        self.endpoint, self.listen = router_endpoints(self.port, options.listen)
         self._tmp: tempfile.TemporaryDirectory[str] | None = None
         self.run_dir = options.run_dir or Path(self._make_tmp())
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.key_file = self.run_dir / "command.key"
+        self.key_file = options.key_file or self.run_dir / "command.key"
         self.processes: dict[str, ServiceProcess] = {}
         self.bus: Bus | None = None
         self._alive: set[str] = set()
@@ -160,6 +282,37 @@ class Stack:
         return self._tmp.name
 
     # --- processes -----------------------------------------------------------
+
+    def config_path(self, name: str) -> Path | None:
+        """The config file ``name`` reads: its stack parameters over its config file, or
+        that file (or none: the code defaults)."""
+        if self.options.parameters.get(name):
+            return self.run_dir / "config" / f"{name}.toml"
+        return self._base_config(name)
+
+    def _base_config(self, name: str) -> Path | None:
+        if name in self.options.configs:
+            return self.options.configs[name]
+        default = DEPLOY_DIR / f"{name}.toml"
+        return default if default.is_file() else None
+
+    def _write_configs(self) -> None:
+        """Write each service's parameters over its config file (checked by the stack file's
+        parser against the service's config dataclass)."""
+        for name in self.options.services:
+            parameters = self.options.parameters.get(name)
+            path = self.config_path(name)
+            if not parameters or path is None:
+                continue
+            base = self._base_config(name)
+            data: dict[str, object] = {}
+            if base is not None:
+                with base.open("rb") as f:
+                    data.update(tomllib.load(f))
+            data.update(parameters)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            header = f"# {base or 'code defaults'} with the stack's parameters, by pvonav up\n"
+            path.write_text(header + toml_text(data))
 
     def service_argv(self, name: str) -> list[str]:
         o = self.options
@@ -180,8 +333,8 @@ class Stack:
             "--listen",
             "tcp/127.0.0.1:0",
         ]
-        config = DEPLOY_DIR / f"{name}.toml"
-        if config.is_file():
+        config = self.config_path(name)
+        if config is not None:
             argv += ["--config", str(config)]
         if name in ("sensor_sim", "bof_estimator", "pvo_planner"):
             argv += ["--scenario", o.scenario_arg]
@@ -199,16 +352,13 @@ class Stack:
                 str(o.scenario.seed),
             ]
             argv += ["--sensor-range-m", repr(o.scenario.sensor.range_m)]
-        if name in ("sensor_sim", "supervisor", "ros2_bridge"):
+        if name in COMMAND_KEY_USERS:
             argv += ["--command-key-file", str(self.key_file)]
         if name == "supervisor":
+            # Every service of the stack, on whichever host it runs.
+            stack = o.all_services
             required = ["pvo_planner"]
-            if "sensor_sim" not in o.without:
-                required.append("sensor_sim")
-            if o.scenario.input == "sensor":
-                required.append("bof_estimator")
-            if "ros2_bridge" in o.with_services:
-                required.append("ros2_bridge")
+            required += [s for s in ("sensor_sim", "bof_estimator", "ros2_bridge") if s in stack]
             for service in required:
                 argv += ["--require", service]
             argv += ["--step-s", repr(o.scenario.planner.step_s)]
@@ -278,14 +428,23 @@ class Stack:
         with self._alive_cond:
             return set(self._alive)
 
-    def wait_alive(self, services: Sequence[str], *, timeout_s: float) -> bool:
+    def wait_alive(
+        self,
+        services: Sequence[str],
+        *,
+        timeout_s: float,
+        stop: threading.Event | None = None,
+    ) -> bool:
         """Wait until every one of ``services`` holds its liveliness token.
 
-        False after ``timeout_s``, or as soon as one of them has exited.
+        False after ``timeout_s``, as soon as one of them has exited, or once
+        ``stop`` is set.
         """
         deadline = time.monotonic() + timeout_s
         with self._alive_cond:
             while not set(services) <= self._alive:
+                if stop is not None and stop.is_set():
+                    return False
                 for name in services:
                     process = self.processes.get(name)
                     if process is not None and process.popen.poll() is not None:
@@ -300,10 +459,17 @@ class Stack:
     # --- context -------------------------------------------------------------
 
     def __enter__(self) -> Stack:
-        new_key_file(self.key_file)
-        options = ZenohOptions(mode="router", listen=(self.endpoint,), connect=())
+        if self.options.key_file is None:
+            new_key_file(self.key_file)
+        self._write_configs()
+        options = ZenohOptions(mode="router", listen=self.listen, connect=self.options.connect)
         self.bus = ZenohBus(build_zenoh_config(options))
-        logger.info("stack router on %s (logs in %s)", self.endpoint, self.run_dir)
+        logger.info(
+            "stack router on %s%s (logs in %s)",
+            ", ".join(self.listen),
+            f", joining {', '.join(self.options.connect)}" if self.options.connect else "",
+            self.run_dir,
+        )
         self._token_watch = self.bus.watch_liveliness(self.keys.liveliness_all, self._on_token)
         return self
 
@@ -417,35 +583,85 @@ class StackRun:
 
 
 @contextmanager
-def monitored(stack: Stack) -> Iterator[StackRun]:
-    """Follow ground truth, proposals and stats on the launcher's own session."""
+def monitored(stack: Stack, *, ground_truth: bool = True) -> Iterator[StackRun]:
+    """Follow stats, the supervisor's state and (``ground_truth``) ground truth and
+    proposals on the launcher's own session.
+
+    Without ground truth nothing is kept per step, so a run of any length (a real
+    robot's, until Ctrl-C) holds a constant amount of memory.
+    """
     assert stack.bus is not None
     run = StackRun()
     keys = stack.keys
-    with (
-        stack.bus.subscribe(keys.ground_truth, run.on_truth),
-        stack.bus.subscribe(keys.proposal, run.on_proposal),
-        stack.bus.subscribe(keys.stats_all, run.on_stats),
-        stack.bus.subscribe(keys.supervisor_state, run.on_supervisor_state),
-    ):
+    with ExitStack() as subscriptions:
+        if ground_truth:
+            subscriptions.enter_context(stack.bus.subscribe(keys.ground_truth, run.on_truth))
+            subscriptions.enter_context(stack.bus.subscribe(keys.proposal, run.on_proposal))
+        subscriptions.enter_context(stack.bus.subscribe(keys.stats_all, run.on_stats))
+        subscriptions.enter_context(
+            stack.bus.subscribe(keys.supervisor_state, run.on_supervisor_state)
+        )
         yield run
+
+
+def _service_counters(
+    stack: Stack, run: StackRun, exit_codes: Mapping[str, int | None]
+) -> dict[str, object]:
+    """This part's services: their last counters heard (None: none heard), exit status, log."""
+    out: dict[str, object] = {}
+    for name in sorted(stack.processes):
+        s = run.stats.get(name)
+        out[name] = {
+            "messages_in": None if s is None else s.messages_in,
+            "messages_out": None if s is None else s.messages_out,
+            "rejected": None if s is None else s.rejected,
+            "faults": None if s is None else s.faults,
+            "last_fault": None if s is None else s.last_fault,
+            "uptime_s": None if s is None else round(s.uptime_s, 3),
+            "exit_code": exit_codes.get(name),
+            "log": str(stack.processes[name].log_path) if stack.options.run_dir else None,
+        }
+    return out
+
+
+def _supervisor_counts(state: SupervisorState | None) -> dict[str, object] | None:
+    """The supervisor's own counts (:class:`SupervisorState`); None: none heard."""
+    if state is None:
+        return None
+    return {
+        "state": state.state,
+        "reason": state.reason,
+        "commands": state.num_commands,
+        "proposals": state.num_proposals,
+        "rejected": state.num_rejected,
+        "stale": state.num_stale,
+        "brakes": state.num_brakes,
+    }
 
 
 def run_stack(
     options: StackOptions,
     *,
-    timeout_s: float,
+    timeout_s: float | None,
     start_timeout_s: float = 60.0,
     on_ready: Callable[[Sequence[str]], None] | None = None,
 ) -> tuple[RunResult, dict[str, object]]:
-    """Start the stack, run to the goal or the step limit, stop it.
+    """Start this part of the stack, run it, stop it.
 
+    With the simulator, the run goes to the goal or the step limit (or
+    ``timeout_s``, or a signal). Without it there is no ground truth and no
+    end: it runs until SIGINT or SIGTERM, or ``timeout_s`` if not None.
     ``on_ready`` is called once with the services started, when every one of
     them is alive (holds its liveliness token), before the run is followed.
 
-    Returns the run as the one-process loop records it, and the summary (the
-    same fields as ``pvonav run``'s, plus ``clock``, ``completed``,
-    ``supervisor_brakes`` and the per-service counters).
+    Returns the run as the one-process loop records it (no steps without the
+    simulator), and the summary. With the simulator: the same fields as
+    ``pvonav run``'s, plus ``clock``, ``completed`` (the run is over),
+    ``supervisor_brakes``, ``host``, ``run_time_s`` and the per-service counters.
+    Without it: ``ground_truth`` false, ``end_reason`` (``signal``,
+    ``timeout``, ``service_exited`` or ``not_alive``), ``completed`` (it ran
+    until told to stop, every service up), ``run_time_s``, the supervisor's
+    counts and the per-service counters.
     """
     interrupted = threading.Event()
 
@@ -454,49 +670,63 @@ def run_stack(
         interrupted.set()
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    simulator = options.has_simulator
     try:
-        with Stack(options) as stack, monitored(stack) as run:
+        with Stack(options) as stack, monitored(stack, ground_truth=simulator) as run:
             for name in options.services:
                 stack.start(name)
-            alive = stack.wait_alive(options.services, timeout_s=start_timeout_s)
-            if not alive:
+            alive = stack.wait_alive(options.services, timeout_s=start_timeout_s, stop=interrupted)
+            end_reason = "signal"
+            if not alive and not interrupted.is_set():
                 missing = sorted(set(options.services) - stack.alive())
                 logger.error("services not alive after %.0f s: %s", start_timeout_s, missing)
-            elif on_ready is not None:
+                end_reason = "not_alive"
+            elif alive and on_ready is not None:
                 on_ready(options.services)
-            deadline = time.monotonic() + timeout_s
+            started = time.monotonic()
+            deadline = None if timeout_s is None else started + timeout_s
             while alive and not run.done.is_set() and not interrupted.is_set():
-                if time.monotonic() > deadline:
-                    logger.error("run not over after %.0f s", timeout_s)
+                if deadline is not None and time.monotonic() > deadline:
+                    if simulator:
+                        logger.error("run not over after %.0f s", timeout_s)
+                    else:
+                        logger.info("stopping after %.0f s (--timeout-s)", timeout_s)
+                    end_reason = "timeout"
                     break
                 crashed = [n for n, p in stack.processes.items() if p.popen.poll() is not None]
                 if crashed:
                     logger.error("service(s) exited early: %s", crashed)
+                    end_reason = "service_exited"
                     break
                 run.done.wait(0.2)
+            run_time_s = round(time.monotonic() - started, 3)
             # Before the teardown: a service stopping is a fault to the supervisor, not a
             # brake of the run.
             last_state = run.supervisor_state
             exit_codes = stack.stop_all()
             time.sleep(0.3)  # the final stats reports
             result = run.result(options.scenario, input_mode=options.scenario.input)
-            summary = result.summary()
-            summary["clock"] = options.clock
-            summary["completed"] = run.done.is_set()
+            summary: dict[str, object]
+            if simulator:
+                summary = result.summary()
+                summary["clock"] = options.clock
+                summary["completed"] = run.done.is_set()
+            else:
+                summary = {
+                    "scenario": options.scenario.name,
+                    "input": options.scenario.input,
+                    "clock": options.clock,
+                    "ground_truth": False,  # no simulator here: nothing known of the world
+                    "end_reason": end_reason,
+                    "completed": end_reason in ("signal", "timeout"),
+                }
+            summary["host"] = options.host
+            summary["run_time_s"] = run_time_s
             # The supervisor's own count (SupervisorState.num_brakes); None: none heard.
             summary["supervisor_brakes"] = None if last_state is None else last_state.num_brakes
-            summary["services"] = {
-                name: {
-                    "messages_in": s.messages_in,
-                    "messages_out": s.messages_out,
-                    "rejected": s.rejected,
-                    "faults": s.faults,
-                    "last_fault": s.last_fault,
-                    "exit_code": exit_codes.get(name),
-                    "log": str(stack.processes[name].log_path) if options.run_dir else None,
-                }
-                for name, s in sorted(run.stats.items())
-            }
+            if not simulator:
+                summary["supervisor"] = _supervisor_counts(last_state)
+            summary["services"] = _service_counters(stack, run, exit_codes)
             return result, summary
     finally:
         for signum, handler in previous.items():
