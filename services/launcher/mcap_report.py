@@ -12,7 +12,15 @@ From the messages recorded by ``pvonav record`` (:mod:`services.launcher.recorde
   is marked;
 * ``summary.json``: the run summary, what the file holds per key, and per
   chosen step the map's numbers and the recomputed ``P_{0:T}`` of the proposed
-  velocity next to the one the planner reported.
+  velocity next to the one the planner reported. Strict JSON
+  (:func:`services.launcher.report.strict_json`): a number that is not finite
+  is ``null``.
+
+One run at a time: a file that holds several (the simulator starting over in
+it, :class:`services.launcher.recorder.RunTracker`; ``pvonav record`` writes
+one run a file, older recordings or other writers may not) is refused
+(:class:`MixedRunsError`, exit status 2) unless ``--run N`` picks one; runs
+are never merged.
 
 The scenario comes from ``--scenario`` or from the recording's metadata
 (``pvonav record --scenario``). The sub-command's options are declared in
@@ -23,7 +31,6 @@ not import torch and matplotlib.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
 import sys
@@ -41,8 +48,13 @@ import numpy.typing as npt
 import torch
 
 from services.launcher.closed_loop import InputMode
-from services.launcher.recorder import DEFAULT_REPORT_STEPS, iter_recording, read_metadata
-from services.launcher.report import write_report
+from services.launcher.recorder import (
+    DEFAULT_REPORT_STEPS,
+    RunTracker,
+    iter_recording,
+    read_metadata,
+)
+from services.launcher.report import strict_json, write_report
 from services.launcher.stack import StackRun
 from services.pvo_planner.planner import Planner
 from services.pvo_planner.pvo import collision_probability
@@ -51,7 +63,14 @@ from shared.keys import DEFAULT_PREFIX, DEFAULT_ROBOT, Keys
 from shared.messages import CodecError, GridMsg, Proposal, decode
 from shared.scenario import Scenario, ScenarioError, load_scenario
 
-__all__ = ["DEFAULT_STEPS", "StepMap", "cmd_report", "step_map", "write_mcap_report"]
+__all__ = [
+    "DEFAULT_STEPS",
+    "MixedRunsError",
+    "StepMap",
+    "cmd_report",
+    "step_map",
+    "write_mcap_report",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -60,6 +79,20 @@ EXIT_FAILED = 1
 EXIT_BAD_ARGS = 2
 DEFAULT_STEPS = DEFAULT_REPORT_STEPS
 _INPUT_MODES: tuple[InputMode, ...] = ("perfect", "gaussian", "sensor")
+
+
+class MixedRunsError(ValueError):
+    """The file holds several runs and none was picked, or not the one asked for.
+
+    Attributes:
+        runs: how many runs the file holds.
+        reasons: why each run after the first began.
+    """
+
+    def __init__(self, message: str, *, runs: int, reasons: list[str]) -> None:
+        super().__init__(message)
+        self.runs = runs
+        self.reasons = reasons
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -185,10 +218,11 @@ def _write_step_picture(grid: GridMsg, m: StepMap, path: Path, *, horizon_steps:
     plt.close(fig)
 
 
-def _json_float(value: float | None) -> float | str | None:
-    if value is None:
+def _json_float(value: float | None) -> float | None:
+    """Rounded; None (JSON null) for a missing or non-finite number."""
+    if value is None or not math.isfinite(value):
         return None
-    return round(value, 6) if math.isfinite(value) else str(value)
+    return round(value, 6)
 
 
 def _input_mode(text: str, scenario: Scenario) -> InputMode:
@@ -205,20 +239,39 @@ def write_mcap_report(
     scenario: Scenario,
     steps: tuple[int, ...] = DEFAULT_STEPS,
     input_mode: InputMode | None = None,
+    run_index: int | None = None,
 ) -> dict[str, object]:
-    """Write the report of one recording into ``out_dir``; return its summary (also written)."""
+    """Write the report of one recording into ``out_dir``; return its summary (also written).
+
+    ``run_index`` (1, 2, ...) picks one run of a file that holds several.
+
+    Raises:
+        MixedRunsError: the file holds several runs and ``run_index`` is None, or it
+            holds fewer than ``run_index``; nothing is written then.
+    """
+    if run_index is not None and run_index < 1:
+        raise ValueError(f"run_index must be >= 1, got {run_index}")
     metadata = read_metadata(path)
     keys = Keys(
         prefix=metadata.get("prefix", DEFAULT_PREFIX), robot=metadata.get("robot", DEFAULT_ROBOT)
     )
     wanted = set(steps)
+    wanted_run = run_index or 1
     run = StackRun()
     grids: dict[int, GridMsg] = {}
     proposals: dict[int, Proposal] = {}
     by_key: Counter[str] = Counter()
     bytes_by_key: Counter[str] = Counter()
     undecodable = 0
+    tracker = RunTracker(keys)
+    runs, reasons = 1, []
     for message in iter_recording(path):
+        reason = tracker.new_run(message.key, message.payload)
+        if reason is not None:
+            runs += 1
+            reasons.append(reason)
+        if runs != wanted_run:
+            continue
         by_key[message.key] += 1
         bytes_by_key[message.key] += len(message.payload)
         sample = Sample(key=message.key, payload=message.payload)
@@ -239,6 +292,16 @@ def write_mcap_report(
                 continue
             if grid.scan_seq in wanted:
                 grids.setdefault(grid.scan_seq, grid)
+    if runs < wanted_run or (run_index is None and runs > 1):
+        starts = "; ".join(f"run {i + 2}: {r}" for i, r in enumerate(reasons))
+        found = f"{path} holds {runs} run{'s' if runs > 1 else ''}"
+        if starts:
+            found += f" ({starts})"
+        if runs < wanted_run:
+            found += f": there is no run {wanted_run}"
+        if runs > 1:
+            found += f": pick one with --run 1..{runs} (runs are never merged)"
+        raise MixedRunsError(found, runs=runs, reasons=reasons)
     mode = input_mode or _input_mode(metadata.get("input", scenario.input), scenario)
     out_dir.mkdir(parents=True, exist_ok=True)
     result = run.result(scenario, input_mode=mode)
@@ -282,6 +345,8 @@ def write_mcap_report(
     summary: dict[str, object] = {
         "file": str(path),
         "metadata": metadata,
+        "run_index": wanted_run,
+        "runs_in_file": runs,
         "scenario": scenario.name,
         "keys": {k: {"messages": n, "bytes": bytes_by_key[k]} for k, n in sorted(by_key.items())},
         "undecodable_grids": undecodable,
@@ -291,7 +356,7 @@ def write_mcap_report(
     }
     summary_path = out_dir / "summary.json"
     summary["outputs"] = {**outputs, "summary": str(summary_path)}
-    summary_path.write_text(json.dumps(summary, indent=1))
+    summary_path.write_text(strict_json(summary, indent=1))
     return summary
 
 
@@ -312,9 +377,15 @@ def cmd_report(args: argparse.Namespace) -> int:
         print(f"pvonav: scenario refused:\n{error}", file=sys.stderr)
         return EXIT_BAD_ARGS
     torch.set_num_threads(args.threads)
-    summary = write_mcap_report(args.file, args.out, scenario=scenario, steps=args.steps)
+    try:
+        summary = write_mcap_report(
+            args.file, args.out, scenario=scenario, steps=args.steps, run_index=args.run
+        )
+    except MixedRunsError as error:
+        print(f"pvonav report: refused: {error}", file=sys.stderr)
+        return EXIT_BAD_ARGS
     if args.json:
-        print(json.dumps(summary))
+        print(strict_json(summary))
     else:
         outputs = summary["outputs"]
         assert isinstance(outputs, dict)

@@ -1,41 +1,68 @@
-"""``pvonav record | replay``: every key of a robot into one MCAP file, and back onto the bus.
+"""``pvonav record | replay``: every key of a robot into MCAP files, one run a file, and back.
 
 Recording (``pvonav record OUT.mcap``) subscribes to ``<prefix>/<robot>/**``
-and writes one MCAP channel per concrete key:
+and writes two kinds of channels into each file:
 
-* message encoding ``msgpack`` (the stack's own codec, :mod:`shared.messages`);
+* **pvonav channels**, one per concrete key, what ``replay`` and ``report`` read:
+  message encoding ``msgpack`` (the stack's own codec, :mod:`shared.messages`);
   ``cmd_vel`` is ``pvonav.hmac-sha256+msgpack``: the supervisor's 32-byte
   HMAC-SHA256 tag (:mod:`shared.auth`) followed by the msgpack ``Twist``; its
   channel metadata says ``payload_prefix_bytes = 32``. A key that carries no
   known message type is recorded as ``application/octet-stream`` without a
-  schema.
-* schema named after the message type (``LaserScan``, ``GridMsg``, ...),
-  encoding ``jsonschema``: a JSON Schema (draft 2020-12) generated from the
-  message's wire fields (:attr:`shared.messages.MessageBase.wire_fields`).
-  Arrays are maps ``{dtype, shape, data}`` whose ``data`` is a msgpack ``bin``
-  (JSON Schema has no byte type; the schema marks it
-  ``contentMediaType: application/octet-stream``).
-* ``log_time`` is when the recorder received the message (wall clock, ns);
-  ``publish_time`` is the same (reading the message's own ``stamp_ns`` would
-  cost a decode per message); ``sequence`` counts per channel.
-* a metadata record ``pvonav`` holds ``prefix``, ``robot``, ``scenario`` and
-  ``input`` (when given with ``--scenario`` / ``--input``), and
-  ``started_wall_ns``; ``pvonav report`` reads it.
+  schema. The schema is named after the message type (``LaserScan``,
+  ``GridMsg``, ...), encoding ``jsonschema``: a JSON Schema (draft 2020-12)
+  generated from the message's wire fields
+  (:attr:`shared.messages.MessageBase.wire_fields`). Arrays are maps
+  ``{dtype, shape, data}`` whose ``data`` is a msgpack ``bin`` (JSON Schema has
+  no byte type; the schema marks it ``contentMediaType:
+  application/octet-stream``). :class:`PvonavDecoderFactory` decodes them for
+  mcap's reader.
+* **Foxglove channels**, what Foxglove (and Lichtblick) open: the viewer's
+  topics (``/pvonav/grid`` ``foxglove.Grid``, ``/pvonav/scan``
+  ``foxglove.LaserScan``, ``/pvonav/pose`` ``foxglove.PoseInFrame``,
+  ``/pvonav/tf`` ``foxglove.FrameTransform``, ``/pvonav/velocity_field`` and
+  ``/pvonav/goal`` ``foxglove.SceneUpdate``, ``/pvonav/route``
+  ``foxglove.PosesInFrame``, ``/pvonav/log`` ``foxglove.Log``; protobuf with the
+  SDK's schemas, and JSON ``/pvonav/supervisor_state``, ``/pvonav/proposal``,
+  ``/pvonav/nav_status``), converted by the viewer's own
+  :class:`services.viewer.channels.Scene`. Not written: the viewer's
+  trajectory (the path is ``/pvonav/pose``'s history in a 3D panel) and its
+  collision map (``pvonav report`` recomputes it). They need the optional
+  foxglove-sdk (``pvonav[viz]``); without it, or with ``--no-foxglove``, the
+  file holds the pvonav channels only. Foxglove lists the pvonav channels as
+  an encoding it cannot read; that is all.
+
+``log_time`` is when the recorder received the message (wall clock, ns);
+``publish_time`` is the same (reading the message's own ``stamp_ns`` would
+cost a decode per message); ``sequence`` counts per channel. A metadata
+record ``pvonav`` holds ``prefix``, ``robot``, ``scenario`` and ``input``
+(when given with ``--scenario`` / ``--input``), ``started_wall_ns``, ``run``
+(1, 2, ... in the recorder's session) and, from the second run on,
+``new_run_reason``; ``pvonav report`` reads it.
+
+One run a file (:class:`RunTracker`): a recorder left running does not
+record the next run into the same file. A new run begins when the stack
+comes back after every one of its services (:data:`RUN_SERVICES`) had
+dropped its liveliness token, or when the simulator starts over (its ground
+truth, odometry or scan going back, or coming again after the ground truth
+said ``done``). The next run goes to
+``OUT.run2.mcap``, ``OUT.run3.mcap``, ... (``--new-run split``, the default;
+a line on stderr says so), or the recorder stops there (``--new-run stop``).
 
 Recording never slows the stack: the Zenoh callback only stamps the sample
 and puts it in a bounded queue (by messages and by bytes; what does not fit
-is dropped and counted per key), a writer thread writes. Chunks are small
-(64 KiB by default) and the file is flushed at least once a second, so a
-recorder killed hard leaves a file readable up to its last written chunk;
-SIGINT or SIGTERM finalise it (summary, chunk and message indexes). The
-recorder declares the liveliness token ``<root>/alive/recorder`` once
-subscribed, so a launcher can wait for it before starting a run.
+is dropped and counted per key), a writer thread converts and writes. Chunks
+are small (64 KiB by default) and the file is flushed at least once a
+second, so a recorder killed hard leaves a file readable up to its last
+written chunk; SIGINT or SIGTERM finalise it (summary, chunk and message
+indexes). The recorder declares the liveliness token ``<root>/alive/recorder``
+once subscribed, so a launcher can wait for it before starting a run.
 
-Replay (``pvonav replay FILE.mcap``) republishes the recorded messages
-with their original spacing in ``log_time``, scaled by ``--rate``, under the
-recorded keys or re-rooted with ``--prefix``/``--robot``; ``--only`` picks
-channels. ``--lockstep`` replays the sensors of a lockstep run step by step:
-odometry ``k``, then scan ``k``, then it waits for the proposal whose
+Replay (``pvonav replay FILE.mcap``) republishes the recorded pvonav
+messages with their original spacing in ``log_time``, scaled by ``--rate``,
+under the recorded keys or re-rooted with ``--prefix``/``--robot``; ``--only``
+picks channels. ``--lockstep`` replays the sensors of a lockstep run step by
+step: odometry ``k``, then scan ``k``, then it waits for the proposal whose
 ``scan_seq`` is ``k`` before step ``k + 1``: an estimator and a planner fed
 this way see exactly what they saw in the recorded run.
 
@@ -58,11 +85,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
 
+from mcap.decoder import DecoderFactory
 from mcap.exceptions import McapError
 from mcap.reader import McapReader, NonSeekingReader, make_reader
+from mcap.records import Schema
 from mcap.writer import CompressionType, Writer
 
 from services.launcher.tools import add_connection_arguments, positive_float, positive_int
+from services.viewer.node import foxglove_available
 from shared.auth import TAG_BYTES
 from shared.bus import Bus, BusError, Publisher, Sample, ZenohBus
 from shared.clock import NS_PER_S, Clock, SystemClock
@@ -76,15 +106,24 @@ from shared.codec import (
     IntField,
     IntTupleField,
     OptionalArrayField,
+    OptionalFloatField,
     StrField,
 )
 from shared.keys import DEFAULT_PREFIX, DEFAULT_ROBOT, Keys
 from shared.messages import (
+    MESSAGE_TYPES,
     CodecError,
+    Goal,
+    GridMsg,
+    GroundTruth,
     LaserScan,
+    Message,
     MessageBase,
+    NavStatus,
     Odometry,
     Proposal,
+    RouteMsg,
+    SupervisorState,
     decode,
 )
 from shared.service import StopSignals
@@ -93,11 +132,15 @@ from shared.zenoh_config import ZenohOptions, build_zenoh_config
 __all__ = [
     "COMMANDS",
     "METADATA_NAME",
+    "PVONAV_ENCODINGS",
     "RECORDER_TOKEN",
+    "RUN_SERVICES",
+    "PvonavDecoderFactory",
     "RecordStats",
     "RecordedMessage",
     "Recorder",
     "ReplayStats",
+    "RunTracker",
     "add_parsers",
     "channel_spec",
     "iter_recording",
@@ -106,6 +149,7 @@ __all__ = [
     "remap_key",
     "replay_lockstep",
     "replay_timed",
+    "run_path",
 ]
 
 logger = logging.getLogger(__name__)
@@ -120,6 +164,11 @@ SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "msgpack"
 SIGNED_MESSAGE_ENCODING = "pvonav.hmac-sha256+msgpack"
 RAW_MESSAGE_ENCODING = "application/octet-stream"
+# The pvonav channels' encodings: what replay and report read (the rest is Foxglove's view).
+PVONAV_ENCODINGS = frozenset({MESSAGE_ENCODING, SIGNED_MESSAGE_ENCODING, RAW_MESSAGE_ENCODING})
+# The services whose liveliness tokens make a run: all gone, the run is over.
+RUN_SERVICES: tuple[str, ...] = ("sensor_sim", "bof_estimator", "pvo_planner", "supervisor")
+NEW_RUN_ACTIONS = ("split", "stop")
 DEFAULT_CHUNK_BYTES = 64 * 1024
 DEFAULT_QUEUE_MESSAGES = 4096
 DEFAULT_QUEUE_BYTES = 256 * 1024 * 1024
@@ -200,6 +249,9 @@ def _field_schema(f: Field) -> dict[str, object]:
         }
     if isinstance(f, OptionalArrayField):
         return {"oneOf": [{"type": "null"}, _field_schema(f.inner)]}
+    if isinstance(f, OptionalFloatField):
+        number = _field_schema(FloatField(lo=f.lo, hi=f.hi))
+        return {"oneOf": [{"type": "null"}, number]}
     if isinstance(f, GeometryField):
         return {
             "type": "object",
@@ -277,23 +329,132 @@ def channel_spec(keys: Keys, key: str) -> ChannelSpec:
     )
 
 
+# --- runs ------------------------------------------------------------------------------
+
+
+class RunTracker:
+    """Where one run ends and the next begins, in the order a recorder hears things (pure).
+
+    A new run begins
+
+    * when, after every service of :data:`RUN_SERVICES` had dropped its liveliness
+      token (the stack was stopped, or died), one of them declares it again: the
+      stack is back. What comes while the stack is down (a leaving service's last
+      command and counters, sent after its token went) stays with the run that
+      ended; or
+    * when the simulator starts over, in a run that has ground truth: a ground
+      truth whose ``seq`` (its step) is not after the last one, an odometry or
+      scan whose ``seq`` is before the last one on its key, or any of the three
+      after a ground truth said ``done``. Odometry comes first in each simulated
+      step, so the new run's first step lands in the new run whole.
+
+    The first message after that is the new run's first: :meth:`new_run` returns
+    why. Tokens come through :meth:`on_token`, in order with the messages.
+    Without tokens (``pvonav report`` reading a file) only the simulator rule
+    applies. A lost link to the router reads as the stack leaving and coming back.
+    """
+
+    def __init__(self, keys: Keys) -> None:
+        self._keys = keys
+        self._sim_types: dict[str, type[GroundTruth] | type[Odometry] | type[LaserScan]] = {
+            keys.ground_truth: GroundTruth,
+            keys.odometry: Odometry,
+            keys.scan: LaserScan,
+        }
+        self._alive: set[str] = set()
+        self._stack_left = False  # every run service gone, after this run's first message
+        self._stack_back: str | None = None  # why the next message starts a new run
+        self._messages = 0
+        self._simulated = False
+        self._done = False
+        self._last_seq: dict[str, int] = {}
+
+    def on_token(self, service: str, *, alive: bool) -> None:
+        if service not in RUN_SERVICES:
+            return  # observers (recorder, viewer) and tools come and go within a run
+        if not alive:
+            self._alive.discard(service)
+            if not self._alive and self._messages:
+                self._stack_left = True
+            return
+        if not self._alive and self._stack_left:
+            self._stack_back = f"the stack's services all left, then {service} came back"
+        self._alive.add(service)
+
+    def new_run(self, key: str, payload: bytes) -> str | None:
+        """Why the message on ``key`` starts a new run; None: it belongs to the current one."""
+        reason = self._stack_back or self._sim_restart(key, payload)
+        if reason is not None:
+            self._stack_left = False
+            self._stack_back = None
+            self._messages = 0
+            self._simulated = self._done = False
+            self._last_seq.clear()
+            self._sim_restart(key, payload)  # the new run's first message, tracked
+        self._messages += 1
+        return reason
+
+    def _sim_restart(self, key: str, payload: bytes) -> str | None:
+        message_type = self._sim_types.get(key)
+        is_truth = key == self._keys.ground_truth
+        if message_type is None or not (self._simulated or is_truth):
+            return None  # no ground truth, no simulator to start over: nothing to decode
+        try:
+            message = decode(message_type, payload)
+        except CodecError:
+            return None
+        name = key.removeprefix(self._keys.root + "/")
+        last = self._last_seq.get(key)
+        reason = None
+        if self._simulated and self._done:
+            reason = f"{name} seq {message.seq} after the run was done"
+        elif last is not None and (message.seq <= last if is_truth else message.seq < last):
+            reason = f"{name} starts over at seq {message.seq} (after {last})"
+        self._last_seq[key] = message.seq
+        if isinstance(message, GroundTruth):
+            self._simulated = True
+            self._done = message.done
+        return reason
+
+
+def run_path(out: Path, run: int) -> Path:
+    """The file of the ``run``-th run of a recording into ``out``: ``out`` itself for the
+    first, then ``OUT.run2.mcap``, ``OUT.run3.mcap``, ..."""
+    if run < 1:
+        raise ValueError(f"run must be >= 1, got {run}")
+    return out if run == 1 else out.with_name(f"{out.stem}.run{run}{out.suffix}")
+
+
 # --- recording -----------------------------------------------------------------------
 
 
 @dataclass(slots=True)
 class RecordStats:
-    """What a recorder did so far."""
+    """What a recorder did so far.
+
+    ``messages``/``bytes_written`` count the pvonav channels; ``foxglove_messages``
+    the Foxglove channels written beside them; ``unconverted`` the messages the
+    Foxglove view could not take (undecodable: recorded on their pvonav channel
+    all the same); ``not_recorded`` the next run's messages once the recorder
+    stopped for it (``--new-run stop``).
+    """
 
     messages: int = 0
     bytes_written: int = 0
     dropped: int = 0
     dropped_by_key: Counter[str] = field(default_factory=Counter)
     messages_by_key: Counter[str] = field(default_factory=Counter)
+    foxglove_messages: int = 0
+    unconverted: int = 0
+    not_recorded: int = 0
+    runs: int = 1
+    new_run_reasons: list[str] = field(default_factory=list)
 
     def line(self) -> str:
+        runs = f", {self.runs} runs" if self.runs > 1 else ""
         return (
             f"recorded {self.messages} messages, {self.bytes_written / _MIB:.1f} MB, "
-            f"{self.dropped} dropped"
+            f"{self.dropped} dropped{runs}"
         )
 
     def summary(self) -> dict[str, object]:
@@ -303,14 +464,197 @@ class RecordStats:
             "dropped": self.dropped,
             "dropped_by_key": dict(self.dropped_by_key),
             "messages_by_key": dict(sorted(self.messages_by_key.items())),
+            "foxglove_messages": self.foxglove_messages,
+            "unconverted": self.unconverted,
+            "not_recorded": self.not_recorded,
+            "runs": self.runs,
+            "new_run_reasons": list(self.new_run_reasons),
         }
+
+    def add(self, other: RecordStats) -> None:
+        """Add the written counts of ``other`` (a writer's batch: messages, bytes, Foxglove)."""
+        self.messages += other.messages
+        self.bytes_written += other.bytes_written
+        self.messages_by_key.update(other.messages_by_key)
+        self.foxglove_messages += other.foxglove_messages
+        self.unconverted += other.unconverted
+        self.not_recorded += other.not_recorded
+
+    def copy(self) -> RecordStats:
+        return RecordStats(
+            messages=self.messages,
+            bytes_written=self.bytes_written,
+            dropped=self.dropped,
+            dropped_by_key=Counter(self.dropped_by_key),
+            messages_by_key=Counter(self.messages_by_key),
+            foxglove_messages=self.foxglove_messages,
+            unconverted=self.unconverted,
+            not_recorded=self.not_recorded,
+            runs=self.runs,
+            new_run_reasons=list(self.new_run_reasons),
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class _Token:
+    """A liveliness change, queued in order with the samples."""
+
+    service: str
+    alive: bool
+
+
+class _FoxgloveTopics:
+    """The Foxglove view of one run (:class:`services.viewer.channels.Scene`, the viewer's
+    conversion), written into the run's file beside the pvonav channels."""
+
+    def __init__(self, writer: Writer, *, keys: Keys) -> None:
+        from services.viewer import channels  # noqa: PLC0415  # foxglove-sdk: optional
+
+        self._conv = channels
+        self._scene = channels.Scene()
+        self._writer = writer
+        self._types: dict[str, type[Message]] = {
+            keys.odometry: Odometry,
+            keys.scan: LaserScan,
+            keys.grid: GridMsg,
+            keys.route: RouteMsg,
+            keys.proposal: Proposal,
+            keys.supervisor_state: SupervisorState,
+            keys.nav_status: NavStatus,
+            keys.goal: Goal,
+        }
+        self._channel_ids: dict[str, int] = {}
+        self._schema_ids: dict[tuple[str, str], int] = {}
+        self._sequences: Counter[str] = Counter()
+
+    def _channel_id(self, name: str) -> int:
+        channel_id = self._channel_ids.get(name)
+        if channel_id is None:
+            c = self._conv.CHANNELS[name]
+            schema_key = (c.schema_name, c.schema_encoding)
+            schema_id = self._schema_ids.get(schema_key)
+            if schema_id is None:
+                schema_id = self._schema_ids[schema_key] = self._writer.register_schema(
+                    name=c.schema_name, encoding=c.schema_encoding, data=c.schema_data
+                )
+            channel_id = self._channel_ids[name] = self._writer.register_channel(
+                topic=c.topic, message_encoding=c.message_encoding, schema_id=schema_id
+            )
+        return channel_id
+
+    def write(self, key: str, payload: bytes, *, log_time_ns: int) -> int | None:
+        """Write the Foxglove messages of one sample: how many; None if it could not be read."""
+        message_type = self._types.get(key)
+        if message_type is None:
+            return 0
+        try:
+            # A CodecError (a ValueError) for a bad message; what the SDK refuses to build
+            # (a ValueError or OverflowError) must not cost the pvonav channels either.
+            outs = [
+                (out.channel, out.payload())
+                for out in self._scene.convert(decode(message_type, payload))
+            ]
+        except (ValueError, OverflowError):
+            return None
+        for name, data in outs:
+            self._writer.add_message(
+                channel_id=self._channel_id(name),
+                log_time=log_time_ns,
+                publish_time=log_time_ns,
+                data=data,
+                sequence=self._sequences[name],
+            )
+            self._sequences[name] += 1
+        return len(outs)
+
+
+class _RunFile:
+    """One run's MCAP file: its writer, its channels and its Foxglove view."""
+
+    def __init__(
+        self,
+        output: IO[bytes],
+        *,
+        keys: Keys,
+        metadata: Mapping[str, str],
+        chunk_bytes: int,
+        compression: CompressionType,
+        foxglove: bool,
+        owned: bool,
+    ) -> None:
+        self._keys = keys
+        self._output = output
+        self._owned = owned
+        self.writer = Writer(output, chunk_size=chunk_bytes, compression=compression)
+        self.writer.start(profile="", library="pvonav-recorder")
+        self.writer.add_metadata(METADATA_NAME, dict(metadata))
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        self._sequences: Counter[str] = Counter()
+        self.foxglove = _FoxgloveTopics(self.writer, keys=keys) if foxglove else None
+
+    def _channel(self, key: str) -> int:
+        channel_id = self._channels.get(key)
+        if channel_id is None:
+            spec = channel_spec(self._keys, key)
+            schema_id = 0
+            if spec.schema_name is not None:
+                schema_id = self._schemas.get(spec.schema_name, 0)
+                if not schema_id:
+                    schema_id = self.writer.register_schema(
+                        name=spec.schema_name, encoding=SCHEMA_ENCODING, data=spec.schema_data
+                    )
+                    self._schemas[spec.schema_name] = schema_id
+            channel_id = self.writer.register_channel(
+                topic=key,
+                message_encoding=spec.message_encoding,
+                schema_id=schema_id,
+                metadata=dict(spec.metadata),
+            )
+            self._channels[key] = channel_id
+        return channel_id
+
+    def write(self, log_time_ns: int, sample: Sample) -> None:
+        self.writer.add_message(
+            channel_id=self._channel(sample.key),
+            log_time=log_time_ns,
+            publish_time=log_time_ns,
+            data=sample.payload,
+            sequence=self._sequences[sample.key],
+        )
+        self._sequences[sample.key] += 1
+
+    def finish(self, *, finalise: bool) -> None:
+        """Finalise the file (summary and indexes; not after a write failed) and let it go."""
+        try:
+            if finalise:
+                self.writer.finish()  # type: ignore[no-untyped-call]
+            self._output.flush()
+        finally:
+            if self._owned:
+                self._output.close()
+
+
+RunOutput = Callable[[int], IO[bytes]]
+NewRunCallback = Callable[[int, str], None]
 
 
 class Recorder:
-    """Writes samples into an MCAP file: :meth:`offer` on the bus's thread, a writer thread.
+    """Writes samples into MCAP files, one run a file: :meth:`offer` and :meth:`on_token`
+    on the bus's thread, a writer thread.
 
     Use as a context manager: entering starts the writer thread, leaving
     drains the queue and finalises the file (summary and indexes).
+
+    Args:
+        output: the first run's file (the caller's to close).
+        foxglove: also write the Foxglove channels (needs foxglove-sdk).
+        next_run_output: opens the file of run 2, 3, ... when :class:`RunTracker`
+            sees a new run (the recorder closes those); None: the recorder stops
+            at the new run (:attr:`new_run_reason` says why) and records nothing more.
+        on_new_run: called on the writer thread with the new run's number and why,
+            once its file is open (or, without ``next_run_output``, once the
+            recorder has stopped for it).
     """
 
     def __init__(
@@ -324,31 +668,48 @@ class Recorder:
         max_queue_messages: int = DEFAULT_QUEUE_MESSAGES,
         max_queue_bytes: int = DEFAULT_QUEUE_BYTES,
         clock: Clock | None = None,
+        foxglove: bool = False,
+        next_run_output: RunOutput | None = None,
+        on_new_run: NewRunCallback | None = None,
     ) -> None:
         if compression not in _COMPRESSIONS:
             raise ValueError(f"compression {compression!r}: one of {', '.join(_COMPRESSIONS)}")
         if chunk_bytes < 1 or max_queue_messages < 1 or max_queue_bytes < 1:
             raise ValueError("chunk_bytes, max_queue_messages and max_queue_bytes must be >= 1")
+        if foxglove and not foxglove_available():
+            raise ValueError("the Foxglove channels need foxglove-sdk: install pvonav[viz]")
         self._keys = keys
         self._clock = clock or SystemClock()
-        self._output = output
-        self._writer = Writer(
-            output, chunk_size=chunk_bytes, compression=_COMPRESSIONS[compression]
-        )
-        self._writer.start(profile="", library="pvonav-recorder")
-        self._writer.add_metadata(METADATA_NAME, dict(metadata))
+        self._metadata = {**metadata, "run": "1"}
+        self._chunk_bytes = chunk_bytes
+        self._compression = _COMPRESSIONS[compression]
+        self._foxglove = foxglove
+        self._next_run_output = next_run_output
+        self._on_new_run = on_new_run
+        self._file = self._open_run(output, owned=False)
+        self._runs = RunTracker(keys)
         self._max_messages = max_queue_messages
         self._max_bytes = max_queue_bytes
-        self._queue: deque[tuple[int, Sample]] = deque()
+        self._queue: deque[tuple[int, Sample | _Token]] = deque()
         self._queued_bytes = 0
         self._cond = threading.Condition()
         self._closing = False
-        self._channels: dict[str, int] = {}
-        self._schemas: dict[str, int] = {}
-        self._sequences: Counter[str] = Counter()
+        self._new_run_reason: str | None = None
         self._stats = RecordStats()
+        self._unconverted_keys: set[str] = set()
         self._thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
         self._error: BaseException | None = None
+
+    def _open_run(self, output: IO[bytes], *, owned: bool) -> _RunFile:
+        return _RunFile(
+            output,
+            keys=self._keys,
+            metadata=self._metadata,
+            chunk_bytes=self._chunk_bytes,
+            compression=self._compression,
+            foxglove=self._foxglove,
+            owned=owned,
+        )
 
     # Called on Zenoh's thread: stamp, enqueue, return.
     def offer(self, sample: Sample) -> None:
@@ -356,6 +717,9 @@ class Recorder:
         with self._cond:
             # Stamped under the lock, so the file's messages are in log-time order.
             log_time_ns = self._clock.wall_ns()
+            if self._new_run_reason is not None:
+                self._stats.not_recorded += 1
+                return
             if (
                 self._closing
                 or len(self._queue) >= self._max_messages
@@ -368,42 +732,64 @@ class Recorder:
             self._queued_bytes += size
             self._cond.notify()
 
+    # Called on Zenoh's thread (a liveliness watch on ``<root>/alive/*``).
+    def on_token(self, key: str, alive: bool) -> None:
+        try:
+            service = self._keys.service_of(key)
+        except ValueError:
+            return
+        with self._cond:
+            # Never dropped: a token is a few bytes, and a lost one would hide a run's end.
+            self._queue.append((self._clock.wall_ns(), _Token(service, alive)))
+            self._cond.notify()
+
     def stats(self) -> RecordStats:
         with self._cond:
-            s = self._stats
-            return RecordStats(
-                messages=s.messages,
-                bytes_written=s.bytes_written,
-                dropped=s.dropped,
-                dropped_by_key=Counter(s.dropped_by_key),
-                messages_by_key=Counter(s.messages_by_key),
-            )
+            return self._stats.copy()
 
     @property
     def error(self) -> BaseException | None:
         """Why the writer thread stopped early, if it did."""
         return self._error
 
-    def _channel(self, key: str) -> int:
-        channel_id = self._channels.get(key)
-        if channel_id is None:
-            spec = channel_spec(self._keys, key)
-            schema_id = 0
-            if spec.schema_name is not None:
-                schema_id = self._schemas.get(spec.schema_name, 0)
-                if not schema_id:
-                    schema_id = self._writer.register_schema(
-                        name=spec.schema_name, encoding=SCHEMA_ENCODING, data=spec.schema_data
-                    )
-                    self._schemas[spec.schema_name] = schema_id
-            channel_id = self._writer.register_channel(
-                topic=key,
-                message_encoding=spec.message_encoding,
-                schema_id=schema_id,
-                metadata=dict(spec.metadata),
-            )
-            self._channels[key] = channel_id
-        return channel_id
+    @property
+    def new_run_reason(self) -> str | None:
+        """Why the recorder stopped (a new run began and there was no file for it), if it did."""
+        with self._cond:
+            return self._new_run_reason
+
+    def _new_run(self, reason: str) -> bool:
+        """Move to the next run's file; False when there is none (the recorder stops)."""
+        with self._cond:
+            run = self._stats.runs + 1
+            self._stats.new_run_reasons.append(reason)
+            if self._next_run_output is None:
+                self._new_run_reason = reason
+        if self._next_run_output is not None:
+            self._file.finish(finalise=True)
+            self._metadata = {
+                **self._metadata,
+                "run": str(run),
+                "new_run_reason": reason,
+                "started_wall_ns": str(self._clock.wall_ns()),
+            }
+            self._file = self._open_run(self._next_run_output(run), owned=True)
+            with self._cond:
+                self._stats.runs = run
+        if self._on_new_run is not None:
+            self._on_new_run(run, reason)
+        return self._next_run_output is not None
+
+    def _write(self, log_time_ns: int, sample: Sample) -> tuple[int, bool]:
+        """One sample on its pvonav channel and its Foxglove ones: (Foxglove messages, read)."""
+        self._file.write(log_time_ns, sample)
+        if self._file.foxglove is None:
+            return 0, True
+        written = self._file.foxglove.write(sample.key, sample.payload, log_time_ns=log_time_ns)
+        if written is None and sample.key not in self._unconverted_keys:
+            self._unconverted_keys.add(sample.key)  # said once per key, not per message
+            logger.warning("%s: unreadable, left out of the Foxglove view", sample.key)
+        return written or 0, written is not None
 
     def _write_loop(self) -> None:
         next_flush_ns = self._clock.now_ns() + round(FLUSH_PERIOD_S * NS_PER_S)
@@ -419,23 +805,28 @@ class Recorder:
                     self._queue.clear()
                     self._queued_bytes = 0
                     closing = self._closing
-                for log_time_ns, sample in batch:
-                    channel_id = self._channel(sample.key)
-                    self._writer.add_message(
-                        channel_id=channel_id,
-                        log_time=log_time_ns,
-                        publish_time=log_time_ns,
-                        data=sample.payload,
-                        sequence=self._sequences[sample.key],
-                    )
-                    self._sequences[sample.key] += 1
+                done = RecordStats()  # this batch's counts, added under one lock
+                for log_time_ns, item in batch:
+                    if isinstance(item, _Token):
+                        self._runs.on_token(item.service, alive=item.alive)
+                        continue
+                    if self._new_run_reason is not None:  # stopped (--new-run stop)
+                        done.not_recorded += 1
+                        continue
+                    reason = self._runs.new_run(item.key, item.payload)
+                    if reason is not None and not self._new_run(reason):
+                        done.not_recorded += 1
+                        continue
+                    foxglove_messages, converted = self._write(log_time_ns, item)
+                    done.messages += 1
+                    done.bytes_written += len(item.payload)
+                    done.messages_by_key[item.key] += 1
+                    done.foxglove_messages += foxglove_messages
+                    done.unconverted += not converted
                 with self._cond:
-                    for _, sample in batch:
-                        self._stats.messages += 1
-                        self._stats.bytes_written += len(sample.payload)
-                        self._stats.messages_by_key[sample.key] += 1
+                    self._stats.add(done)
                 if self._clock.now_ns() >= next_flush_ns:
-                    self._writer.flush()  # type: ignore[no-untyped-call]  # ends the chunk: a hard kill loses at most ~1 s
+                    self._file.writer.flush()  # type: ignore[no-untyped-call]  # ends the chunk: a hard kill loses at most ~1 s
                     next_flush_ns = self._clock.now_ns() + round(FLUSH_PERIOD_S * NS_PER_S)
                 if closing:
                     with self._cond:
@@ -463,9 +854,7 @@ class Recorder:
             self._cond.notify_all()
         if self._thread.is_alive():
             self._thread.join()
-        if self._error is None:
-            self._writer.finish()  # type: ignore[no-untyped-call]
-        self._output.flush()
+        self._file.finish(finalise=self._error is None)
 
 
 # --- reading ------------------------------------------------------------------------
@@ -511,7 +900,8 @@ def read_metadata(path: Path) -> dict[str, str]:
 
 
 def iter_recording(path: Path, *, keys: Sequence[str] | None = None) -> Iterator[RecordedMessage]:
-    """Messages in ``log_time`` order; a file cut short ends at its last complete chunk."""
+    """The pvonav channels' messages (never the Foxglove view) in ``log_time`` order; a file cut
+    short ends at its last complete chunk."""
     with path.open("rb") as stream:
         reader = _reader(stream)
         try:
@@ -520,6 +910,8 @@ def iter_recording(path: Path, *, keys: Sequence[str] | None = None) -> Iterator
             for _schema, channel, message in reader.iter_messages(
                 topics=keys, log_time_order=False
             ):
+                if channel.message_encoding not in PVONAV_ENCODINGS:
+                    continue
                 yield RecordedMessage(
                     key=channel.topic,
                     log_time_ns=message.log_time,
@@ -528,6 +920,31 @@ def iter_recording(path: Path, *, keys: Sequence[str] | None = None) -> Iterator
                 )
         except _READ_ERRORS as error:
             logger.warning("%s ends early (%r): the rest is lost", path, error)
+
+
+class PvonavDecoderFactory(DecoderFactory):
+    """Decodes the pvonav channels for mcap's reader, with :func:`shared.messages.decode`.
+
+    ``make_reader(f, decoder_factories=[PvonavDecoderFactory()]).iter_decoded_messages()``
+    yields :mod:`shared.messages` objects; ``cmd_vel``'s HMAC tag is cut off, not
+    checked (:class:`shared.auth.CommandSigner` checks it). Channels of other
+    encodings (the Foxglove view, raw bytes) are left to other factories
+    (``mcap_protobuf.decoder.DecoderFactory`` reads the protobuf ones).
+    """
+
+    def decoder_for(
+        self, message_encoding: str, schema: Schema | None
+    ) -> Callable[[bytes], object] | None:
+        if schema is None or schema.encoding != SCHEMA_ENCODING:
+            return None
+        message_type = MESSAGE_TYPES.get(schema.name)
+        if message_type is None:
+            return None
+        if message_encoding == MESSAGE_ENCODING:
+            return lambda data: decode(message_type, data)
+        if message_encoding == SIGNED_MESSAGE_ENCODING:
+            return lambda data: decode(message_type, data[TAG_BYTES:])
+        return None
 
 
 def remap_key(key: str, *, source_root: str, target_root: str) -> str:
@@ -741,6 +1158,12 @@ def _add_report_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser])
         default=DEFAULT_REPORT_STEPS,
         help="comma-separated steps for grid and P_0:T pictures (default 5,10,20)",
     )
+    p.add_argument(
+        "--run",
+        type=positive_int,
+        help="which run of a file that holds several (1, 2, ...; a file that pvonav record "
+        "wrote holds one): without it such a file is refused",
+    )
     p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
 
@@ -749,10 +1172,14 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     """Add ``record``, ``replay`` and ``report`` to a sub-parser set (no heavy imports)."""
     p = sub.add_parser(
         "record",
-        help="record every key of a robot into an MCAP file",
+        help="record every key of a robot into an MCAP file, one run a file",
         description="Subscribe to <prefix>/<robot>/** and write each key as an MCAP channel "
         "(msgpack messages, jsonschema schemas named after the message type; cmd_vel keeps "
-        "its 32-byte HMAC tag in front). Stops on Ctrl-C/SIGTERM (the file is finalised) or "
+        "its 32-byte HMAC tag in front) for pvonav replay and report, and beside them the "
+        "viewer's Foxglove topics (/pvonav/grid, /pvonav/scan, ...: Foxglove's protobuf "
+        "schemas; needs pvonav[viz]) so that Foxglove opens the file. One run a file: when "
+        "the stack's services all leave or the simulator starts over, the next run goes to "
+        "OUT.run2.mcap, ... (--new-run). Stops on Ctrl-C/SIGTERM (the file is finalised) or "
         "after --duration-s; a progress line every second on stderr.",
     )
     p.add_argument("out", type=Path, metavar="OUT.mcap", help="file to write")
@@ -776,6 +1203,18 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         type=positive_int,
         default=DEFAULT_QUEUE_BYTES // _MIB,
         help="writer queue bound in MiB (default 256); messages beyond it are dropped",
+    )
+    p.add_argument(
+        "--new-run",
+        choices=NEW_RUN_ACTIONS,
+        default="split",
+        help="when a new run starts: split (default) records it into OUT.run2.mcap, "
+        "OUT.run3.mcap, ...; stop ends the recording there",
+    )
+    p.add_argument(
+        "--no-foxglove",
+        action="store_true",
+        help="write the pvonav channels only (without foxglove-sdk, the default too)",
     )
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
 
@@ -840,6 +1279,18 @@ def _interruptible(stop: threading.Event) -> StopSignals | None:
     return None
 
 
+def _foxglove_wanted(args: argparse.Namespace) -> bool:
+    if args.no_foxglove:
+        return False
+    if not foxglove_available():
+        _stderr(
+            "pvonav record: foxglove-sdk is not installed: recording the pvonav channels "
+            "only (install pvonav[viz] for the Foxglove topics)"
+        )
+        return False
+    return True
+
+
 def cmd_record(args: argparse.Namespace) -> int:
     try:
         keys = Keys(prefix=args.prefix, robot=args.robot)
@@ -857,7 +1308,23 @@ def cmd_record(args: argparse.Namespace) -> int:
         metadata["scenario"] = args.scenario
     if args.input:
         metadata["input"] = args.input
+    foxglove = _foxglove_wanted(args)
+    files = [args.out]
+
+    def next_run_output(run: int) -> IO[bytes]:
+        path = run_path(args.out, run)
+        files.append(path)
+        return path.open("wb")
+
     stop = threading.Event()
+
+    def on_new_run(run: int, reason: str) -> None:
+        if args.new_run == "split":
+            _stderr(f"new run ({reason}): recording run {run} into {run_path(args.out, run)}")
+        else:
+            _stderr(f"new run ({reason}): stopping (--new-run stop)")
+            stop.set()
+
     signals = _interruptible(stop)
     if signals is not None:
         signals.__enter__()
@@ -881,11 +1348,18 @@ def cmd_record(args: argparse.Namespace) -> int:
                 compression=args.compression,
                 max_queue_bytes=args.queue_mib * _MIB,
                 clock=clock,
+                foxglove=foxglove,
+                next_run_output=next_run_output if args.new_run == "split" else None,
+                on_new_run=on_new_run,
             ) as recorder,
+            bus.watch_liveliness(keys.liveliness_all, recorder.on_token),
             bus.subscribe(keys.all, recorder.offer),
             bus.declare_liveliness(keys.liveliness(RECORDER_TOKEN)),
         ):
-            _stderr(f"recording {keys.all} into {args.out}")
+            _stderr(
+                f"recording {keys.all} into {args.out}"
+                + (" (with the Foxglove topics)" if foxglove else "")
+            )
             started_ns = clock.now_ns()
             end_ns = (
                 None if args.duration_s is None else started_ns + round(args.duration_s * NS_PER_S)
@@ -900,13 +1374,13 @@ def cmd_record(args: argparse.Namespace) -> int:
                     _stderr(recorder.stats().line())
                     next_ns += round(PROGRESS_PERIOD_S * NS_PER_S)
         stats = recorder.stats()
-        summary = {"file": str(args.out), **stats.summary()}
+        summary = {"file": str(args.out), "files": [str(f) for f in files], **stats.summary()}
         if recorder.error is not None:
             _stderr(f"pvonav: writing {args.out} failed: {recorder.error}")
             return EXIT_FAILED
-        _stderr(stats.line() + f" into {args.out} (finalised)")
+        _stderr(stats.line() + f" into {', '.join(str(f) for f in files)} (finalised)")
         if args.json:
-            print(json.dumps(summary), flush=True)
+            print(json.dumps(summary, allow_nan=False), flush=True)
         return EXIT_OK
     finally:
         if signals is not None:

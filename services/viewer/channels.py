@@ -7,6 +7,15 @@ latest odometry as its origin. The collision-probability map lives in
 velocity space, frame :data:`VELOCITY_FRAME`, where one metre stands for one
 m/s (``x`` = ``vx``, ``y`` = ``vy``).
 
+Channels (:data:`CHANNELS`): one table of every Foxglove topic, its schema
+and its encoding, from which the viewer's WebSocket channels and the
+recorder's MCAP channels are both made. Protobuf topics carry the SDK's
+well-known schemas (``foxglove.Grid``, ``foxglove.LaserScan``, ...: schema
+encoding ``protobuf``, a ``FileDescriptorSet``); the flat messages
+(supervisor state, proposal, navigation status) are JSON with a JSON Schema.
+:class:`Scene` turns a stream of pvonav messages into :class:`Out` messages
+for those channels: the viewer and ``pvonav record`` run the same one.
+
 Grid layout (``foxglove.Grid``): pvonav grids are indexed ``[ix, iy]`` (world
 x first, see :mod:`shared.geometry`); a Foxglove grid is row-major with
 columns along its pose's x and rows along its y, so the data is the
@@ -20,10 +29,13 @@ protobuf dependency.
 
 from __future__ import annotations
 
+import json
 import math
 import struct
+from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
+from types import MappingProxyType
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -31,15 +43,21 @@ import numpy.typing as npt
 from foxglove.messages import (
     ArrowPrimitive,
     Color,
+    CylinderPrimitive,
+    FrameTransform,
     Grid,
     LaserScan,
+    Log,
+    LogLevel,
     PackedElementField,
     PackedElementFieldNumericType,
     Pose,
+    PoseInFrame,
     PosesInFrame,
     Quaternion,
     SceneEntity,
     SceneUpdate,
+    TextPrimitive,
     Timestamp,
     Vector2,
     Vector3,
@@ -47,7 +65,10 @@ from foxglove.messages import (
 
 from shared.geometry import GridGeometry
 from shared.messages import (
+    Goal,
     GridMsg,
+    Message,
+    NavStatus,
     Odometry,
     Proposal,
     RouteMsg,
@@ -60,20 +81,28 @@ if TYPE_CHECKING:
     from shared.scenario import Scenario
 
 __all__ = [
+    "CHANNELS",
     "ODOM_FRAME",
     "TOPICS",
     "VELOCITY_FRAME",
+    "Channel",
     "CollisionMap",
+    "Out",
     "ProtoFields",
+    "Scene",
     "VelocityArrows",
     "VelocityWindow",
     "collision_map",
     "collision_map_grid",
+    "frame_transform",
+    "goal_marker",
     "grid_cells",
     "json_schema_of",
     "laser_scan",
+    "log_line",
     "message_json",
     "occupancy_grid",
+    "robot_pose",
     "route",
     "speed_color",
     "timestamp",
@@ -86,17 +115,7 @@ __all__ = [
 ODOM_FRAME = "odom"
 VELOCITY_FRAME = "pvo_velocity"
 
-# Topic of every channel the viewer publishes, by what it shows.
-TOPICS: Mapping[str, str] = {
-    "grid": "/pvonav/grid",
-    "velocity_field": "/pvonav/velocity_field",
-    "scan": "/pvonav/scan",
-    "trajectory": "/pvonav/trajectory",
-    "route": "/pvonav/route",
-    "collision_map": "/pvonav/collision_map",
-    "supervisor_state": "/pvonav/supervisor_state",
-    "proposal": "/pvonav/proposal",
-}
+BASE_FRAME = "base_link"
 
 # One Foxglove grid cell: P(Occ) then the cluster label (-1 free, 0 unknown, 1..K, K+1 robot).
 GRID_CELL_DTYPE = np.dtype([("occupancy", "<f4"), ("label", "<i2")])
@@ -335,6 +354,124 @@ def route(msg: RouteMsg) -> PosesInFrame:
     return PosesInFrame(timestamp=timestamp(msg.stamp_ns), frame_id=msg.frame_id, poses=poses)
 
 
+# --- the robot's pose, the goal and log lines ------------------------------------------------
+
+
+def robot_pose(msg: Odometry) -> PoseInFrame:
+    """The robot's pose from its odometry, in the odometry frame."""
+    x, y, z = msg.position_m
+    qx, qy, qz, qw = msg.orientation_xyzw
+    return PoseInFrame(
+        timestamp=timestamp(msg.stamp_ns),
+        frame_id=ODOM_FRAME,
+        pose=Pose(position=Vector3(x=x, y=y, z=z), orientation=Quaternion(x=qx, y=qy, z=qz, w=qw)),
+    )
+
+
+def frame_transform(msg: Odometry) -> FrameTransform:
+    """``odom -> base_link`` (the odometry's child frame): a 3D panel can follow the robot."""
+    x, y, z = msg.position_m
+    qx, qy, qz, qw = msg.orientation_xyzw
+    return FrameTransform(
+        timestamp=timestamp(msg.stamp_ns),
+        parent_frame_id=ODOM_FRAME,
+        child_frame_id=msg.child_frame_id or BASE_FRAME,
+        translation=Vector3(x=x, y=y, z=z),
+        rotation=Quaternion(x=qx, y=qy, z=qz, w=qw),
+    )
+
+
+_GOAL_RADIUS_M = 0.25
+_GOAL_COLOR = Color(r=0.1, g=0.8, b=0.2, a=0.6)
+
+
+def goal_marker(
+    position_m: tuple[float, float], *, yaw_rad: float | None, stamp_ns: int
+) -> SceneUpdate:
+    """One scene entity ``"goal"``: a disc at the goal, an arrow along ``yaw_rad`` if given.
+
+    The goal's ``frame_id`` (``odom`` or ``map``) names the odometry frame either way
+    (:class:`shared.messages.Goal`), so the marker is drawn there. The entity id is
+    constant: a new goal replaces the old one.
+    """
+    x_m, y_m = position_m
+    d = 2.0 * _GOAL_RADIUS_M
+    arrows = []
+    if yaw_rad is not None:
+        arrows.append(
+            ArrowPrimitive(
+                pose=_pose(x_m, y_m, z_m=_ARROW_Z_M, yaw_rad=yaw_rad),
+                shaft_length=_SHAFT_FRACTION * d,
+                shaft_diameter=_SHAFT_DIAMETER_M,
+                head_length=(1.0 - _SHAFT_FRACTION) * d,
+                head_diameter=2 * _HEAD_DIAMETER_M,
+                color=Color(r=0.0, g=0.5, b=0.0, a=1.0),
+            )
+        )
+    entity = SceneEntity(
+        timestamp=timestamp(stamp_ns),
+        frame_id=ODOM_FRAME,
+        id="goal",
+        cylinders=[
+            CylinderPrimitive(
+                pose=_pose(x_m, y_m, z_m=0.01),
+                size=Vector3(x=d, y=d, z=0.02),
+                bottom_scale=1.0,
+                top_scale=1.0,
+                color=_GOAL_COLOR,
+            )
+        ],
+        arrows=arrows,
+        texts=[
+            TextPrimitive(
+                pose=_pose(x_m, y_m, z_m=0.3),
+                billboard=True,
+                font_size=14.0,
+                scale_invariant=True,
+                color=Color(r=1.0, g=1.0, b=1.0, a=1.0),
+                text="goal",
+            )
+        ],
+    )
+    return SceneUpdate(entities=[entity])
+
+
+_NAV_LEVELS: Mapping[str, LogLevel] = {
+    "idle": LogLevel.Info,
+    "moving": LogLevel.Info,
+    "arrived": LogLevel.Info,
+    "stalled": LogLevel.Warning,
+    "blocked": LogLevel.Error,
+}
+_SUPERVISOR_LEVELS: Mapping[str, LogLevel] = {
+    "waiting": LogLevel.Info,
+    "running": LogLevel.Info,
+    "braking": LogLevel.Warning,
+    "stopped": LogLevel.Warning,
+    "estop": LogLevel.Error,
+}
+
+
+def log_line(msg: NavStatus | SupervisorState) -> Log:
+    """A ``foxglove.Log`` line for a navigation or supervisor state (shown on each change)."""
+    if isinstance(msg, NavStatus):
+        gx, gy = msg.goal_m
+        left = f"{msg.remaining_m:.1f} m left" if math.isfinite(msg.remaining_m) else "no grid yet"
+        text = f"nav {msg.state}: {msg.reason or '-'} (goal ({gx:.2f}, {gy:.2f}), {left})"
+        return Log(
+            timestamp=timestamp(msg.stamp_ns),
+            level=_NAV_LEVELS.get(msg.state, LogLevel.Unknown),
+            message=text,
+            name="pvo_planner",
+        )
+    return Log(
+        timestamp=timestamp(msg.stamp_ns),
+        level=_SUPERVISOR_LEVELS.get(msg.state, LogLevel.Unknown),
+        message=f"supervisor {msg.state}: {msg.reason or '-'}",
+        name="supervisor",
+    )
+
+
 # --- the collision-probability map over velocities ---------------------------------------------
 
 
@@ -458,9 +595,15 @@ def collision_map_grid(cmap: CollisionMap) -> Grid:
 
 _JSON_TYPES = {"int": "integer", "float": "number", "str": "string", "bool": "boolean"}
 
+JsonMessageType = type[SupervisorState] | type[Proposal] | type[NavStatus]
 
-def json_schema_of(message_type: type[SupervisorState] | type[Proposal]) -> dict[str, object]:
-    """A JSON schema of a flat message type: scalars, tuples as arrays, state names as strings."""
+
+def json_schema_of(message_type: JsonMessageType) -> dict[str, object]:
+    """A JSON schema of a flat message type: scalars, tuples as arrays, state names as strings.
+
+    Numbers that are not finite (``NavStatus.remaining_m`` before the first grid)
+    travel as ``null``: JSON has no infinity.
+    """
     properties: dict[str, object] = {}
     for f in fields(message_type):
         annotation = str(f.type)  # a string: the module has `from __future__ import annotations`
@@ -468,7 +611,7 @@ def json_schema_of(message_type: type[SupervisorState] | type[Proposal]) -> dict
             properties[f.name] = {"type": "array", "items": {"type": "number"}}
         else:
             properties[f.name] = {"type": _JSON_TYPES.get(annotation, "string")}
-    return {"type": "object", "title": message_type.type_tag, "properties": properties}
+    return {"type": "object", "title": f"pvonav.{message_type.type_tag}", "properties": properties}
 
 
 def _json_value(value: object) -> object:
@@ -479,9 +622,200 @@ def _json_value(value: object) -> object:
     return value
 
 
-def message_json(msg: SupervisorState | Proposal) -> dict[str, object]:
+def message_json(msg: SupervisorState | Proposal | NavStatus) -> dict[str, object]:
     """A flat message as a JSON object (tuples as lists, non-finite numbers as null)."""
     return {f.name: _json_value(getattr(msg, f.name)) for f in fields(msg)}
+
+
+# --- the channels -------------------------------------------------------------------------
+
+FoxgloveMessage = Grid | LaserScan | SceneUpdate | PosesInFrame | PoseInFrame | FrameTransform | Log
+PROTOBUF = "protobuf"
+JSON = "json"
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Channel:
+    """One Foxglove channel: topic, schema and message encoding (MCAP's and the WebSocket's).
+
+    ``schema_encoding`` is ``"protobuf"`` (``schema_data`` a serialised
+    ``FileDescriptorSet``, as the SDK's ``get_schema()`` gives it) or
+    ``"jsonschema"``; ``message_encoding`` is ``"protobuf"`` or ``"json"``.
+    """
+
+    topic: str
+    schema_name: str
+    schema_encoding: str
+    schema_data: bytes
+    message_encoding: str
+
+
+def _protobuf(topic: str, message_type: type[FoxgloveMessage]) -> Channel:
+    schema = message_type.get_schema()
+    return Channel(
+        topic=topic,
+        schema_name=schema.name,
+        schema_encoding=schema.encoding,
+        schema_data=bytes(schema.data),
+        message_encoding=PROTOBUF,
+    )
+
+
+def _json(topic: str, message_type: JsonMessageType) -> Channel:
+    schema = json_schema_of(message_type)
+    return Channel(
+        topic=topic,
+        schema_name=str(schema["title"]),
+        schema_encoding="jsonschema",
+        schema_data=json.dumps(schema).encode(),
+        message_encoding=JSON,
+    )
+
+
+# Every channel the viewer serves, by what it shows (``pvonav record`` writes all but
+# the trajectory and the collision map: see services.launcher.recorder).
+CHANNELS: Mapping[str, Channel] = MappingProxyType(
+    {
+        "grid": _protobuf("/pvonav/grid", Grid),
+        "velocity_field": _protobuf("/pvonav/velocity_field", SceneUpdate),
+        "scan": _protobuf("/pvonav/scan", LaserScan),
+        "pose": _protobuf("/pvonav/pose", PoseInFrame),
+        "tf": _protobuf("/pvonav/tf", FrameTransform),
+        "trajectory": _protobuf("/pvonav/trajectory", PosesInFrame),
+        "route": _protobuf("/pvonav/route", PosesInFrame),
+        "goal": _protobuf("/pvonav/goal", SceneUpdate),
+        "collision_map": _protobuf("/pvonav/collision_map", Grid),
+        "log": _protobuf("/pvonav/log", Log),
+        "supervisor_state": _json("/pvonav/supervisor_state", SupervisorState),
+        "proposal": _json("/pvonav/proposal", Proposal),
+        "nav_status": _json("/pvonav/nav_status", NavStatus),
+    }
+)
+# Topic of every channel, by name.
+TOPICS: Mapping[str, str] = MappingProxyType({n: c.topic for n, c in CHANNELS.items()})
+
+
+@dataclass(frozen=True, slots=True)
+class Out:
+    """One message for the channel ``CHANNELS[channel]``."""
+
+    channel: str
+    message: FoxgloveMessage | dict[str, object]
+
+    @property
+    def topic(self) -> str:
+        return CHANNELS[self.channel].topic
+
+    def payload(self) -> bytes:
+        """The message's bytes in its channel's encoding (strict JSON: null, never NaN)."""
+        if isinstance(self.message, dict):
+            return json.dumps(self.message, allow_nan=False).encode()
+        return self.message.encode()
+
+
+class Scene:
+    """A stream of pvonav messages as Foxglove messages: what the viewer serves and what
+    ``pvonav record`` writes beside the pvonav channels (one conversion for both).
+
+    Holds what a message alone does not say: the latest odometry (a scan is drawn
+    at the robot's pose; none before the first odometry), the path so far, the last
+    navigation and supervisor states (a :data:`CHANNELS` ``"log"`` line on each
+    change) and the goal drawn (a new ``"goal"`` marker when a :class:`Goal` comes or
+    the navigation status follows another goal: the scenario's own goal has no
+    :class:`Goal` message).
+    """
+
+    def __init__(
+        self,
+        *,
+        arrow_stride_cells: int = 2,
+        max_trajectory_poses: int = 5000,
+        trajectory_min_step_m: float = 0.01,
+    ) -> None:
+        if arrow_stride_cells < 1:
+            raise ValueError(f"arrow_stride_cells must be >= 1, got {arrow_stride_cells}")
+        if max_trajectory_poses < 2:
+            raise ValueError(f"max_trajectory_poses must be >= 2, got {max_trajectory_poses}")
+        self._arrow_stride_cells = arrow_stride_cells
+        self._min_step_m = trajectory_min_step_m
+        self._odometry: Odometry | None = None
+        self._path: deque[tuple[float, float, float]] = deque(maxlen=max_trajectory_poses)
+        self._path_changed = False
+        self._nav_state: str | None = None
+        self._supervisor_state: str | None = None
+        self._goal_m: tuple[float, float] | None = None
+
+    def convert(self, msg: Message) -> list[Out]:
+        """The Foxglove messages of ``msg`` (none for types without a view)."""
+        if isinstance(msg, Odometry):
+            return self.odometry(msg)
+        if isinstance(msg, PvoLaserScan):
+            return self.scan(msg)
+        if isinstance(msg, GridMsg):
+            return self.grid(msg)
+        if isinstance(msg, RouteMsg):
+            return [Out("route", route(msg))]
+        if isinstance(msg, Proposal):
+            return [Out("proposal", message_json(msg))]
+        if isinstance(msg, SupervisorState):
+            return self.supervisor_state(msg)
+        if isinstance(msg, NavStatus):
+            return self.nav_status(msg)
+        if isinstance(msg, Goal):
+            return self.goal(msg)
+        return []
+
+    def odometry(self, msg: Odometry) -> list[Out]:
+        """The pose and ``odom -> base_link``; the path grows by poses >= 1 cm apart."""
+        self._odometry = msg
+        x, y, _z = msg.position_m
+        last = self._path[-1] if self._path else None
+        if last is None or math.hypot(x - last[0], y - last[1]) >= self._min_step_m:
+            self._path.append((x, y, msg.yaw_rad))
+            self._path_changed = True
+        return [Out("pose", robot_pose(msg)), Out("tf", frame_transform(msg))]
+
+    def trajectory(self, *, stamp_ns: int) -> list[Out]:
+        """The path so far, if it grew since the last call (the viewer's, at its rate)."""
+        if not self._path_changed:
+            return []
+        self._path_changed = False
+        path = np.asarray(self._path, dtype=np.float64)  # [P, 3]
+        return [Out("trajectory", trajectory(path[:, :2], yaws_rad=path[:, 2], stamp_ns=stamp_ns))]
+
+    def scan(self, msg: PvoLaserScan) -> list[Out]:
+        if self._odometry is None:
+            return []  # no pose to place it at yet
+        return [Out("scan", laser_scan(msg, robot=self._odometry))]
+
+    def grid(self, msg: GridMsg) -> list[Out]:
+        arrows = velocity_arrows(msg, stride_cells=self._arrow_stride_cells)
+        return [
+            Out("grid", occupancy_grid(msg)),
+            Out("velocity_field", velocity_scene(arrows, stamp_ns=msg.stamp_ns)),
+        ]
+
+    def supervisor_state(self, msg: SupervisorState) -> list[Out]:
+        out = [Out("supervisor_state", message_json(msg))]
+        if msg.state != self._supervisor_state:
+            self._supervisor_state = msg.state
+            out.append(Out("log", log_line(msg)))
+        return out
+
+    def nav_status(self, msg: NavStatus) -> list[Out]:
+        out = [Out("nav_status", message_json(msg))]
+        if msg.state != self._nav_state:
+            self._nav_state = msg.state
+            out.append(Out("log", log_line(msg)))
+        if msg.goal_m != self._goal_m:
+            self._goal_m = msg.goal_m
+            out.append(Out("goal", goal_marker(msg.goal_m, yaw_rad=None, stamp_ns=msg.stamp_ns)))
+        return out
+
+    def goal(self, msg: Goal) -> list[Out]:
+        self._goal_m = msg.position_m
+        marker = goal_marker(msg.position_m, yaw_rad=msg.yaw_rad, stamp_ns=msg.stamp_ns)
+        return [Out("goal", marker)]
 
 
 # --- reading the wire form back -------------------------------------------------------

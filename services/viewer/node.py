@@ -1,23 +1,46 @@
 """``pvonav view``: a live Foxglove view of one robot's stack, optionally recorded to MCAP.
 
-A Foxglove WebSocket server on 127.0.0.1 (``--port``, default 8765; open it
-in Foxglove with "Open connection", ``ws://127.0.0.1:8765``) with these
-channels (see :data:`services.viewer.channels.TOPICS`):
+A Foxglove WebSocket server on 127.0.0.1 (``--port``, default 8765). It starts
+at once and prints where to open it::
+
+    pvonav view: open ws://127.0.0.1:8765 in Foxglove (Open connection > Foxglove WebSocket)
+
+then joins the stack; a viewer started before the stack waits for it (it says
+so once) until Ctrl-C. Its channels (see
+:data:`services.viewer.channels.CHANNELS`), converted by the same
+:class:`services.viewer.channels.Scene` that ``pvonav record`` uses:
 
 * ``/pvonav/grid`` (``foxglove.Grid``): P(Occ) and cluster labels;
 * ``/pvonav/velocity_field`` (``foxglove.SceneUpdate``): mean velocity of
   occupied cells as arrows coloured by speed, subsampled;
 * ``/pvonav/scan`` (``foxglove.LaserScan``), placed at the robot's odometry pose;
+* ``/pvonav/pose`` (``foxglove.PoseInFrame``) and ``/pvonav/tf``
+  (``foxglove.FrameTransform``, ``odom -> base_link``): the robot;
 * ``/pvonav/trajectory`` (``foxglove.PosesInFrame``): the robot's path;
 * ``/pvonav/route`` (``foxglove.PosesInFrame``, drawn like the trajectory): the
-  planner's global route (published on ``planner/route`` with pvonav's control
-  rule only, and only when it changes: the viewer sends the latest again every
-  :data:`ROUTE_REFRESH_S`, so a Foxglove client that connects later still sees it);
+  planner's global route, and ``/pvonav/goal`` (``foxglove.SceneUpdate``): a
+  marker at the goal followed (from ``nav/goal`` and ``nav/status``). Both are
+  sent when they change and the latest again every :data:`HELD_REFRESH_S`, so
+  a Foxglove client that connects later still sees them;
 * ``/pvonav/collision_map`` (``foxglove.Grid``, frame ``pvo_velocity``):
   ``P_{0:T}`` over the scenario's velocity window, recomputed from the latest
   grid at ``--collision-map-hz`` (needs ``--scenario``: proposals carry only
   the chosen velocity's numbers);
-* ``/pvonav/supervisor_state`` and ``/pvonav/proposal`` (JSON).
+* ``/pvonav/supervisor_state``, ``/pvonav/proposal`` and ``/pvonav/nav_status``
+  (JSON), and ``/pvonav/log`` (``foxglove.Log``): a line on every change of the
+  supervisor's or the navigation's state.
+
+WebSocket subprotocols: foxglove-sdk's server accepts exactly one,
+:data:`SUBPROTOCOL` (``foxglove.sdk.v1``); the SDK has no option for another
+(its handshake compares the client's list with that one constant). The
+Foxglove app, Lichtblick 1.22.1 and later (they offer ``foxglove.sdk.v1``
+beside ``foxglove.websocket.v1``) and any client that offers
+``foxglove.sdk.v1`` connect; the protocol is the same as
+``foxglove.websocket.v1`` under a new name. A client that offers only
+``foxglove.websocket.v1`` (Lichtblick before 1.22.1, ``@foxglove/ws-protocol``'s
+``FoxgloveClient`` built with its default ``SUPPORTED_SUBPROTOCOL``) is refused
+with HTTP 400: give such a client ``["foxglove.sdk.v1"]`` (ws-protocol 0.7.5
+and later accept it), or upgrade Lichtblick.
 
 ``--record OUT.mcap`` writes the same channels, with their Foxglove schemas.
 Needs the optional ``foxglove-sdk`` (``pip install pvonav[viz]``); without
@@ -28,19 +51,15 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import json
 import logging
 import sys
 import threading
 import time
-from collections import deque
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, TypeVar
-
-import numpy as np
 
 from shared.bus import Bus, BusError, Subscriber, ZenohBus
 from shared.clock import NS_PER_S, Pacer, SystemClock
@@ -48,9 +67,11 @@ from shared.keys import Keys
 from shared.logs import init_logging
 from shared.messages import (
     CodecError,
+    Goal,
     GridMsg,
     LaserScan,
-    MessageBase,
+    Message,
+    NavStatus,
     Odometry,
     Proposal,
     RouteMsg,
@@ -66,27 +87,45 @@ from shared.zenoh_config import (
 )
 
 if TYPE_CHECKING:
+    from services.viewer.channels import Out
     from shared.scenario import Scenario
 
-__all__ = ["ViewerOptions", "add_parser", "cmd", "main", "run_viewer"]
+__all__ = [
+    "SUBPROTOCOL",
+    "ViewerOptions",
+    "add_parser",
+    "cmd",
+    "foxglove_available",
+    "main",
+    "run_viewer",
+]
 
 logger = logging.getLogger(__name__)
 
-_M = TypeVar("_M", bound=MessageBase)
+_M = TypeVar("_M", bound=Message)
 
 SERVICE = "viewer"
 EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_BAD_INPUT = 2
+# What foxglove-sdk's WebSocket server accepts (fixed in the SDK: see the module doc).
+SUBPROTOCOL = "foxglove.sdk.v1"
 DESCRIPTION = (
-    "A live Foxglove view of one robot's stack (grid, velocity field, scan, trajectory, "
-    "route, collision map over velocities, supervisor state) on a WebSocket server on "
-    "127.0.0.1, optionally recorded to MCAP. Needs pvonav[viz]."
+    "A live Foxglove view of one robot's stack (grid, velocity field, scan, pose, trajectory, "
+    "route, goal, collision map over velocities, supervisor and navigation state) on a "
+    "WebSocket server on 127.0.0.1, optionally recorded to MCAP. Waits for the stack if it "
+    f"is not up yet. Speaks the WebSocket subprotocol {SUBPROTOCOL} (the Foxglove app, "
+    "Lichtblick 1.22.1 or later). Needs pvonav[viz]."
 )
 MISSING_SDK = "pvonav view needs foxglove-sdk: install pvonav[viz] (pip install 'pvonav[viz]')"
 TRAJECTORY_MIN_STEP_M = 0.01
-ROUTE_REFRESH_S = 1.0
+HELD_REFRESH_S = 1.0
+# Channels whose latest message is sent again every HELD_REFRESH_S (they change seldom).
+HELD_CHANNELS = frozenset({"route", "goal"})
 ODOMETRY_MAILBOX = 256
+BUS_RETRY_S = 1.0
+
+Announce = Callable[[str], None]
 
 
 def foxglove_available() -> bool:
@@ -190,6 +229,10 @@ def _options_from_args(args: argparse.Namespace) -> ViewerOptions:
     )
 
 
+def _print_line(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
 def cmd(args: argparse.Namespace) -> int:
     """Run ``pvonav view``: 0 after a clean stop, 2 without foxglove-sdk or on bad input."""
     if not foxglove_available():
@@ -202,7 +245,7 @@ def cmd(args: argparse.Namespace) -> int:
     except ValueError as error:  # ScenarioError is a ValueError
         print(f"pvonav view: refused: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    return run_viewer(options)
+    return run_viewer(options, announce=_print_line)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -230,38 +273,33 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 class _Channels:
-    """The Foxglove channels of one view, on their own context."""
+    """The Foxglove channels of one view (every one of ``CHANNELS``), on their own context."""
 
     def __init__(self) -> None:
         import foxglove  # noqa: PLC0415
-        from foxglove.channels import (  # noqa: PLC0415
-            GridChannel,
-            LaserScanChannel,
-            PosesInFrameChannel,
-            SceneUpdateChannel,
-        )
 
-        from services.viewer import channels as conv  # noqa: PLC0415
+        from services.viewer.channels import CHANNELS  # noqa: PLC0415
 
         self.context = foxglove.Context()
-        t = conv.TOPICS
-        ctx = self.context
-        self.grid = GridChannel(t["grid"], context=ctx)
-        self.velocity_field = SceneUpdateChannel(t["velocity_field"], context=ctx)
-        self.scan = LaserScanChannel(t["scan"], context=ctx)
-        self.trajectory = PosesInFrameChannel(t["trajectory"], context=ctx)
-        self.route = PosesInFrameChannel(t["route"], context=ctx)
-        self.collision_map = GridChannel(t["collision_map"], context=ctx)
-        self.supervisor_state = foxglove.Channel(
-            t["supervisor_state"], schema=conv.json_schema_of(SupervisorState), context=ctx
-        )
-        self.proposal = foxglove.Channel(
-            t["proposal"], schema=conv.json_schema_of(Proposal), context=ctx
-        )
+        self._by_name = {
+            name: foxglove.Channel(
+                c.topic,
+                schema=foxglove.Schema(
+                    name=c.schema_name, encoding=c.schema_encoding, data=c.schema_data
+                ),
+                message_encoding=c.message_encoding,
+                context=self.context,
+            )
+            for name, c in CHANNELS.items()
+        }
+
+    def log(self, out: Out, *, log_time: int) -> None:
+        self._by_name[out.channel].log(out.payload(), log_time=log_time)
 
 
 class _View:
-    """Converts the newest input of each kind and logs it on its channel."""
+    """Converts the newest input of each kind (:class:`~services.viewer.channels.Scene`) and
+    logs it on its channel."""
 
     def __init__(self, options: ViewerOptions, *, channels: _Channels, counters: Counters) -> None:
         from services.viewer import channels as conv  # noqa: PLC0415
@@ -270,13 +308,12 @@ class _View:
         self._options = options
         self._ch = channels
         self._counters = counters
-        self._odometry: Odometry | None = None
-        self._positions: deque[tuple[float, float, float]] = deque(
-            maxlen=options.max_trajectory_poses
+        self._scene = conv.Scene(
+            arrow_stride_cells=options.arrow_stride_cells,
+            max_trajectory_poses=options.max_trajectory_poses,
+            trajectory_min_step_m=TRAJECTORY_MIN_STEP_M,
         )
-        self._trajectory_changed = False
-        self._route: RouteMsg | None = None
-        self._route_logged_ns: int | None = None  # monotonic
+        self._held: dict[str, tuple[Out, int]] = {}  # channel -> (latest, monotonic ns logged)
         self._latest_grid: GridMsg | None = None
         self._grid_lock = threading.Lock()
         self._grid_ready = threading.Condition(self._grid_lock)
@@ -293,100 +330,58 @@ class _View:
         self._counters.count_in()
         return message
 
-    def on_odometry(self, subscriber: Subscriber) -> None:
+    def _log(self, outs: Sequence[Out], now_ns: int, *, monotonic_ns: int) -> None:
+        for out in outs:
+            self._ch.log(out, log_time=now_ns)
+            if out.channel in HELD_CHANNELS:
+                self._held[out.channel] = (out, monotonic_ns)
+        self._counters.count_out(len(outs))
+
+    def on_odometry(self, subscriber: Subscriber, now_ns: int, *, monotonic_ns: int) -> None:
+        """Every pending odometry grows the path; the newest one's pose goes out."""
+        outs: list[Out] = []
         while (sample := subscriber.recv(0.0)) is not None:
             odometry = self._decode(Odometry, subscriber, sample.payload)
-            if odometry is None:
-                continue
-            self._odometry = odometry
-            x, y, _z = odometry.position_m
-            last = self._positions[-1] if self._positions else None
-            if last is None or np.hypot(x - last[0], y - last[1]) >= TRAJECTORY_MIN_STEP_M:
-                self._positions.append((x, y, odometry.yaw_rad))
-                self._trajectory_changed = True
+            if odometry is not None:
+                outs = self._scene.odometry(odometry)
+        self._log(outs, now_ns, monotonic_ns=monotonic_ns)
 
-    def publish_trajectory(self, now_ns: int) -> None:
-        if not self._trajectory_changed:
-            return
-        path = np.asarray(self._positions, dtype=np.float64)  # [P, 3]
-        self._ch.trajectory.log(
-            self._conv.trajectory(path[:, :2], yaws_rad=path[:, 2], stamp_ns=now_ns),
-            log_time=now_ns,
-        )
-        self._trajectory_changed = False
-        self._counters.count_out()
+    def publish_trajectory(self, now_ns: int, *, monotonic_ns: int) -> None:
+        self._log(self._scene.trajectory(stamp_ns=now_ns), now_ns, monotonic_ns=monotonic_ns)
 
-    def on_route(self, subscriber: Subscriber, now_ns: int, *, monotonic_ns: int) -> None:
-        """Log a new route at once, and the held one again every :data:`ROUTE_REFRESH_S`
-        (the planner sends it only when it changes)."""
-        sample = subscriber.latest()
-        if sample is not None:
-            route = self._decode(RouteMsg, subscriber, sample.payload)
-            if route is not None:
-                self._route = route
-                self._route_logged_ns = None
-        if self._route is None:
-            return
-        refresh_ns = round(ROUTE_REFRESH_S * NS_PER_S)
-        if self._route_logged_ns is not None and monotonic_ns - self._route_logged_ns < refresh_ns:
-            return
-        self._ch.route.log(self._conv.route(self._route), log_time=now_ns)
-        self._route_logged_ns = monotonic_ns
-        self._counters.count_out()
-
-    def on_grid(self, subscriber: Subscriber, now_ns: int) -> None:
-        sample = subscriber.latest()
-        if sample is None:
-            return
-        grid = self._decode(GridMsg, subscriber, sample.payload)
-        if grid is None:
-            return
-        conv = self._conv
-        self._ch.grid.log(conv.occupancy_grid(grid), log_time=now_ns)
-        arrows = conv.velocity_arrows(grid, stride_cells=self._options.arrow_stride_cells)
-        self._ch.velocity_field.log(
-            conv.velocity_scene(arrows, stamp_ns=grid.stamp_ns), log_time=now_ns
-        )
-        self._counters.count_out(2)
-        with self._grid_ready:
-            self._latest_grid = grid
-            self._grid_version += 1
-            self._grid_ready.notify_all()
-
-    def on_scan(self, subscriber: Subscriber, now_ns: int) -> None:
-        sample = subscriber.latest()
-        if sample is None:
-            return
-        scan = self._decode(LaserScan, subscriber, sample.payload)
-        if scan is None or self._odometry is None:
-            return  # no pose to place it at yet
-        self._ch.scan.log(self._conv.laser_scan(scan, robot=self._odometry), log_time=now_ns)
-        self._counters.count_out()
-
-    def on_json(
-        self,
-        subscriber: Subscriber,
-        message_type: type[SupervisorState] | type[Proposal],
-        now_ns: int,
+    def on_latest(
+        self, subscriber: Subscriber, message_type: type[Message], now_ns: int, *, monotonic_ns: int
     ) -> None:
+        """The newest pending message of ``subscriber``, converted and logged."""
         sample = subscriber.latest()
         if sample is None:
             return
         message = self._decode(message_type, subscriber, sample.payload)
         if message is None:
             return
-        channel = (
-            self._ch.supervisor_state if message_type is SupervisorState else self._ch.proposal
-        )
-        channel.log(json.dumps(self._conv.message_json(message)), log_time=now_ns)
-        self._counters.count_out()
+        self._log(self._scene.convert(message), now_ns, monotonic_ns=monotonic_ns)
+        if isinstance(message, GridMsg):
+            with self._grid_ready:
+                self._latest_grid = message
+                self._grid_version += 1
+                self._grid_ready.notify_all()
+
+    def refresh_held(self, now_ns: int, *, monotonic_ns: int) -> None:
+        """Log the held route and goal again once :data:`HELD_REFRESH_S` has passed (they are
+        sent on change only: a client that connects later would not see them)."""
+        refresh_ns = round(HELD_REFRESH_S * NS_PER_S)
+        due = [
+            out for out, logged_ns in self._held.values() if monotonic_ns - logged_ns >= refresh_ns
+        ]
+        self._log(due, now_ns, monotonic_ns=monotonic_ns)
 
     def collision_maps(self, stop: threading.Event) -> None:
         """Worker: the collision map of the newest grid, at most ``collision_map_hz``."""
         scenario = self._options.scenario
         if scenario is None:
             return
-        window = self._conv.velocity_window(scenario)
+        conv = self._conv
+        window = conv.velocity_window(scenario)
         period_s = 1.0 / self._options.collision_map_hz
         seen = 0
         while not stop.is_set():
@@ -397,13 +392,12 @@ class _View:
                 continue
             started = time.monotonic()
             try:
-                cmap = self._conv.collision_map(grid, window=window)
+                cmap = conv.collision_map(grid, window=window)
             except ValueError as error:  # a grid that does not fit the scenario's window
                 self._counters.fault("collision_map", str(error))
             else:
-                self._ch.collision_map.log(
-                    self._conv.collision_map_grid(cmap), log_time=time.time_ns()
-                )
+                out = conv.Out("collision_map", conv.collision_map_grid(cmap))
+                self._ch.log(out, log_time=time.time_ns())
                 self._counters.count_out()
             stop.wait(max(0.0, period_s - (time.monotonic() - started)))
 
@@ -419,7 +413,7 @@ class _View:
 
 
 @contextmanager
-def _sinks(options: ViewerOptions, channels: _Channels) -> Iterator[int]:
+def _sinks(options: ViewerOptions, channels: _Channels, *, announce: Announce) -> Iterator[int]:
     """The WebSocket server (and the MCAP writer); yields the server's port."""
     import foxglove  # noqa: PLC0415
 
@@ -436,17 +430,66 @@ def _sinks(options: ViewerOptions, channels: _Channels) -> Iterator[int]:
             context=channels.context,
         )
         stack.callback(server.stop)
-        logger.info("Foxglove WebSocket server on ws://127.0.0.1:%d", server.port)
+        announce(
+            f"pvonav view: open ws://127.0.0.1:{server.port} in Foxglove "
+            "(Open connection > Foxglove WebSocket)"
+        )
         if writer is not None:
-            logger.info("recording to %s", options.record_path)
+            announce(f"pvonav view: recording to {options.record_path}")
         yield server.port
 
 
-def run_viewer(options: ViewerOptions, *, bus: Bus | None = None) -> int:
-    """Serve the view until SIGINT/SIGTERM: 0 after a clean stop, 1 when the bus or the
-    WebSocket port cannot be had."""
+def _where(zenoh: ZenohOptions) -> str:
+    if zenoh.connect:
+        return ", ".join(zenoh.connect)
+    return f"the endpoints of {zenoh.resolved_config_file}"
+
+
+def _join_stack(options: ViewerOptions, *, stop: threading.Event, announce: Announce) -> Bus | None:
+    """A session with the stack, retried every :data:`BUS_RETRY_S` until one opens or ``stop``
+    is set (None then). A Zenoh client fails at once while no router is up."""
+    waiting = False
+    while True:
+        try:
+            bus = ZenohBus(build_zenoh_config(options.zenoh))
+        except BusError as error:
+            if not waiting:
+                announce(
+                    f"pvonav view: waiting for the stack at {_where(options.zenoh)} "
+                    "(Ctrl-C to stop)"
+                )
+                logger.info("no stack yet: %s", error)
+                waiting = True
+        else:
+            if waiting:
+                announce(f"pvonav view: joined the stack at {_where(options.zenoh)}")
+            return bus
+        if stop.wait(BUS_RETRY_S):
+            return None
+
+
+def _log_line(text: str) -> None:
+    logger.info("%s", text)
+
+
+def run_viewer(
+    options: ViewerOptions,
+    *,
+    bus: Bus | None = None,
+    stop: threading.Event | None = None,
+    announce: Announce | None = None,
+) -> int:
+    """Serve the view until SIGINT/SIGTERM (or ``stop``): 0 after a clean stop, 1 when the
+    WebSocket port or the MCAP file cannot be had.
+
+    Without ``bus``, joins the stack over Zenoh, waiting for it if it is not up.
+    ``announce`` gets the lines a person reads (the URL to open, waiting for the
+    stack); the log gets them by default. Signals are handled only on the main thread.
+    """
     try:
-        return _serve(options, bus=bus)
+        return _serve(
+            options, bus=bus, stop=stop or threading.Event(), announce=announce or _log_line
+        )
     except BusError as error:
         logger.error("cannot join the stack: %s", error)
     except RuntimeError as error:  # foxglove-sdk: port taken, MCAP file not writable
@@ -454,9 +497,10 @@ def run_viewer(options: ViewerOptions, *, bus: Bus | None = None) -> int:
     return EXIT_FAILED
 
 
-def _serve(options: ViewerOptions, *, bus: Bus | None) -> int:
+def _serve(
+    options: ViewerOptions, *, bus: Bus | None, stop: threading.Event, announce: Announce
+) -> int:
     clock = SystemClock()
-    stop = threading.Event()
     counters = Counters(service=SERVICE, clock=clock)
     keys = options.keys
     channels = _Channels()
@@ -464,16 +508,27 @@ def _serve(options: ViewerOptions, *, bus: Bus | None) -> int:
     logger.info("viewing %s (collision map: %s)", keys.root, "on" if options.scenario else "off")
     worker = threading.Thread(target=view.collision_maps, args=(stop,), name="collision_map")
     with ExitStack() as stack:
-        stack.enter_context(StopSignals(stop))
+        if threading.current_thread() is threading.main_thread():
+            stack.enter_context(StopSignals(stop))
+        stack.enter_context(_sinks(options, channels, announce=announce))
         if bus is None:
-            bus = stack.enter_context(ZenohBus(build_zenoh_config(options.zenoh)))
-        stack.enter_context(_sinks(options, channels))
-        grid = stack.enter_context(bus.subscriber(keys.grid, latest_only=True))
-        scan = stack.enter_context(bus.subscriber(keys.scan, latest_only=True))
+            bus = _join_stack(options, stop=stop, announce=announce)
+            if bus is None:
+                return EXIT_OK  # stopped while waiting for the stack
+            stack.enter_context(bus)
         odometry = stack.enter_context(bus.subscriber(keys.odometry, capacity=ODOMETRY_MAILBOX))
-        state = stack.enter_context(bus.subscriber(keys.supervisor_state, latest_only=True))
-        proposal = stack.enter_context(bus.subscriber(keys.proposal, latest_only=True))
-        route = stack.enter_context(bus.subscriber(keys.route, latest_only=True))
+        latest: list[tuple[Subscriber, type[Message]]] = [
+            (stack.enter_context(bus.subscriber(key, latest_only=True)), message_type)
+            for key, message_type in (
+                (keys.grid, GridMsg),
+                (keys.scan, LaserScan),
+                (keys.route, RouteMsg),
+                (keys.supervisor_state, SupervisorState),
+                (keys.proposal, Proposal),
+                (keys.nav_status, NavStatus),
+                (keys.goal, Goal),
+            )
+        ]
         stack.enter_context(bus.declare_liveliness(keys.liveliness(SERVICE)))
         worker.start()
         try:
@@ -482,14 +537,13 @@ def _serve(options: ViewerOptions, *, bus: Bus | None) -> int:
                 if pacer.last_overrun is not None:
                     late_ms = pacer.last_overrun.late_ns / 1e6
                     counters.fault("overrun", f"view update {late_ms:.0f} ms late")
-                now_ns = clock.wall_ns()
-                view.on_odometry(odometry)
-                view.on_grid(grid, now_ns)
-                view.on_scan(scan, now_ns)
-                view.publish_trajectory(now_ns)
-                view.on_route(route, now_ns, monotonic_ns=clock.now_ns())
-                view.on_json(state, SupervisorState, now_ns)
-                view.on_json(proposal, Proposal, now_ns)
+                now_ns, monotonic_ns = clock.wall_ns(), clock.now_ns()
+                # Odometry first: a scan is drawn at the newest pose.
+                view.on_odometry(odometry, now_ns, monotonic_ns=monotonic_ns)
+                for subscriber, message_type in latest:
+                    view.on_latest(subscriber, message_type, now_ns, monotonic_ns=monotonic_ns)
+                view.publish_trajectory(now_ns, monotonic_ns=monotonic_ns)
+                view.refresh_held(now_ns, monotonic_ns=monotonic_ns)
         finally:
             stop.set()
             view.wake()

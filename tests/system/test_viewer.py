@@ -25,7 +25,7 @@ import pytest
 
 from services.launcher.stack import Stack, StackOptions, free_port
 from services.viewer.node import foxglove_available
-from shared.messages import SUPERVISOR_STATES
+from shared.messages import NAV_STATES, SUPERVISOR_STATES
 from shared.scenario import SCENARIO_DIR, load_scenario
 
 pytestmark = [
@@ -36,6 +36,9 @@ pytestmark = [
 ]
 
 TEST_BUDGET_S = 60.0
+# Shown when the planner publishes its navigation status (and the goal it follows): not
+# waited for here, checked when they come.
+NAV_TOPICS = {"/pvonav/nav_status", "/pvonav/goal"}
 # foxglove-sdk >= 0.30 speaks "foxglove.sdk.v1"; older servers "foxglove.websocket.v1".
 SUBPROTOCOLS = ("foxglove.sdk.v1", "foxglove.websocket.v1")
 _WS_GUID = "258EAFA5-E914-47DA-95CA-C5AB0DC85B11"
@@ -131,11 +134,14 @@ class FoxgloveWsClient:
 
 def _check_message(schema_name: str, topic: str, payload: bytes, conv: Any) -> dict[str, Any]:
     """Decode one message of a viewer channel and check its content; a summary of it."""
-    if topic.endswith(("supervisor_state", "proposal")):
+    if topic.endswith(("supervisor_state", "proposal", "nav_status")):
         body = json.loads(payload)
         if topic.endswith("supervisor_state"):
             assert body["state"] in SUPERVISOR_STATES
             assert isinstance(body["stalled"], bool)
+        elif topic.endswith("nav_status"):
+            assert body["state"] in NAV_STATES
+            assert len(body["goal_m"]) == 2
         else:
             assert len(body["velocity_mps"]) == 2
             assert 0.0 <= body["p_collision"] <= 1.0
@@ -161,8 +167,20 @@ def _check_message(schema_name: str, topic: str, payload: bytes, conv: Any) -> d
         return {"beams": ranges.shape[0]}
     if schema_name == "foxglove.SceneUpdate":
         (entity,) = f.messages(2)
+        if topic.endswith("goal"):
+            assert entity.string(3) == "goal" and entity.string(2) == "odom"
+            return {"goal": True}
         assert entity.string(3) == "velocity_field"
         return {"arrows": len(entity.messages(7))}
+    if schema_name == "foxglove.PoseInFrame":
+        assert f.string(2) == "odom"
+        return {"pose": True}
+    if schema_name == "foxglove.FrameTransform":
+        assert (f.string(2), f.string(3)) == ("odom", "base_link")
+        return {"tf": True}
+    if schema_name == "foxglove.Log":
+        assert f.string(3).startswith(("supervisor ", "nav "))
+        return {"log": f.string(3)}
     if schema_name == "foxglove.PosesInFrame":
         assert f.string(2) == "odom"
         poses = f.messages(3)
@@ -213,6 +231,7 @@ def test_viewer_streams_every_channel_and_records_them(tmp_path: Path) -> None:
         },
     )
     topics = set(conv.TOPICS.values())
+    required = topics - NAV_TOPICS
     seen: dict[str, dict[str, Any]] = {}
     arrows = 0
     with Stack(options) as stack:
@@ -225,7 +244,7 @@ def test_viewer_streams_every_channel_and_records_them(tmp_path: Path) -> None:
             assert stack.wait_alive(options.services, timeout_s=30.0)
             channels: dict[int, dict[str, Any]] = {}
             by_subscription: dict[int, dict[str, Any]] = {}
-            while (set(seen) != topics or arrows == 0) and time.monotonic() < deadline:
+            while (not required <= set(seen) or arrows == 0) and time.monotonic() < deadline:
                 opcode, payload = client.recv()
                 if opcode == OP_TEXT:
                     body = json.loads(payload)
@@ -251,7 +270,7 @@ def test_viewer_streams_every_channel_and_records_them(tmp_path: Path) -> None:
         finally:
             client.close()
         assert {c["topic"] for c in channels.values()} == topics
-        assert set(seen) == topics, f"no message on {sorted(topics - set(seen))}"
+        assert required <= set(seen), f"no message on {sorted(required - set(seen))}"
         assert arrows > 0, "the velocity field never showed a moving cell"
         stack.signal("viewer", signal.SIGTERM)
         assert viewer.popen.wait(timeout=10.0) == 0, viewer.log_path.read_text()
@@ -266,8 +285,11 @@ def test_viewer_streams_every_channel_and_records_them(tmp_path: Path) -> None:
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
             if counts[channel.topic] == 1:
                 _check_message(schema.name if schema else "", channel.topic, message.data, conv)
-    assert set(counts) == topics
+    assert required <= set(counts) <= topics
     assert recorded[conv.TOPICS["grid"]] == "foxglove.Grid"
+    assert recorded[conv.TOPICS["pose"]] == "foxglove.PoseInFrame"
+    assert recorded[conv.TOPICS["tf"]] == "foxglove.FrameTransform"
+    assert recorded[conv.TOPICS["log"]] == "foxglove.Log"
     assert recorded[conv.TOPICS["velocity_field"]] == "foxglove.SceneUpdate"
     assert recorded[conv.TOPICS["scan"]] == "foxglove.LaserScan"
     assert recorded[conv.TOPICS["trajectory"]] == "foxglove.PosesInFrame"

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import math
-from types import ModuleType, SimpleNamespace
+from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -92,8 +92,9 @@ class _Log:
     def __init__(self) -> None:
         self.messages: list[tuple[bytes, int]] = []
 
-    def log(self, message: Any, *, log_time: int) -> None:
-        self.messages.append((message.encode(), log_time))
+    def log(self, out: Any, *, log_time: int) -> None:
+        assert out.channel == "route"
+        self.messages.append((out.payload(), log_time))
 
 
 def test_viewer_logs_a_new_route_at_once_and_repeats_the_held_one(conv: ModuleType) -> None:
@@ -102,12 +103,14 @@ def test_viewer_logs_a_new_route_at_once_and_repeats_the_held_one(conv: ModuleTy
     channel = _Log()
     view = node._View(
         node.ViewerOptions(keys=keys, zenoh=ZenohOptions(mode="client")),
-        channels=SimpleNamespace(route=channel),  # type: ignore[arg-type]
+        channels=channel,  # type: ignore[arg-type]
         counters=Counters(service="viewer", clock=clock),
     )
 
     def tick() -> None:
-        view.on_route(subscriber, clock.wall_ns(), monotonic_ns=clock.now_ns())
+        now_ns, monotonic_ns = clock.wall_ns(), clock.now_ns()
+        view.on_latest(subscriber, RouteMsg, now_ns, monotonic_ns=monotonic_ns)
+        view.refresh_held(now_ns, monotonic_ns=monotonic_ns)
         clock.advance(NS_PER_S // 10)
 
     with InMemoryBus() as bus:
