@@ -125,6 +125,7 @@ class Cause(StrEnum):
     SEQ_REGRESSED = "invalid_proposal:seq_regressed"
     STAMP_TOO_OLD = "invalid_proposal:stamp_too_old"
     STAMP_FROM_FUTURE = "invalid_proposal:stamp_from_future"
+    INPUT_TOO_OLD = "invalid_proposal:input_too_old"
     NON_FINITE = "invalid_proposal:non_finite"
     VELOCITY_BOUNDS = "invalid_proposal:velocity_bounds"
     ACCELERATION = "invalid_proposal:acceleration"
@@ -143,6 +144,8 @@ class ProposalLike(Protocol):
     def seq(self) -> int: ...
     @property
     def stamp_ns(self) -> int: ...
+    @property
+    def scan_stamp_ns(self) -> int: ...
     @property
     def velocity_mps(self) -> tuple[float, float]: ...
     @property
@@ -620,6 +623,11 @@ class Supervisor:
             return Cause.STAMP_TOO_OLD
         if -age_ns > self._max_stamp_age_ns:
             return Cause.STAMP_FROM_FUTURE
+        # The grid the planner worked on may be no older than grid_timeout_s either, by the
+        # stamp of the scan behind it (the robot's clock, not the planner's): a link slow
+        # towards the planner only brings fresh proposals planned on late grids.
+        if wall_ns - proposal.scan_stamp_ns > self._grid_timeout_ns:
+            return Cause.INPUT_TOO_OLD
         velocity = proposal.velocity_mps
         turn = proposal.angular_radps
         if not all(math.isfinite(v) for v in (*velocity, turn)):

@@ -55,6 +55,11 @@ class FakeProposal:
     braking: bool = False
     frame_id: str = "odom"
     angular_radps: float = 0.0
+    input_stamp_ns: int | None = None  # the scan behind it; None: the proposal's own stamp
+
+    @property
+    def scan_stamp_ns(self) -> int:
+        return self.stamp_ns if self.input_stamp_ns is None else self.input_stamp_ns
 
 
 class Rig:
@@ -74,14 +79,17 @@ class Rig:
         braking: bool = False,
         seq: int | None = None,
         stamp_age_s: float = 0.0,
+        input_age_s: float | None = None,
     ) -> Verdict:
         seq = self.next_seq if seq is None else seq
         self.next_seq = max(self.next_seq, seq + 1)
+        wall_ns = self.clock.wall_ns()
         proposal: ProposalLike = FakeProposal(
             seq=seq,
-            stamp_ns=self.clock.wall_ns() - round(stamp_age_s * NS_PER_S),
+            stamp_ns=wall_ns - round(stamp_age_s * NS_PER_S),
             velocity_mps=velocity,
             braking=braking,
+            input_stamp_ns=None if input_age_s is None else wall_ns - round(input_age_s * NS_PER_S),
         )
         verdict = self.sup.on_proposal(
             proposal, now_ns=self.clock.now_ns(), wall_ns=self.clock.wall_ns()
@@ -383,8 +391,20 @@ FAULTS = {
         reason="invalid_proposal:stamp_from_future",
         cycle=_once(lambda r: r.propose(V, stamp_age_s=-0.301)),
     ),
+    "input_too_old": FaultCase(
+        # A fresh proposal planned on a grid whose scan is older than grid_timeout_s.
+        reason="invalid_proposal:input_too_old",
+        cycle=_once(lambda r: r.propose(V, input_age_s=0.501)),
+    ),
     "estop": FaultCase(reason="estop", cycle=_estop, state=State.ESTOP),
 }
+
+
+def test_a_proposal_planned_on_a_grid_just_within_its_deadline_is_accepted() -> None:
+    rig = Rig()
+    rig.start_running(V)
+    rig.clock.advance(TICK_NS)
+    assert rig.propose(V, input_age_s=0.499).accepted
 
 
 def test_every_fault_has_its_own_reason() -> None:
