@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from shared.logs import init_logging
-from shared.scenario import Scenario, ScenarioError, load_scenario, with_overrides
+from shared.scenario import ROBOT_KINDS, Scenario, ScenarioError, load_scenario, with_overrides
 from shared.static_map import MapError, StaticMap, load_map_server
 
 if TYPE_CHECKING:
@@ -55,6 +55,12 @@ def _add_scenario_arguments(p: argparse.ArgumentParser, *, scenario_required: bo
     p.add_argument("--sensor-range-m", type=float, help="override the laser's range (metres)")
     p.add_argument("--seed", type=int, help="override the scenario's seed")
     p.add_argument(
+        "--robot-kind",
+        choices=ROBOT_KINDS,
+        help="holonomic or diff_drive: make the scenario's holonomic robot differential-drive "
+        "(its top speed, no reversing, 2 rad/s and 5 rad/s^2 of turn); default: the scenario's",
+    )
+    p.add_argument(
         "--map",
         type=Path,
         help="a ROS map_server map (YAML + PGM) of the static world, in the odom frame, for "
@@ -81,6 +87,7 @@ def _scenario_from(args: argparse.Namespace) -> Scenario:
         input=args.input,
         sensor_range_m=args.sensor_range_m,
         seed=args.seed,
+        robot_kind=args.robot_kind,
     )
 
 
@@ -450,6 +457,7 @@ def _up_options(args: argparse.Namespace, stack: StackFile) -> tuple[StackOption
         input=args.input if args.input is not None else stack.input,
         sensor_range_m=args.sensor_range_m,
         seed=args.seed,
+        robot_kind=args.robot_kind,
     )
     options = StackOptions(
         scenario=scenario,
@@ -593,7 +601,8 @@ def _add_eval(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--planner",
         action="append",
         metavar="NAME",
-        help="pvonav, paper, navground-hl, navground-orca; repeat or comma-separate "
+        help="pvonav, paper, pvonav-diff-drive, paper-diff-drive, navground-hl, navground-orca; "
+        "repeat or comma-separate "
         "(default pvonav; navground ones need pip install 'pvonav[eval]')",
     )
     p.add_argument(

@@ -338,6 +338,8 @@ class Stack:
             argv += ["--config", str(config)]
         if name in ("sensor_sim", "bof_estimator", "pvo_planner"):
             argv += ["--scenario", o.scenario_arg]
+        if name in ("sensor_sim", "pvo_planner"):
+            argv += ["--robot-kind", o.scenario.robot.kind]
         if name == "pvo_planner" and o.map_path is not None:
             argv += ["--map", str(o.map_path)]
         if name == "bof_estimator":

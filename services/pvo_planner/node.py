@@ -51,7 +51,7 @@ from shared.messages import (
     decode,
     encode,
 )
-from shared.scenario import Scenario, load_scenario
+from shared.scenario import ROBOT_KINDS, Scenario, load_scenario, with_overrides
 from shared.service import ServiceContext, common_parser, run_service
 from shared.static_map import StaticMap, load_map_server
 
@@ -456,6 +456,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         default="crossroad",
         help="scenario (name or TOML path) giving the robot's limits, goal, T_pred, P_safe",
     )
+    parser.add_argument(
+        "--robot-kind",
+        choices=ROBOT_KINDS,
+        help="make the scenario's holonomic robot differential-drive (diff_drive)",
+    )
     parser.add_argument("--device", help="override the torch device (e.g. cpu, cuda)")
     parser.add_argument(
         "--map",
@@ -469,7 +474,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     def prepare(args: argparse.Namespace) -> Prepared:
         config = load_config_file(PlannerConfig, args.config, overrides={"device": args.device})
         static_map = None if args.map is None else load_map_server(args.map)
-        return load_scenario(args.scenario), config, static_map
+        scenario = with_overrides(load_scenario(args.scenario), robot_kind=args.robot_kind)
+        return scenario, config, static_map
 
     def body(ctx: ServiceContext, prepared: Prepared) -> None:
         scenario, config, static_map = prepared

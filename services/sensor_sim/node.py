@@ -46,7 +46,7 @@ from shared.messages import (
     encode,
     quaternion_from_yaw,
 )
-from shared.scenario import Scenario, load_scenario, with_overrides
+from shared.scenario import ROBOT_KINDS, Scenario, load_scenario, with_overrides
 from shared.service import ServiceContext, common_parser, run_service
 
 __all__ = ["CommandInbox", "GoalInbox", "apply_command", "main", "scan_message"]
@@ -439,6 +439,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, help="override the scenario's seed")
     parser.add_argument("--clock", choices=CLOCK_MODES, help="override the clock mode")
     parser.add_argument(
+        "--robot-kind",
+        choices=ROBOT_KINDS,
+        help="make the scenario's holonomic robot differential-drive (diff_drive)",
+    )
+    parser.add_argument(
         "--command-key-file",
         type=Path,
         required=True,
@@ -452,6 +457,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             input=args.input,
             sensor_range_m=args.sensor_range_m,
             seed=args.seed,
+            robot_kind=args.robot_kind,
         )
         return scenario, config, load_key(args.command_key_file)
 

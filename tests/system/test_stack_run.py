@@ -115,14 +115,26 @@ def test_lockstep_over_processes_equals_pvonav_run(
 
 
 @pytest.mark.parametrize(
-    "name", ["suite/corridor_2m", "suite/gap_off_line", "suite/head_on_corridor"]
+    ("name", "kind"),
+    [
+        ("suite/corridor_2m", "holonomic"),
+        ("suite/gap_off_line", "holonomic"),
+        ("suite/head_on_corridor", "holonomic"),
+        # A differential-drive robot: body-frame proposals with a turn rate, through the
+        # supervisor to the simulated unicycle (scenes without a brake: see issue notes
+        # on the supervisor's braking ramp in lockstep).
+        ("suite/corridor_2m", "diff_drive"),
+        ("suite/gap_off_line", "diff_drive"),
+    ],
 )
 def test_lockstep_over_processes_equals_pvonav_run_on_suite_scenes(
-    name: str, tmp_path: Path, one_torch_thread: None
+    name: str, kind: str, tmp_path: Path, one_torch_thread: None
 ) -> None:
     # pvonav's rule, with the route and the static map, over processes as in one.
     path = tmp_path / "scene.toml"
-    scenario = write_scenario(scenario_to_dict(load_scenario(name)), path)
+    base = with_overrides(load_scenario(name), robot_kind=kind)
+    scenario = write_scenario(scenario_to_dict(base), path)
+    assert scenario.robot.kind == kind
     assert scenario.planner.control_rule == "pvonav"
     result, summary = run_over_processes(scenario, path, clock="lockstep", run_dir=tmp_path / "run")
     assert_reached_goal_safely(result, summary)
