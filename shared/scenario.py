@@ -1563,8 +1563,9 @@ def diff_drive_robot_table(scenario: Scenario) -> dict[str, object]:
     """The ``[robot]`` table of a differential-drive robot standing in for a holonomic one.
 
     Forward speed up to the holonomic robot's top speed (its norm limit and its
-    per-axis maxima, whichever is lower), no reversing, the lower per-axis
-    acceleration, :data:`DEFAULT_ANGULAR_SPEED_MAX_RADPS` and
+    per-axis maxima, whichever is lower), backwards as fast as it moves backwards
+    on both axes (not at all where an axis has no negative speed), the lower
+    per-axis acceleration, :data:`DEFAULT_ANGULAR_SPEED_MAX_RADPS` and
     :data:`DEFAULT_ANGULAR_ACCEL_MAX_RADPS2`; it starts facing along its start
     velocity, or towards the goal when it starts at rest.
     """
@@ -1584,7 +1585,9 @@ def diff_drive_robot_table(scenario: Scenario) -> dict[str, object]:
         "start_velocity_mps": [speed * math.cos(yaw), speed * math.sin(yaw)],
         "kind": "diff_drive",
         "start_yaw_rad": yaw,
-        "linear_speed_min_mps": 0.0,
+        # Backwards as fast as the holonomic robot moves backwards on both axes (not at all
+        # where an axis has no negative speed, as in the paper's experiments).
+        "linear_speed_min_mps": max(min(0.0, max(r.velocity_min_mps)), -top),
         "linear_speed_max_mps": top,
         "linear_accel_max_mps2": min(r.accel_max_mps2),
         "angular_speed_max_radps": DEFAULT_ANGULAR_SPEED_MAX_RADPS,

@@ -58,7 +58,8 @@ def _add_scenario_arguments(p: argparse.ArgumentParser, *, scenario_required: bo
         "--robot-kind",
         choices=ROBOT_KINDS,
         help="holonomic or diff_drive: make the scenario's holonomic robot differential-drive "
-        "(its top speed, no reversing, 2 rad/s and 5 rad/s^2 of turn); default: the scenario's",
+        "(its top speed, backwards as fast as it moves backwards on both axes, 2 rad/s and "
+        "5 rad/s^2 of turn); default: the scenario's",
     )
     p.add_argument(
         "--map",

@@ -511,8 +511,11 @@ class Planner:
             spec = self._scenario.planner
             if self.static_map is not None:
                 static = self.static_cells(grid)
-                # Only a robot held back looks for a way round (at speed it is not tailing).
-                slow = speed_cells_per_step <= 0.5 * self._top_speed_cells
+                # Only a robot held back looks for a way round (at speed it is not tailing);
+                # a differential-drive one always does, as it cannot step aside late.
+                slow = (
+                    self.unicycle is not None or speed_cells_per_step <= 0.5 * self._top_speed_cells
+                )
                 detour = (
                     self._detour_target(grid, position, static, target_m=target) if slow else None
                 )

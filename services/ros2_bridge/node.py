@@ -165,10 +165,13 @@ class Bridge:
                 odometry = self._odometry
             vx, vy = twist.linear_mps[0], twist.linear_mps[1]
             odom_frame = self._config.odom_frame_id or "odom"
-            if twist.frame_id not in {odom_frame, self._config.base_frame_id}:
+            # The stack calls the robot's body "base_link" (a differential-drive planner's
+            # commands); the robot may name it otherwise (base_footprint): the same frame.
+            body_frames = {self._config.base_frame_id, "base_link"}
+            if twist.frame_id not in {odom_frame, *body_frames}:
                 raise CodecError(
                     f"Twist.frame_id: {twist.frame_id!r}, expected {odom_frame!r} "
-                    f"or {self._config.base_frame_id!r}"
+                    f"or the body frame ({self._config.base_frame_id!r} or 'base_link')"
                 )
             if twist.frame_id == odom_frame and (vx, vy) != (0.0, 0.0):
                 if odometry is None:

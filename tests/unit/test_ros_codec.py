@@ -350,3 +350,26 @@ def test_bridge_forwards_signed_fresh_commands_rotated_into_the_body_frame() -> 
         bridge.on_command(Sample(key=key, payload=payload))
     assert len(out["twist"].payloads) == 1
     assert ctx.counters.rejected == len(refused)
+
+
+def test_a_differential_drive_command_reaches_a_base_whose_body_frame_has_another_name() -> None:
+    # A TurtleBot-like base: its odometry's child frame is base_footprint.
+    config = BridgeConfig(key_convention="ros2dds", base_frame_id="base_footprint")
+    bridge, ctx, out = _bridge(config)
+    signer = CommandSigner(b"k" * 32)
+    now = ctx.clock.wall_ns()
+    twist = Twist(
+        seq=0,
+        stamp_ns=now,
+        frame_id="base_link",  # what the supervisor sends a differential-drive robot
+        linear_mps=(0.4, 0.0, 0.0),
+        angular_radps=(0.0, 0.0, 0.7),
+        source_seq=0,
+        scan_seq=0,
+        braking=False,
+        reason="",
+    )
+    bridge.on_command(Sample(key=ctx.keys.cmd_vel, payload=signer.sign(encode(twist))))
+    assert ctx.counters.rejected == 0
+    ros: Any = TS.deserialize_cdr(out["twist"].payloads[0], TWIST)
+    assert (ros.linear.x, ros.linear.y, ros.angular.z) == pytest.approx((0.4, 0.0, 0.7))

@@ -411,3 +411,35 @@ def test_progress_does_not_slide_back_or_jump_to_a_later_leg() -> None:
     ) == pytest.approx((3.0, 0.0))
     # A progress beyond the end clamps to the goal.
     assert progress_along_m(hairpin, (0.0, 0.0), progress_m=100.0) == pytest.approx(9.0)
+
+
+def test_the_farthest_visible_point_stops_short_of_a_corner() -> None:
+    # A box; the route bends round its corner at (3.0, 2.0): from (1.0, 2.0) east, then north.
+    occupied = np.zeros((60, 60), dtype=np.bool_)
+    occupied[31:50, 21:40] = True  # x in [3.1, 5.0), y in [2.1, 4.0)
+    planner = RoutePlanner(make_map(occupied), inflation_m=0.0)
+    route = Route(points_m=((1.0, 2.0), (3.0, 2.0), (3.0, 5.0)))
+    clearance_m = 0.25
+    seen = planner.farthest_visible_m(
+        route, (1.0, 2.0), from_m=0.0, to_m=4.0, clearance_m=clearance_m
+    )
+    assert seen[1] == pytest.approx(2.0)  # not round the corner: it would cut it
+    assert 1.0 < seen[0] <= 3.0
+    # Brute force: every point of the sight line keeps the clearance from the box's cells...
+    centers = np.argwhere(occupied) * Q  # cell centres, cell (i, j) at (i q, j q)
+
+    def clear(a: tuple[float, float], b: tuple[float, float]) -> bool:
+        for u in np.linspace(0.0, 1.0, 400):
+            p = np.array(a) + u * (np.array(b) - np.array(a))
+            gaps = np.maximum(np.abs(centers - p) - Q / 2, 0.0)  # point to square, per axis
+            if np.hypot(gaps[:, 0], gaps[:, 1]).min() < clearance_m - Q:
+                return False
+        return True
+
+    assert clear((1.0, 2.0), seen)
+    # ... and a point round the corner would have the disc cut it.
+    assert not clear((1.0, 2.0), point_at_m(route, 3.0))
+    # Round no corner, the whole look-ahead is in sight.
+    straight = Route(points_m=((1.0, 1.0), (1.0, 5.0)))
+    far = planner.farthest_visible_m(straight, (1.0, 1.0), from_m=0.0, to_m=2.0, clearance_m=0.25)
+    assert far == pytest.approx((1.0, 3.0))
