@@ -5,8 +5,9 @@ Not here: the head-on corridor, where a differential-drive robot that cannot ste
 aside in time is still run into on some seeds with uncertain input (README, known
 limits). The robot is the scenario's holonomic one made differential-drive
 (``with_overrides(robot_kind="diff_drive")``: its top speed, backwards as the holonomic
-robot moves backwards, 2 rad/s and 5 rad/s^2 of turn). The full comparison over 15 scenes, three inputs
-and more seeds is ``pvonav eval --planner pvonav,pvonav-diff-drive`` (README).
+robot moves backwards, 2 rad/s and 5 rad/s^2 of turn). The full comparison over 15
+scenes, three inputs and more seeds is ``pvonav eval --planner pvonav,pvonav-diff-drive``
+(README).
 """
 
 from __future__ import annotations
