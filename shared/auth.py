@@ -16,7 +16,7 @@ import hmac
 import secrets
 from pathlib import Path
 
-__all__ = ["AuthError", "CommandSigner", "load_key", "new_key_file"]
+__all__ = ["NONCE_BYTES", "AuthError", "CommandSigner", "load_key", "new_key_file", "new_nonce"]
 
 TAG_BYTES = 32
 MIN_KEY_BYTES = 16
@@ -69,3 +69,12 @@ def new_key_file(path: Path) -> bytes:
     path.chmod(0o600)
     path.write_text(key.hex() + "\n")
     return key
+
+
+NONCE_BYTES = 16
+"""Bytes of randomness in a message nonce (an e-stop's)."""
+
+
+def new_nonce() -> str:
+    """A random nonce, hex (``NONCE_BYTES`` bytes): what makes each e-stop message new."""
+    return secrets.token_hex(NONCE_BYTES)

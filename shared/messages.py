@@ -808,13 +808,24 @@ class SupervisorState(MessageBase):
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
 class EStop(MessageBase):
-    """Emergency stop: ``engaged`` latches the supervisor into zero commands."""
+    """Emergency stop: ``engaged`` latches the supervisor into zero commands.
+
+    Attributes:
+        engaged: engage (anyone may) or release (signed with the command key only).
+        source: who sent it, for the log.
+        nonce: random per message (hex); a release is accepted once, while fresh
+            (see ``services.supervisor.release``). Empty in an engage is fine.
+    """
 
     type_tag: ClassVar[str] = "EStop"
-    wire_fields: ClassVar[Mapping[str, Field]] = _spec(engaged=BoolField(), source=StrField())
+    schema_version: ClassVar[int] = 2
+    wire_fields: ClassVar[Mapping[str, Field]] = _spec(
+        engaged=BoolField(), source=StrField(), nonce=StrField(max_chars=64)
+    )
 
     engaged: bool
     source: str
+    nonce: str = ""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)

@@ -63,7 +63,7 @@ from typing import TextIO
 
 import numpy as np
 
-from shared.auth import TAG_BYTES, AuthError, CommandSigner, load_key
+from shared.auth import TAG_BYTES, AuthError, CommandSigner, load_key, new_nonce
 from shared.bus import Bus, BusError, Sample, ZenohBus
 from shared.clock import NS_PER_S, Clock, SystemClock
 from shared.keys import DEFAULT_PREFIX, DEFAULT_ROBOT, Keys, validate_key_expr
@@ -796,7 +796,13 @@ def send_estop(
         while True:
             with cond:
                 listening = True
-            message = EStop(seq=sent, stamp_ns=clock.wall_ns(), engaged=engaged, source=source)
+            message = EStop(
+                seq=sent,
+                stamp_ns=clock.wall_ns(),
+                engaged=engaged,
+                source=source,
+                nonce=new_nonce(),  # each message new: a release counts once
+            )
             payload = encode(message)
             publisher.put(signer.sign(payload) if signer is not None else payload)
             sent += 1

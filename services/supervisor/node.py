@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import argparse
 import logging
-import queue
+import threading
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -23,6 +23,8 @@ from pathlib import Path
 from typing import cast
 
 from services.supervisor.config import SupervisorConfig
+from services.supervisor.inbox import Inbox
+from services.supervisor.release import ReleaseGuard
 from services.supervisor.supervisor import Command, State, Supervisor
 from shared.auth import AuthError, CommandSigner, load_key
 from shared.bus import Sample
@@ -64,10 +66,18 @@ class _Event:
     verified: bool = False  # an e-stop message signed with the command key
 
 
+INBOX_DATA_CAPACITY = 1024
+"""Proposals, grids, scans and odometry waiting for the loop (drop-oldest beyond)."""
+INBOX_PRIORITY_CAPACITY = 256
+"""E-stops and liveliness changes waiting (taken first; drop-oldest beyond)."""
+
+
 def supervise(ctx: ServiceContext, *, config: SupervisorConfig, key: bytes) -> None:
     """The supervisor's loop (see the module doc)."""
     signer = CommandSigner(key)
-    events: queue.SimpleQueue[_Event] = queue.SimpleQueue()
+    events: Inbox[_Event] = Inbox(
+        data_capacity=INBOX_DATA_CAPACITY, priority_capacity=INBOX_PRIORITY_CAPACITY
+    )
     clock = ctx.clock
     keys = ctx.keys
 
@@ -81,6 +91,9 @@ def supervise(ctx: ServiceContext, *, config: SupervisorConfig, key: bytes) -> N
             events.put(_Event(kind, message, clock.now_ns(), clock.wall_ns()))
 
         return on_sample
+
+    releases = ReleaseGuard(max_stamp_age_s=config.max_stamp_age_s)
+    guard_lock = threading.Lock()  # on_estop runs on Zenoh's threads
 
     def on_estop(sample: Sample) -> None:
         # Anyone may engage the e-stop (it only stops the robot); only a message signed
@@ -101,11 +114,23 @@ def supervise(ctx: ServiceContext, *, config: SupervisorConfig, key: bytes) -> N
         if not message.engaged and not verified:
             ctx.counters.reject(sample.key, AuthError("e-stop release not signed: refused"))
             return
-        events.put(_Event("estop", message, clock.now_ns(), clock.wall_ns(), verified=verified))
+        if not message.engaged:
+            with guard_lock:
+                refused = releases.check(message, wall_ns=clock.wall_ns())
+            if refused is not None:
+                ctx.counters.reject(sample.key, AuthError(refused))
+                return
+        events.put(
+            _Event("estop", message, clock.now_ns(), clock.wall_ns(), verified=verified),
+            priority=True,
+        )
 
     def on_liveliness(token_key: str, alive: bool) -> None:
         service = keys.service_of(token_key)
-        events.put(_Event("liveliness", None, clock.now_ns(), clock.wall_ns(), service, alive))
+        events.put(
+            _Event("liveliness", None, clock.now_ns(), clock.wall_ns(), service, alive),
+            priority=True,
+        )
 
     supervisor = Supervisor(config, now_ns=clock.now_ns())
     scan_seq_of: OrderedDict[int, int] = OrderedDict()  # proposal seq -> its scan seq
@@ -186,61 +211,73 @@ def supervise(ctx: ServiceContext, *, config: SupervisorConfig, key: bytes) -> N
                 state_seq += 1
                 last_state_ns = now_ns
 
-        ctx.ready()
-        next_tick_ns = clock.now_ns()
-        while not ctx.stop.is_set():
-            timeout_s = max(0.0, (next_tick_ns - clock.now_ns()) / NS_PER_S)
-            try:
-                event = events.get(timeout=timeout_s)
-            except queue.Empty:
-                event = None
-            if event is not None:
-                now_ns, wall_ns = event.received_ns, event.received_wall_ns
-                if event.kind == "proposal":
-                    proposal = event.message
-                    assert isinstance(proposal, Proposal)
-                    verdict = supervisor.on_proposal(proposal, now_ns=now_ns, wall_ns=wall_ns)
-                    if verdict.accepted:
-                        ctx.counters.count_in()
-                        stalled[0] = proposal.stalled
-                        scan_seq_of[proposal.seq] = proposal.scan_seq
-                        while len(scan_seq_of) > _KEPT_SCAN_SEQS:
-                            scan_seq_of.popitem(last=False)
-                    else:
-                        ctx.counters.reject(keys.proposal, ValueError(verdict.reason))
-                    send(supervisor.tick(now_ns=clock.now_ns()))
-                    continue
+        def on_proposal_event(event: _Event) -> None:
+            proposal = event.message
+            assert isinstance(proposal, Proposal)
+            verdict = supervisor.on_proposal(
+                proposal, now_ns=event.received_ns, wall_ns=event.received_wall_ns
+            )
+            if verdict.accepted:
                 ctx.counters.count_in()
-                message = event.message
-                if isinstance(message, GridMsg):
-                    supervisor.on_grid(
-                        seq=message.seq, stamp_ns=message.stamp_ns, now_ns=now_ns, wall_ns=wall_ns
-                    )
-                elif isinstance(message, LaserScan):
-                    last_scan_seq = max(last_scan_seq, message.seq)
-                    supervisor.on_scan(
-                        seq=message.seq, stamp_ns=message.stamp_ns, now_ns=now_ns, wall_ns=wall_ns
-                    )
-                elif isinstance(message, Odometry):
-                    supervisor.on_odometry(
-                        velocity_mps=message.planar_velocity_world_mps(),
-                        body_mps=(message.linear_mps[0], message.linear_mps[1]),
-                        angular_radps=message.angular_radps[2],
-                        now_ns=now_ns,
-                    )
-                elif isinstance(message, EStop):
+                stalled[0] = proposal.stalled
+                scan_seq_of[proposal.seq] = proposal.scan_seq
+                while len(scan_seq_of) > _KEPT_SCAN_SEQS:
+                    scan_seq_of.popitem(last=False)
+                # Answered at once (in lockstep the world waits for it).
+                send(supervisor.tick(now_ns=clock.now_ns()))
+            else:
+                # A fault: the next tick brakes. Not answered at once, so a flood of bad
+                # proposals cannot make a flood of commands.
+                ctx.counters.reject(keys.proposal, ValueError(verdict.reason))
+
+        def on_input_event(event: _Event) -> None:
+            nonlocal last_scan_seq
+            now_ns, wall_ns = event.received_ns, event.received_wall_ns
+            message = event.message
+            ctx.counters.count_in()
+            if isinstance(message, GridMsg):
+                supervisor.on_grid(
+                    seq=message.seq, stamp_ns=message.stamp_ns, now_ns=now_ns, wall_ns=wall_ns
+                )
+            elif isinstance(message, LaserScan):
+                last_scan_seq = max(last_scan_seq, message.seq)
+                supervisor.on_scan(
+                    seq=message.seq, stamp_ns=message.stamp_ns, now_ns=now_ns, wall_ns=wall_ns
+                )
+            elif isinstance(message, Odometry):
+                supervisor.on_odometry(
+                    velocity_mps=message.planar_velocity_world_mps(),
+                    body_mps=(message.linear_mps[0], message.linear_mps[1]),
+                    angular_radps=message.angular_radps[2],
+                    now_ns=now_ns,
+                )
+            elif isinstance(message, EStop):
+                before = supervisor.estop_engaged
+                supervisor.on_estop(engaged=message.engaged, now_ns=now_ns)
+                # A change is logged and answered at once; a burst of the same (a flood of
+                # engages) changes nothing: the next tick's command answers it.
+                if supervisor.estop_engaged != before:
                     logger.warning(
                         "e-stop %s by %r",
                         "engaged" if message.engaged else "released",
                         message.source,
                     )
-                    supervisor.on_estop(engaged=message.engaged, now_ns=now_ns)
                     send(supervisor.tick(now_ns=clock.now_ns()))
-                elif event.kind == "liveliness":
-                    if not event.alive:
-                        logger.warning("liveliness lost: %s", event.service)
-                    supervisor.on_liveliness(event.service, alive=event.alive, now_ns=now_ns)
-                continue
+            elif event.kind == "liveliness":
+                if not event.alive:
+                    logger.warning("liveliness lost: %s", event.service)
+                supervisor.on_liveliness(event.service, alive=event.alive, now_ns=now_ns)
+
+        ctx.ready()
+        next_tick_ns = clock.now_ns()
+        while not ctx.stop.is_set():
+            timeout_s = max(0.0, (next_tick_ns - clock.now_ns()) / NS_PER_S)
+            event = events.get(timeout_s=timeout_s)
+            if event is not None and event.kind == "proposal":
+                on_proposal_event(event)
+            elif event is not None:
+                on_input_event(event)
+            # Due ticks go out between events too: a flood cannot starve the commands.
             if clock.now_ns() >= next_tick_ns:
                 send(supervisor.tick(now_ns=clock.now_ns()))
                 next_tick_ns += period_ns
@@ -248,6 +285,12 @@ def supervise(ctx: ServiceContext, *, config: SupervisorConfig, key: bytes) -> N
                     missed = (clock.now_ns() - next_tick_ns) // period_ns + 1
                     next_tick_ns += missed * period_ns
                     logger.debug("command loop overran by %d ticks", missed)
+        if events.dropped_data or events.dropped_priority:
+            logger.warning(
+                "inbox full: dropped %d data and %d e-stop/liveliness events (oldest first)",
+                events.dropped_data,
+                events.dropped_priority,
+            )
 
 
 def main(argv: Sequence[str] | None = None) -> int:

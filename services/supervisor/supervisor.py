@@ -492,6 +492,11 @@ class Supervisor:
         return self._output_mps
 
     @property
+    def estop_engaged(self) -> bool:
+        """Whether the e-stop is latched."""
+        return self._estop_engaged
+
+    @property
     def output_radps(self) -> float:
         """The turn rate of the last command."""
         return self._output_radps

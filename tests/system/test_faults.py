@@ -41,11 +41,11 @@ from pathlib import Path
 
 import pytest
 
-from shared.auth import CommandSigner, load_key
-from shared.bus import Sample
+from shared.auth import CommandSigner, load_key, new_nonce
+from shared.bus import Publisher, Sample
 from shared.clock import NS_PER_S
 from shared.keys import Keys
-from shared.messages import EStop, GroundTruth, Twist, encode
+from shared.messages import EStop, GroundTruth, Odometry, Twist, encode, quaternion_from_yaw
 from shared.scenario import Scenario
 
 from .conftest import (
@@ -402,11 +402,18 @@ def test_estop_latches_and_release_needs_fresh_proposals(moving_stack: SharedSta
         released_wall_ns = time.time_ns()
         # A release must be signed with the command key (anyone may engage).
         signer = CommandSigner(load_key(obs.stack.key_file))
-        estop.put(
-            signer.sign(
-                encode(EStop(seq=1, stamp_ns=released_wall_ns, engaged=False, source="test_faults"))
+        sniffed = signer.sign(
+            encode(
+                EStop(
+                    seq=1,
+                    stamp_ns=released_wall_ns,
+                    engaged=False,
+                    source="test_faults",
+                    nonce=new_nonce(),
+                )
             )
         )
+        estop.put(sniffed)
         expect_resumes_after_fresh_proposals(
             obs,
             since_wall_ns=released_wall_ns,
@@ -415,6 +422,136 @@ def test_estop_latches_and_release_needs_fresh_proposals(moving_stack: SharedSta
             accepted_before=None,
             timeout_s=5.0,
         )
+
+        # Engaged again: the release sniffed above, replayed, does not release it (it is
+        # stale, and its nonce was used).
+        inject_expecting_braking(obs, engage, cause="estop", deadline_s=TICK_S)
+        state_mark = obs.states.mark()
+        estop.put(sniffed)
+        left = wait_until(
+            lambda: any(s.message.state != "estop" for s in obs.states.since(state_mark)),
+            timeout_s=1.0,
+        )
+        assert not left, "a replayed e-stop release was accepted"
+        # A fresh release does, for the tests after this one.
+        release_until_out_of_estop(obs, estop, signer)
+
+
+FLOOD_MESSAGES = 20_000
+FLOOD_MAX_S = 3.0
+RSS_GROWTH_MAX_MB = 50.0
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    raise AssertionError(f"no VmRSS for pid {pid}")
+
+
+def test_an_estop_gets_through_a_flood(moving_stack: SharedStack) -> None:
+    """A flood of odometry and e-stop messages (20k, as fast as one client sends them,
+    at most 3 s): the first e-stop brakes within a tick, the supervisor's memory stays
+    bounded, and it answers the flood with no more than one command per tick."""
+    obs = moving_stack.ready()
+    assert obs.stack.bus is not None
+    supervisor_pid = obs.stack.processes["supervisor"].popen.pid
+    odometry = encode(
+        Odometry(
+            seq=0,
+            stamp_ns=0,
+            frame_id="odom",
+            child_frame_id="base_link",
+            position_m=(0.0, 0.0, 0.0),
+            orientation_xyzw=quaternion_from_yaw(0.0),
+            linear_mps=(0.0, 0.0, 0.0),
+            angular_radps=(0.0, 0.0, 0.0),
+        )
+    )
+    engage = encode(EStop(seq=0, stamp_ns=time.time_ns(), engaged=True, source="flood"))
+    rss_before_mb = _rss_mb(supervisor_pid)
+    flooded = threading.Event()
+    sent = [0]
+    keys = obs.stack.keys
+    with (
+        obs.stack.bus.publisher(keys.odometry) as odom_pub,
+        obs.stack.bus.publisher(keys.estop) as estop_pub,
+    ):
+
+        def flood() -> None:
+            deadline = time.monotonic() + FLOOD_MAX_S
+            while sent[0] < FLOOD_MESSAGES and time.monotonic() < deadline:
+                odom_pub.put(odometry)
+                estop_pub.put(engage)
+                sent[0] += 2
+            flooded.set()
+
+        worker = threading.Thread(target=flood, daemon=True)
+        command_mark = obs.commands.mark()
+        started_wall_ns = time.time_ns()
+        braked = inject_expecting_braking(obs, worker.start, cause="estop", deadline_s=TICK_S)
+        assert flooded.wait(FLOOD_MAX_S + 5.0), "the flood did not end"
+        worker.join(5.0)
+        ended_wall_ns = time.time_ns()
+    flood_s = (ended_wall_ns - started_wall_ns) / NS_PER_S
+    rss_growth_mb = _rss_mb(supervisor_pid) - rss_before_mb
+    logger.info(
+        "flood: %d messages in %.2f s, brake %.3f s after its start, supervisor RSS %+.1f MB",
+        sent[0],
+        flood_s,
+        braked.latency_s,
+        rss_growth_mb,
+    )
+    assert rss_growth_mb < RSS_GROWTH_MAX_MB, f"supervisor RSS grew {rss_growth_mb:.0f} MB"
+    commands = [
+        c
+        for c in obs.commands.since(command_mark)
+        if started_wall_ns <= c.message.stamp_ns <= ended_wall_ns
+    ]
+    ticks = flood_s / TICK_S
+    proposals = [
+        p
+        for p in obs.proposals.snapshot()
+        if started_wall_ns <= p.message.stamp_ns <= ended_wall_ns
+    ]
+    # One command a tick, and one answering each of the planner's proposals.
+    assert len(commands) <= ticks + len(proposals) + 3, (
+        f"{len(commands)} commands in a {flood_s:.2f} s flood ({len(proposals)} proposals)"
+    )
+    rest = expect_robot_stops(obs, braked, scenario=moving_stack.scenario)
+    assert rest is not None
+    # Released (fresh, signed, repeated as `pvonav release` does while the flood's backlog
+    # drains): motion resumes on fresh proposals, as after any e-stop.
+    signer = CommandSigner(load_key(obs.stack.key_file))
+    with obs.stack.bus.publisher(keys.estop) as estop_pub:
+        release_until_out_of_estop(obs, estop_pub, signer)
+
+
+def release_until_out_of_estop(obs: Observed, estop: Publisher, signer: CommandSigner) -> None:
+    """Send fresh signed releases every 0.2 s (at most 5 s) until the supervisor leaves the
+    e-stop, then check that motion resumes only on fresh proposals."""
+    state_mark, command_mark = obs.states.mark(), obs.commands.mark()
+    released_wall_ns = time.time_ns()
+    deadline = time.monotonic() + 5.0
+    for seq in itertools.count(1):
+        release = EStop(
+            seq=seq, stamp_ns=time.time_ns(), engaged=False, source="test_faults", nonce=new_nonce()
+        )
+        estop.put(signer.sign(encode(release)))
+        out = wait_until(
+            lambda: any(s.message.state != "estop" for s in obs.states.since(state_mark)),
+            timeout_s=0.2,
+        )
+        if out or time.monotonic() > deadline:
+            break
+    expect_resumes_after_fresh_proposals(
+        obs,
+        since_wall_ns=released_wall_ns,
+        state_mark=state_mark,
+        command_mark=command_mark,
+        accepted_before=None,
+        timeout_s=10.0,
+    )
 
 
 def test_stale_proposal_burst_is_refused_and_brakes(moving_stack: SharedStack) -> None:

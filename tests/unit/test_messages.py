@@ -245,7 +245,14 @@ supervisor_states = st.builds(
     num_brakes=u64,
     stalled=st.booleans(),
 )
-estops = st.builds(EStop, seq=u64, stamp_ns=u64, engaged=st.booleans(), source=text)
+estops = st.builds(
+    EStop,
+    seq=u64,
+    stamp_ns=u64,
+    engaged=st.booleans(),
+    source=text,
+    nonce=st.text(alphabet="0123456789abcdef", max_size=64),
+)
 service_stats = st.builds(
     ServiceStats,
     seq=u64,
