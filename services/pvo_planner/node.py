@@ -51,7 +51,6 @@ from shared.messages import (
     decode,
     encode,
 )
-from shared.ordering import SeqOrder
 from shared.scenario import ROBOT_KINDS, Scenario, load_scenario, with_overrides
 from shared.service import ServiceContext, common_parser, run_service
 from shared.static_map import StaticMap, load_map_server
@@ -309,18 +308,17 @@ def newer_goal(payload: bytes, *, followed_seq: int) -> Goal | None:
 
 
 def _check_grid(
-    message: GridMsg, *, order: SeqOrder, age_ns: int, max_age_ns: int, planner: Planner
+    message: GridMsg, *, last_seq: int | None, age_ns: int, max_age_ns: int, planner: Planner
 ) -> None:
-    """Raises :class:`CodecError` for a grid the planner must not plan on (the order is
-    checked last, so a refused grid does not move it)."""
+    """Raises :class:`CodecError` for a grid the planner must not plan on."""
+    if last_seq is not None and message.seq <= last_seq:
+        raise CodecError(f"GridMsg.seq: {message.seq} not after {last_seq}")
     if age_ns > max_age_ns:
         raise CodecError(f"GridMsg.stamp_ns: {age_ns / 1e6:.0f} ms old, stale grid")
     if message.geometry != planner.geometry:
         raise CodecError(
             f"GridMsg.geometry: {message.geometry} is not the planner's {planner.geometry}"
         )
-    if order.check(seq=message.seq, stamp_ns=message.stamp_ns):
-        logger.info("grids from a restarted estimator (seq %d): taken from here", message.seq)
 
 
 def plan(
@@ -333,7 +331,7 @@ def plan(
     """The planner's loop (see the module doc)."""
     planner = Planner(scenario, static_map=static_map)
     reporter = NavReporter(clock=ctx.clock)
-    grid_order = SeqOrder(what="GridMsg")  # a restarted estimator is let in at once
+    last_grid_seq: int | None = None
     seq = 0
     route_seq = 0
     published_route: object = _NOT_SENT
@@ -379,7 +377,7 @@ def plan(
                     message = decode(GridMsg, sample.payload)
                     _check_grid(
                         message,
-                        order=grid_order,
+                        last_seq=last_grid_seq,
                         age_ns=ctx.clock.wall_ns() - message.stamp_ns,
                         max_age_ns=max_age_ns,
                         planner=planner,
@@ -389,6 +387,7 @@ def plan(
                     message = None
             if message is not None:
                 ctx.counters.count_in()
+                last_grid_seq = message.seq
                 proposal = propose(planner, message, seq=seq, clock=ctx.clock)
                 ctx.publish(proposals, encode(proposal))
                 seq += 1

@@ -33,7 +33,6 @@ from shared.bus import Publisher, Sample
 from shared.clock import NS_PER_S
 from shared.config import load_config_file
 from shared.messages import CodecError, Odometry, Twist, decode, encode
-from shared.ordering import SeqOrder
 from shared.service import ServiceContext, common_parser, run_service
 
 __all__ = ["Bridge", "main"]
@@ -75,8 +74,7 @@ class Bridge:
         self._odometry: Odometry | None = None
         self._next_scan_seq = 0
         self._last_scan_stamp_ns: int | None = None
-        # A restarted supervisor numbers from 0 again with later stamps: let in at once.
-        self._command_order = SeqOrder(what="Twist")
+        self._last_command_seq: int | None = None
         self._max_command_age_ns = round(config.max_command_age_s * NS_PER_S)
         self._max_odometry_lag_ns = round(config.max_odometry_lag_s * NS_PER_S)
 
@@ -161,7 +159,9 @@ class Bridge:
             if abs(age_ns) > self._max_command_age_ns:
                 raise CodecError(f"Twist.stamp_ns: {age_ns / 1e6:.0f} ms old, stale command")
             with self._lock:
-                self._command_order.check(seq=twist.seq, stamp_ns=twist.stamp_ns)
+                if self._last_command_seq is not None and twist.seq <= self._last_command_seq:
+                    raise CodecError(f"Twist.seq: {twist.seq} not after {self._last_command_seq}")
+                self._last_command_seq = twist.seq
                 odometry = self._odometry
             vx, vy = twist.linear_mps[0], twist.linear_mps[1]
             odom_frame = self._config.odom_frame_id or "odom"

@@ -46,7 +46,6 @@ from shared.messages import (
     encode,
     quaternion_from_yaw,
 )
-from shared.ordering import SeqOrder
 from shared.scenario import ROBOT_KINDS, Scenario, load_scenario, with_overrides
 from shared.service import ServiceContext, common_parser, run_service
 
@@ -141,7 +140,7 @@ class CommandInbox:
         self._cond = threading.Condition()
         self._latest: ReceivedCommand | None = None
         self._by_step: dict[int, ReceivedCommand] = {}
-        self._order = SeqOrder(what="Twist")
+        self._last_seq: int | None = None
 
     def offer(self, sample: Sample) -> None:
         key = self._ctx.keys.cmd_vel
@@ -150,8 +149,8 @@ class CommandInbox:
             age_ns = self._ctx.clock.wall_ns() - twist.stamp_ns
             if abs(age_ns) > self._max_age_ns:
                 raise CodecError(f"Twist.stamp_ns: {age_ns / 1e6:.0f} ms old, stale command")
-            with self._cond:
-                self._order.check(seq=twist.seq, stamp_ns=twist.stamp_ns)
+            if self._last_seq is not None and twist.seq <= self._last_seq:
+                raise CodecError(f"Twist.seq: {twist.seq} not after {self._last_seq}")
             if twist.frame_id not in COMMAND_FRAMES:
                 raise CodecError(
                     f"Twist.frame_id: {twist.frame_id!r}, the robot takes {COMMAND_FRAMES}"
@@ -170,6 +169,7 @@ class CommandInbox:
             received_ns=self._ctx.clock.now_ns(),
         )
         with self._cond:
+            self._last_seq = twist.seq
             self._latest = command
             if twist.scan_seq >= 0:
                 self._by_step[twist.scan_seq] = command
@@ -179,7 +179,7 @@ class CommandInbox:
         """A new supervisor numbers its commands from 0 again: forget the old one's."""
         if alive:
             with self._cond:
-                self._order.forget()
+                self._last_seq = None
 
     def wait_for_step(self, step: int, *, timeout_s: float) -> ReceivedCommand | None:
         """The first command answering ``step``, or None after ``timeout_s`` (or on stop)."""

@@ -373,35 +373,3 @@ def test_a_differential_drive_command_reaches_a_base_whose_body_frame_has_anothe
     assert ctx.counters.rejected == 0
     ros: Any = TS.deserialize_cdr(out["twist"].payloads[0], TWIST)
     assert (ros.linear.x, ros.linear.y, ros.angular.z) == pytest.approx((0.4, 0.0, 0.7))
-
-
-def test_a_restarted_supervisor_is_followed_at_once_and_old_commands_stay_refused() -> None:
-    bridge, ctx, out = _bridge(BridgeConfig(key_convention="ros2dds"))
-    signer = CommandSigner(b"k" * 32)
-    now = ctx.clock.wall_ns()
-
-    def command(seq: int, stamp_ns: int) -> Sample:
-        twist = Twist(
-            seq=seq,
-            stamp_ns=stamp_ns,
-            frame_id="base_link",
-            linear_mps=(0.1, 0.0, 0.0),
-            angular_radps=(0.0, 0.0, 0.0),
-            source_seq=-1,
-            scan_seq=-1,
-            braking=False,
-            reason="",
-        )
-        return Sample(key=ctx.keys.cmd_vel, payload=signer.sign(encode(twist)))
-
-    for seq in range(200):  # the first supervisor ran for a while
-        bridge.on_command(command(seq, now - 100_000_000 + seq * 100_000))
-    assert len(out["twist"].payloads) == 200
-    # It restarts: seq 0 again, stamped later. Forwarded at once, not after 200 refusals.
-    bridge.on_command(command(0, now))
-    bridge.on_command(command(1, now + 1_000))
-    assert len(out["twist"].payloads) == 202
-    # The old supervisor's last command, delivered late or replayed: refused.
-    bridge.on_command(command(199, now - 100_000_000 + 199 * 100_000))
-    assert len(out["twist"].payloads) == 202
-    assert ctx.counters.rejected == 1
