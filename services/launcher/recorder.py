@@ -435,8 +435,10 @@ class RecordStats:
     ``messages``/``bytes_written`` count the pvonav channels; ``foxglove_messages``
     the Foxglove channels written beside them; ``unconverted`` the messages the
     Foxglove view could not take (undecodable: recorded on their pvonav channel
-    all the same); ``not_recorded`` the next run's messages once the recorder
-    stopped for it (``--new-run stop``).
+    all the same); ``not_recorded`` the messages after the file's end: the next
+    run's once the recorder stopped for it (``--new-run stop``), and those still
+    arriving while it closes (Ctrl-C); ``dropped`` only the messages of the
+    recording lost to a full queue.
     """
 
     messages: int = 0
@@ -717,12 +719,12 @@ class Recorder:
         with self._cond:
             # Stamped under the lock, so the file's messages are in log-time order.
             log_time_ns = self._clock.wall_ns()
-            if self._new_run_reason is not None:
+            if self._new_run_reason is not None or self._closing:
+                # After this file's end (a new run, or told to stop): not lost, not ours.
                 self._stats.not_recorded += 1
                 return
             if (
-                self._closing
-                or len(self._queue) >= self._max_messages
+                len(self._queue) >= self._max_messages
                 or self._queued_bytes + size > self._max_bytes
             ):
                 self._stats.dropped += 1
