@@ -307,3 +307,14 @@ def test_diff_drive_keys_are_refused_on_a_holonomic_robot() -> None:
     data["robot"] = robot
     with pytest.raises(ScenarioError, match='only allowed with kind = "diff_drive"'):
         parse_scenario(data, source="test")
+
+
+def test_the_shipped_ros2_robot_scenario_is_the_base_the_readme_describes() -> None:
+    scenario = load_scenario("robots/ros2_diff_drive")
+    base = scenario.robot.diff_drive
+    assert scenario.robot.kind == "diff_drive" and base is not None
+    assert scenario.robot.radius_m == 0.3
+    assert (base.linear_speed_max_mps, base.linear_accel_max_mps2) == (0.7, 1.2)
+    assert (base.angular_speed_max_radps, base.angular_accel_max_radps2) == (1.5, 3.0)
+    assert scenario.planner.step_s == 0.3
+    assert scenario.goal.position_m == scenario.robot.start_m  # no motion before a goal
