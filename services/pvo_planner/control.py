@@ -84,6 +84,7 @@ __all__ = [
     "emergency_brake",
     "preference_order",
     "stopping_offsets",
+    "union_over_objects",
     "utility",
 ]
 
@@ -224,6 +225,18 @@ def collision_time_steps(p_collision: Tensor, *, p_safe: float) -> Tensor:
     exceeds = p_collision > p_safe  # [R, T]
     first = torch.argmax(exceeds.to(torch.int8), dim=1) + 1  # argmax: first True
     return torch.where(exceeds.any(dim=1), first, horizon).to(torch.int64)
+
+
+def union_over_objects(per_object: Tensor) -> Tensor:
+    """Eq. (8) over the last axis: ``1 - prod_k (1 - P(k))``, objects independent.
+
+    Args:
+        per_object: ``(Tensor[..., K+1])`` probabilities in ``[0, 1]``.
+
+    Returns:
+        ``(Tensor[...])``; exactly 1 where some ``P(k)`` is 1.
+    """
+    return -torch.expm1(torch.log1p(-per_object).sum(dim=-1))
 
 
 def utility(
@@ -374,7 +387,7 @@ def choose_velocity(
         prefix = terms.per_object_prefix[:num_r]  # [R, T, K+1] P_{0:t}(k)
         stand_suffix = terms.per_object_suffix[num_r:]  # [S, T, K+1] P_{t:T}(k), standing
         # P_{0:t}: objects independent (eq. 8), each (object, velocity) counted once.
-        p_collision = -torch.expm1(torch.log1p(-prefix).sum(dim=-1))  # [R, T]
+        p_collision = union_over_objects(prefix)  # [R, T]
         t_coll = collision_time_steps(p_collision, p_safe=p_safe)
         # Per object: moving for T_safe steps, then standing at s(v) until T (union bound).
         k1 = prefix.shape[2]
@@ -387,7 +400,7 @@ def choose_velocity(
         # the least exposure there is, so only observed objects count when standing.
         standing[:, 0] = 0.0
         per_object = (moving + standing).clamp(max=1.0)
-        risk = -torch.expm1(torch.log1p(-per_object).sum(dim=-1))  # [R] P_stop
+        risk = union_over_objects(per_object)  # [R] P_stop
         safe = (t_safe < horizon) & (risk <= p_safe)
     utilities = utility(
         candidates, goal_offset_cells=goal_offset_cells, robot_offset_cells=robot_offset_cells

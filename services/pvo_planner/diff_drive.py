@@ -43,7 +43,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from services.pvo_planner.control import ControlRule, collision_time_steps
+from services.pvo_planner.control import ControlRule, collision_time_steps, union_over_objects
 from services.pvo_planner.pvo_paths import path_bin_maxima
 from shared.grid import DynamicGrid
 
@@ -209,14 +209,10 @@ def _per_object_exclusive(maxima: Tensor) -> Tensor:
     return torch.cummax(maxima, dim=1).values.sum(dim=-1).clamp(max=1.0)
 
 
-def _union_over_objects(per_object: Tensor) -> Tensor:
-    return -torch.expm1(torch.log1p(-per_object.clamp(max=1.0 - 1e-7)).sum(dim=-1))
-
-
 def _compounded(maxima: Tensor) -> Tensor:
     """Eqs. (7)-(9): ``P_{0:t}`` ``[R, T]`` with every step independent."""
-    per_step = _union_over_objects(maxima.sum(dim=-1).clamp(max=1.0))  # [R, T] P_t
-    return -torch.expm1(torch.cumsum(torch.log1p(-per_step.clamp(max=1.0 - 1e-7)), dim=1))
+    per_step = union_over_objects(maxima.sum(dim=-1).clamp(max=1.0))  # [R, T] P_t
+    return -torch.expm1(torch.cumsum(torch.log1p(-per_step), dim=1))
 
 
 def _preference(candidates: Tensor, utilities: Tensor) -> Tensor:
@@ -309,9 +305,9 @@ def choose_unicycle(
         )
         maxima = maxima_of(np.concatenate([held, stopping]), standing)
         per_object = _per_object_exclusive(maxima)  # [2R, T, K+1]
-        p_collision = _union_over_objects(per_object[:num_r])  # [R, T]
+        p_collision = union_over_objects(per_object[:num_r])  # [R, T]
         t_coll = collision_time_steps(p_collision, p_safe=p_safe)
-        stop_curve = _union_over_objects(per_object[num_r:])  # [R, T] along the stopping path
+        stop_curve = union_over_objects(per_object[num_r:])  # [R, T] along the stopping path
         risk = stop_curve[:, -1]  # [R] P_stop
         stop_risk_steps = collision_time_steps(stop_curve, p_safe=p_safe)
         safe = (t_safe < horizon) & (risk <= p_safe)

@@ -67,11 +67,6 @@ class ReceivedCommand:
     braking: bool
     received_ns: int
 
-    @property
-    def velocity_mps(self) -> tuple[float, float]:
-        """The linear part (what the log and the tests look at)."""
-        return self.linear_mps
-
 
 COMMAND_FRAMES = ("odom", "base_link")
 
