@@ -1,12 +1,15 @@
-"""Authenticated velocity commands: HMAC-SHA256 over the encoded command.
+"""The shared command key: HMAC-SHA256 signatures made and checked with it.
 
 The robot (the simulator, or a real motor driver behind the ROS bridge)
-moves only on commands signed by the supervisor with a key they share.
+moves only on commands sealed by the supervisor with a key they share.
 Zenoh's own TLS and access control protect the links; the signature also
 protects against any other process on the same bus publishing on the
 command key by mistake or on purpose.
 
-Wire format: ``tag (32 bytes) || payload``.
+:class:`CommandSigner` signs as ``tag (32 bytes) || payload``: the format
+of a signed e-stop release (``pvonav release`` to the supervisor, which
+also checks its nonce). Velocity commands (``cmd_vel``) use the sealed
+format of :mod:`shared.command_gate`, built on :meth:`CommandSigner.digest`.
 """
 
 from __future__ import annotations
@@ -16,7 +19,15 @@ import hmac
 import secrets
 from pathlib import Path
 
-__all__ = ["NONCE_BYTES", "AuthError", "CommandSigner", "load_key", "new_key_file", "new_nonce"]
+__all__ = [
+    "NONCE_BYTES",
+    "TAG_BYTES",
+    "AuthError",
+    "CommandSigner",
+    "load_key",
+    "new_key_file",
+    "new_nonce",
+]
 
 TAG_BYTES = 32
 MIN_KEY_BYTES = 16
@@ -36,15 +47,23 @@ class CommandSigner:
             raise ValueError(f"command key must be at least {MIN_KEY_BYTES} bytes, got {len(key)}")
         self._key = key
 
+    def digest(self, data: bytes) -> bytes:
+        """The HMAC-SHA256 of ``data`` with the key (``TAG_BYTES`` bytes)."""
+        return hmac.digest(self._key, data, hashlib.sha256)
+
+    def check_digest(self, tag: bytes, data: bytes) -> bool:
+        """Whether ``tag`` is the HMAC-SHA256 of ``data`` with the key (constant time)."""
+        return hmac.compare_digest(tag, self.digest(data))
+
     def sign(self, payload: bytes) -> bytes:
-        return hmac.digest(self._key, payload, hashlib.sha256) + payload
+        return self.digest(payload) + payload
 
     def verify(self, signed: bytes) -> bytes:
         """Return the payload of a correctly signed message; raise :class:`AuthError` otherwise."""
         if len(signed) < TAG_BYTES:
             raise AuthError(f"signed command too short: {len(signed)} bytes")
         tag, payload = signed[:TAG_BYTES], signed[TAG_BYTES:]
-        if not hmac.compare_digest(tag, hmac.digest(self._key, payload, hashlib.sha256)):
+        if not self.check_digest(tag, payload):
             raise AuthError("command signature does not match the shared key")
         return payload
 

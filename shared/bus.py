@@ -38,11 +38,14 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Protocol, Self
+from typing import TYPE_CHECKING, Protocol, Self
 
 import zenoh
 
 from shared.keys import key_expr_intersects, validate_key, validate_key_expr
+
+if TYPE_CHECKING:
+    from shared.envelope import Origin
 
 __all__ = [
     "DEFAULT_MAILBOX_CAPACITY",
@@ -51,6 +54,7 @@ __all__ = [
     "Declaration",
     "InMemoryBus",
     "LivelinessCallback",
+    "Mailbox",
     "MemoryNetwork",
     "Publisher",
     "Sample",
@@ -74,6 +78,9 @@ class Sample:
 
     key: str
     payload: bytes
+    origin: Origin | None = None
+    """Who sealed it (:class:`shared.envelope.Origin`), when it came through a
+    :class:`shared.secure_bus.SecureBus`; None on an unsealed bus."""
 
 
 SampleCallback = Callable[[Sample], None]
@@ -126,7 +133,9 @@ class Subscriber(Declaration, Protocol):
 
 
 class Bus(Protocol):
-    def publisher(self, key: str, *, block_when_congested: bool = False) -> Publisher:
+    def publisher(
+        self, key: str, *, block_when_congested: bool = False, urgent: bool = False
+    ) -> Publisher:
         """A publisher on ``key``.
 
         By default a sample meeting a full transmit queue is dropped: a
@@ -134,6 +143,8 @@ class Bus(Protocol):
         it. ``block_when_congested=True`` waits for the queue instead; use it
         for large, fragmented payloads (the grid), whose fragments would
         otherwise be dropped when the machine is briefly starved.
+        ``urgent=True`` (the e-stop, velocity commands) sends at the
+        transport's highest priority without batching.
         """
         ...
 
@@ -197,7 +208,7 @@ class _Handle:
         self.close()
 
 
-class _Mailbox(_Handle):
+class Mailbox(_Handle):
     """A bounded, thread-safe sample queue: the pull-style :class:`Subscriber`.
 
     With ``capacity == 1`` it is the keep-the-latest single slot.
@@ -330,14 +341,26 @@ class ZenohBus:
         if self._closed:
             raise BusError("the bus is closed")
 
-    def publisher(self, key: str, *, block_when_congested: bool = False) -> Publisher:
+    def publisher(
+        self, key: str, *, block_when_congested: bool = False, urgent: bool = False
+    ) -> Publisher:
         validate_key(key)
         self._check_open()
         congestion = (
             zenoh.CongestionControl.BLOCK if block_when_congested else zenoh.CongestionControl.DROP
         )
         try:
-            pub = self._session.declare_publisher(key, congestion_control=congestion)
+            if urgent:
+                # Zenoh's real-time priority queue is served before all others on every
+                # link, and express skips batching: an e-stop overtakes a flood.
+                pub = self._session.declare_publisher(
+                    key,
+                    congestion_control=congestion,
+                    priority=zenoh.Priority.REAL_TIME,
+                    express=True,
+                )
+            else:
+                pub = self._session.declare_publisher(key, congestion_control=congestion)
         except zenoh.ZError as exc:
             raise BusError(f"cannot declare a publisher on {key!r}: {exc}") from None
         handle = _ZenohPublisher(pub, key)
@@ -369,7 +392,7 @@ class ZenohBus:
         # Our own single-slot mailbox rather than zenoh's RingChannel(1): same
         # keep-the-latest semantics, plus recv() with a timeout and counters.
         entity: list[zenoh.Subscriber[None]] = []
-        mailbox = _Mailbox(key_expr, capacity=size, undeclare=lambda: _undeclare(entity[0]))
+        mailbox = Mailbox(key_expr, capacity=size, undeclare=lambda: _undeclare(entity[0]))
         entity.append(self._declare_subscriber(key_expr, mailbox.push))
         self._track(mailbox)
         return mailbox
@@ -578,7 +601,9 @@ class InMemoryBus:
             self._handles = [h for h in self._handles if not h.closed]
             self._handles.append(handle)
 
-    def publisher(self, key: str, *, block_when_congested: bool = False) -> Publisher:
+    def publisher(
+        self, key: str, *, block_when_congested: bool = False, urgent: bool = False
+    ) -> Publisher:
         # Delivery in memory is synchronous and never congested: the flag only
         # keeps the signature the Protocol's.
         validate_key(key)
@@ -598,7 +623,7 @@ class InMemoryBus:
         size = _check_capacity(latest_only, capacity)
         self._check_open()
         sid: list[int] = []
-        mailbox = _Mailbox(
+        mailbox = Mailbox(
             key_expr, capacity=size, undeclare=lambda: self.network._remove_subscriber(sid[0])
         )
         sid.append(self.network._add_subscriber(key_expr, mailbox.push))

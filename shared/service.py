@@ -18,7 +18,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import FrameType
 from typing import TypeVar
@@ -28,6 +28,8 @@ from shared.clock import Clock, SystemClock
 from shared.keys import Keys
 from shared.logs import init_logging
 from shared.messages import CodecError, ServiceStats, encode
+from shared.secure_bus import SecureBus
+from shared.trust import SERVICE_IDENTITY, Credentials, load_credentials, zenoh_settings
 from shared.zenoh_config import (
     ZenohOptions,
     add_zenoh_arguments,
@@ -42,6 +44,7 @@ __all__ = [
     "common_parser",
     "exit_process",
     "limit_torch_threads",
+    "load_service_credentials",
     "run_service",
 ]
 
@@ -195,8 +198,52 @@ def common_parser(service: str, *, description: str) -> argparse.ArgumentParser:
         help="torch threads (default 1: four services share the machine's cores)",
     )
     parser.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
+    trust = parser.add_argument_group("trust")
+    trust.add_argument(
+        "--credentials",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="credentials folder (`pvonav keys DIR`; `pvonav up` makes one per run): the "
+        "service joins the router as a client with its identity and seals what it publishes",
+    )
+    trust.add_argument(
+        "--identity",
+        default=SERVICE_IDENTITY.get(service),
+        help=f"identity to run as (default {SERVICE_IDENTITY.get(service)})",
+    )
+    trust.add_argument(
+        "--insecure",
+        action="store_true",
+        help="run without credentials: no authentication, no signatures (a bench, never a robot)",
+    )
     add_zenoh_arguments(parser)
     return parser
+
+
+def load_service_credentials(args: argparse.Namespace) -> Credentials | None:
+    """The credentials ``--credentials``/``--identity`` name, or None with ``--insecure``.
+
+    Raises:
+        ValueError: neither given, both given, or the folder refused (naming why).
+    """
+    if args.credentials is None:
+        if not args.insecure:
+            raise ValueError(
+                "no credentials: pass --credentials DIR (`pvonav keys DIR` makes them; "
+                "`pvonav up` passes its own) or --insecure to run unauthenticated"
+            )
+        return None
+    if args.insecure:
+        raise ValueError("--insecure and --credentials contradict each other: give one")
+    if args.identity is None:
+        raise ValueError("--credentials needs --identity NAME")
+    if args.mode == "peer":
+        raise ValueError(
+            "with credentials a service joins the router as a client (--mode client): "
+            "peers reach each other directly and bypass the router's access control"
+        )
+    return load_credentials(args.credentials, args.identity)
 
 
 class _StatsReporter:
@@ -279,21 +326,38 @@ def run_service(
     clock = SystemClock()
     stop = threading.Event()
     try:
+        credentials = load_service_credentials(args)
+        keys = Keys(prefix=args.prefix, robot=args.robot)
         options = zenoh_options_from_args(args)
+        if credentials is not None:
+            if options.mode is None:
+                options = replace(options, mode="client")
+            options = replace(
+                options,
+                settings=zenoh_settings(credentials, keys=keys, router=options.mode == "router"),
+            )
         if uses_torch:
             limit_torch_threads(args.threads)
         prepared = prepare(args)
     except ValueError as error:
         logger.error("refused configuration: %s", error)
         return EXIT_BAD_CONFIG
-    keys = Keys(prefix=args.prefix, robot=args.robot)
+    if credentials is None:
+        logger.warning("running --insecure: no authentication, no signatures")
     started = time.monotonic()
     logger.info("starting (robot %s, prefix %s, mode %s)", args.robot, args.prefix, options.mode)
 
+    counters = Counters(service=service, clock=clock)
+
     def open_bus() -> Bus:
-        if bus_factory is not None:
-            return bus_factory(options)
-        return ZenohBus(build_zenoh_config(options))
+        inner = (
+            bus_factory(options)
+            if bus_factory is not None
+            else ZenohBus(build_zenoh_config(options))
+        )
+        if credentials is None:
+            return inner
+        return SecureBus(inner, credentials, keys, on_refused=counters.reject)
 
     torn_down = threading.Event()
 
@@ -316,7 +380,7 @@ def run_service(
             bus=bus,
             clock=clock,
             stop=stop,
-            counters=Counters(service=service, clock=clock),
+            counters=counters,
             started_ns=clock.now_ns(),
         )
         with (

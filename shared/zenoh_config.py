@@ -63,6 +63,8 @@ class ZenohOptions:
         listen: the same for ``listen/endpoints``.
         multicast_scouting: turn multicast scouting on (off otherwise,
             whatever the file says).
+        settings: further ``(key, value)`` pairs set last (credentials and access
+            control, :func:`shared.trust.zenoh_settings`).
     """
 
     mode: str | None = None
@@ -70,6 +72,7 @@ class ZenohOptions:
     connect: tuple[str, ...] | None = None
     listen: tuple[str, ...] | None = None
     multicast_scouting: bool = False
+    settings: tuple[tuple[str, object], ...] = ()
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in ZENOH_MODES:
@@ -160,9 +163,11 @@ def build_zenoh_config(options: ZenohOptions) -> zenoh.Config:
         overrides.append(("connect/endpoints", list(options.connect)))
     if options.listen is not None:
         overrides.append(("listen/endpoints", list(options.listen)))
+    overrides.extend(options.settings)
     for key, value in overrides:
         try:
             config.insert_json5(key, json.dumps(value))
         except zenoh.ZError as exc:
-            raise ValueError(f"zenoh config {path}: cannot set {key} to {value!r}: {exc}") from None
+            shown = "(secret)" if "password" in key or "private_key" in key else repr(value)
+            raise ValueError(f"zenoh config {path}: cannot set {key} to {shown}: {exc}") from None
     return config

@@ -23,6 +23,7 @@ from shared.bus import Sample
 from shared.clock import NS_PER_S
 from shared.config import load_config_file
 from shared.messages import CodecError, GridMsg, LaserScan, Odometry, decode, encode
+from shared.ordering import SeqBaseline
 from shared.scenario import Scenario, load_scenario
 from shared.service import ServiceContext, common_parser, run_service
 
@@ -81,7 +82,7 @@ def estimate(ctx: ServiceContext, *, scenario: Scenario, config: EstimatorConfig
         device=config.device,
     )
     odometry = OdometryBook(ctx)
-    last_scan_seq: int | None = None
+    scan_order = SeqBaseline("LaserScan.seq")
     grid_seq = 0
     with (
         ctx.bus.subscriber(ctx.keys.scan, latest_only=True) as scans,
@@ -98,8 +99,7 @@ def estimate(ctx: ServiceContext, *, scenario: Scenario, config: EstimatorConfig
                 continue
             try:
                 scan = decode(LaserScan, sample.payload)
-                if last_scan_seq is not None and scan.seq <= last_scan_seq:
-                    raise CodecError(f"LaserScan.seq: {scan.seq} not after {last_scan_seq}")
+                scan_order.check(scan.seq, sample.origin)
             except CodecError as error:
                 ctx.counters.reject(sample.key, error)
                 continue
@@ -108,7 +108,7 @@ def estimate(ctx: ServiceContext, *, scenario: Scenario, config: EstimatorConfig
             if pose is None:
                 ctx.counters.fault("no_odometry", f"scan {scan.seq} has no odometry yet")
                 continue
-            last_scan_seq = scan.seq
+            scan_order.accept(scan.seq, sample.origin)
             position = (pose.position_m[0], pose.position_m[1])
             grid = bof.step(
                 ranges_m=scan.ranges_m,

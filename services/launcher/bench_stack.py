@@ -63,8 +63,9 @@ from typing import TextIO, cast
 import numpy as np
 
 from services.launcher.stack import DEPLOY_DIR, Stack, StackOptions
-from shared.auth import AuthError, CommandSigner, load_key
+from shared.auth import AuthError, load_key
 from shared.bus import Sample
+from shared.command_gate import CommandVerifier
 from shared.config import toml_text
 from shared.messages import (
     CodecError,
@@ -176,9 +177,9 @@ class _Arrivals:
 class _Monitor:
     """Callbacks note the arrival time first; grids are decoded off Zenoh's thread."""
 
-    def __init__(self, signer: CommandSigner) -> None:
+    def __init__(self, verifier: CommandVerifier) -> None:
         self.arrivals = _Arrivals()
-        self._signer = signer
+        self._verifier = verifier
         self._lock = threading.Lock()
         self._grid_queue: queue.SimpleQueue[tuple[int, bytes] | None] = queue.SimpleQueue()
         self._grid_thread = threading.Thread(target=self._decode_grids, name="grids", daemon=True)
@@ -232,7 +233,8 @@ class _Monitor:
     def on_command(self, sample: Sample) -> None:
         arrived_ns = time.time_ns()
         try:
-            twist = decode(Twist, self._signer.verify(sample.payload))
+            # The seal only: a measurement, not the robot's gate (which the simulator runs).
+            twist = decode(Twist, self._verifier.open(sample.payload).payload)
         except (AuthError, CodecError):
             self._reject()
             return
@@ -414,9 +416,9 @@ def bench_rate(
     with Stack(options) as stack:
         assert stack.bus is not None
         keys = stack.keys
-        signer = CommandSigner(load_key(stack.key_file))
+        verifier = CommandVerifier(load_key(stack.key_file), key_expr=keys.cmd_vel)
         with (
-            _Monitor(signer) as monitor,
+            _Monitor(verifier) as monitor,
             stack.bus.subscribe(keys.scan, monitor.on_scan),
             stack.bus.subscribe(keys.grid, monitor.on_grid),
             stack.bus.subscribe(keys.proposal, monitor.on_proposal),

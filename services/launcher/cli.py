@@ -301,8 +301,8 @@ def _add_up(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         default=[],
         metavar="ENDPOINT",
         help="where the router also listens, for the other hosts' parts "
-        "(e.g. tcp/0.0.0.0:7447; repeatable; replaces the stack host's listen). Beyond "
-        "loopback there is no authentication: anyone on that network can reach the stack",
+        "(e.g. tcp/0.0.0.0:7447; repeatable; replaces the stack host's listen). Every "
+        "session authenticates; add --tls to encrypt and use certificates beyond loopback",
     )
     p.add_argument(
         "--connect",
@@ -321,6 +321,30 @@ def _add_up(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "instead of a fresh one per run, so the robot's side keeps it across runs; the same "
         "file on every host when the supervisor and the robot's side run on different hosts "
         "(default: the stack file's command_key_file, else a fresh key in the logs folder)",
+    )
+    p.add_argument(
+        "--credentials",
+        type=Path,
+        metavar="DIR",
+        help="the identities' credentials folder (`pvonav keys DIR`), the same on every host "
+        "of a stack across hosts (default: fresh ones for this run, removed at exit, found by "
+        "this machine's pvonav list/echo/hz/estop/goal/record/view)",
+    )
+    p.add_argument(
+        "--tls",
+        action="store_true",
+        help="listen beyond loopback with mutual TLS (tls/ endpoints, one certificate per "
+        "identity): fresh credentials get a CA and certificates; a --credentials folder must "
+        "have been made with `pvonav keys --tls-host ...`",
+    )
+    p.add_argument(
+        "--tls-host",
+        action="append",
+        default=[],
+        metavar="HOST",
+        help="with --tls and fresh credentials: a further name or address the other hosts "
+        "reach this router at (default: the --listen addresses, or this machine's name and "
+        "addresses for 0.0.0.0)",
     )
     p.add_argument(
         "--timeout-s",
@@ -381,6 +405,33 @@ def _up_key_file(args: argparse.Namespace, stack: StackFile) -> Path | None:
     return path.resolve()
 
 
+def _up_credentials(args: argparse.Namespace, stack: StackFile) -> Path | None:
+    """The credentials folder given (checked), or None for fresh ones; a stack across hosts
+    needs one folder shared by all of them."""
+    from shared.trust import credentials_problem
+
+    path: Path | None = args.credentials
+    if path is None:
+        return None
+    problem = credentials_problem(path)
+    if problem is not None:
+        raise _UpRefused(f"--credentials refused: {problem}")
+    if args.tls and not (path / "tls" / "ca.pem").is_file():
+        raise _UpRefused(
+            f"--tls: {path} has no certificates; make it with `pvonav keys {path} --tls-host HOST`"
+        )
+    return path.resolve()
+
+
+def _up_check_credentials_shared(stack: StackFile, options: StackOptions) -> None:
+    """The parts of a stack across hosts must share one credentials folder."""
+    if options.credentials is None and len(stack.hosts) > 1:
+        raise _UpRefused(
+            f"{stack.source} spans hosts: every host needs the same identities; make "
+            "them once with `pvonav keys DIR`, copy DIR to each host, give --credentials DIR"
+        )
+
+
 def _up_check_key_shared(
     stack: StackFile, services: Sequence[str], *, host: HostSpec, key_file: Path | None
 ) -> None:
@@ -434,6 +485,7 @@ def _up_options(args: argparse.Namespace, stack: StackFile) -> tuple[StackOption
             "([services.ros2_bridge] host = ...)"
         )
     key_file = _up_key_file(args, stack)
+    credentials = _up_credentials(args, stack)
     listen, connect = _up_endpoints(args, host)
     port = args.port if args.port is not None else host.port
     port = UP_DEFAULT_PORT if port is None else port
@@ -477,10 +529,18 @@ def _up_options(args: argparse.Namespace, stack: StackFile) -> tuple[StackOption
         listen=listen,
         connect=connect,
         key_file=key_file,
+        credentials=credentials,
+        tls=bool(args.tls),
+        tls_hosts=tuple(args.tls_host),
         configs={s.name: s.config for s in stack.services},
         parameters={s.name: s.parameters for s in stack.services if s.parameters},
     )
-    _up_check_key_shared(stack, options.all_services, host=host, key_file=key_file)
+    _up_check_key_shared(
+        stack,
+        options.all_services,
+        host=host,
+        key_file=key_file if credentials is None else credentials / "command.key",
+    )
     if args.timeout_s is not None:
         timeout_s: float | None = args.timeout_s
     else:
@@ -520,17 +580,18 @@ def _cmd_up(args: argparse.Namespace) -> int:
     try:
         options, timeout_s = _up_options(args, stack)
         _up_check_listen(options)
+        _up_check_credentials_shared(stack, options)
     except _UpRefused as error:
         print(f"pvonav up: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
     run_dir = args.out if args.out is not None else Path(tempfile.mkdtemp(prefix="pvonav-up-"))
     options = dataclasses.replace(options, run_dir=run_dir)
     for endpoint in options.listen:
-        if not is_loopback(endpoint):
+        if not is_loopback(endpoint) and not options.tls:
             print(
                 f"pvonav up: warning: the router listens on {endpoint}, beyond this machine, "
-                "without authentication: anyone on that network can publish and subscribe on "
-                "the stack's keys (commands stay signed); keep it to a network you control",
+                "without encryption: sessions authenticate and messages are signed, but anyone "
+                "on that network can read them; use --tls",
                 file=sys.stderr,
             )
     where = f"tcp/127.0.0.1:{options.port}" if options.port is not None else "a free port"
@@ -540,10 +601,14 @@ def _cmd_up(args: argparse.Namespace) -> int:
             f", joining {', '.join(options.connect)}" if options.connect else "",
         ]
     )
-    if options.key_file is None:
-        files = f"logs and the command key (for pvonav release --command-key-file) in {run_dir}"
-    else:
-        files = f"logs in {run_dir}, command key {options.key_file}"
+    from shared.trust import stack_credentials_dir
+
+    creds = options.credentials or (
+        stack_credentials_dir(options.port) if options.port is not None else "a fresh folder"
+    )
+    files = f"logs in {run_dir}, credentials {creds}"
+    if options.key_file is not None:
+        files += f", command key {options.key_file}"
     print(f"pvonav up: router on {where}{others}; {files}", file=sys.stderr)
     if len(stack.hosts) > 1 or options.only is not None:
         elsewhere = [s for s in options.all_services if s not in options.services]
@@ -663,12 +728,14 @@ def build_parser() -> argparse.ArgumentParser:
     _add_bench(sub)
     _add_up(sub)
     _add_eval(sub)
+    from services.launcher import keys_cmd
     from services.launcher.recorder import add_parsers as _add_record_parsers
     from services.launcher.tools import add_tool_parsers
     from services.viewer.node import add_parser as _add_view
 
     _add_record_parsers(sub)
     add_tool_parsers(sub)
+    keys_cmd.add_parser(sub)
     _add_view(sub)
     return parser
 
@@ -690,10 +757,11 @@ COMMANDS = {
 
 
 def _commands() -> dict[str, Callable[[argparse.Namespace], int]]:
+    from services.launcher import keys_cmd
     from services.launcher.recorder import COMMANDS as RECORD_COMMANDS
     from services.launcher.tools import TOOL_COMMANDS
 
-    return {**COMMANDS, **RECORD_COMMANDS, **TOOL_COMMANDS}
+    return {**COMMANDS, **RECORD_COMMANDS, **TOOL_COMMANDS, "keys": keys_cmd.cmd}
 
 
 def _run(argv: Sequence[str] | None) -> int:

@@ -25,11 +25,17 @@ a real driver must do, in this order:
    ``seq``. Encoding is :func:`shared.messages.encode`: a msgpack map, ranges
    as float32 raw bytes, ``+inf`` for "no return", angles in radians in the
    sensor frame, pose in ``odom``, twist in the body frame (``base_link``).
-4. **Commands**: each ``cmd_vel`` payload is a 32-byte HMAC-SHA256 tag then
-   an encoded :class:`~shared.messages.Twist` (:mod:`shared.auth`). Verify
-   the tag with the key shared with the supervisor (``--command-key-file``),
-   decode, refuse a command stamped more than ``--max-command-age-s`` away
-   from now or whose ``seq`` does not increase (a replay); apply
+4. **Commands**: each ``cmd_vel`` payload is sealed by the supervisor
+   (:mod:`shared.command_gate`): ``b"PVC2"``, an 8-byte epoch (random per
+   supervisor process), a 32-byte HMAC-SHA256 tag, then an encoded
+   :class:`~shared.messages.Twist`; the tag covers the magic, this robot's
+   ``cmd_vel`` key, the epoch and the payload. Put each one through a
+   :class:`shared.command_gate.CommandGate` built with the key shared with
+   the supervisor (``--command-key-file``) and the ``cmd_vel`` key: it
+   checks the tag, decodes, refuses a frame other than ``odom``, a command
+   stamped more than ``--max-command-age-s`` away from now, a ``seq`` that
+   does not increase within the epoch (a replay), and an old epoch; a
+   restarted supervisor's new epoch is taken at once. Apply
    ``linear_mps[0:2]``, a velocity in the ``odom`` frame (the robot is
    holonomic). Anything refused is logged (rate-limited) and ignored.
 5. **Dead-man**: with no valid command for ``--deadman-timeout-s`` the robot
@@ -50,16 +56,15 @@ from pathlib import Path
 
 from services.sensor_sim.node import scan_message
 from services.sensor_sim.world import World
-from shared.auth import AuthError, CommandSigner, load_key
+from shared.auth import AuthError, load_key
 from shared.bus import Sample, ZenohBus
 from shared.clock import NS_PER_S, Clock, Pacer, SystemClock
+from shared.command_gate import CommandGate
 from shared.keys import DEFAULT_PREFIX, DEFAULT_ROBOT, Keys
 from shared.logs import init_logging
 from shared.messages import (
     CodecError,
     Odometry,
-    Twist,
-    decode,
     encode,
     quaternion_from_yaw,
 )
@@ -67,7 +72,7 @@ from shared.scenario import load_scenario
 from shared.service import StopSignals
 from shared.zenoh_config import ZenohOptions, build_zenoh_config
 
-__all__ = ["CommandGate", "main", "odometry"]
+__all__ = ["CommandReceiver", "main", "odometry"]
 
 logger = logging.getLogger(__name__)
 
@@ -83,15 +88,14 @@ class AcceptedCommand:
     received_ns: int
 
 
-class CommandGate:
-    """Signed ``cmd_vel`` in, the latest valid velocity out (step 4 of the module doc).
+class CommandReceiver:
+    """Sealed ``cmd_vel`` in, the latest valid velocity out (step 4 of the module doc).
 
-    ``offer`` runs on Zenoh's thread: verify, decode, check, store; nothing else.
+    ``offer`` runs on Zenoh's thread: the gate (seal, decode, checks), store; nothing else.
     """
 
-    def __init__(self, *, signer: CommandSigner, max_age_s: float, clock: Clock) -> None:
-        self._signer = signer
-        self._max_age_ns = round(max_age_s * NS_PER_S)
+    def __init__(self, *, gate: CommandGate, clock: Clock) -> None:
+        self._gate = gate
         self._clock = clock
         self._lock = threading.Lock()
         self._latest: AcceptedCommand | None = None
@@ -102,16 +106,7 @@ class CommandGate:
 
     def offer(self, sample: Sample) -> None:
         try:
-            twist = decode(Twist, self._signer.verify(sample.payload))
-            age_ns = self._clock.wall_ns() - twist.stamp_ns
-            if abs(age_ns) > self._max_age_ns:
-                raise CodecError(f"Twist.stamp_ns: {age_ns / 1e6:.0f} ms from now, refused")
-            with self._lock:
-                last = self._latest
-            if last is not None and twist.seq <= last.seq:
-                raise CodecError(f"Twist.seq: {twist.seq} not after {last.seq} (a replay?)")
-            if twist.frame_id != "odom":
-                raise CodecError(f"Twist.frame_id: {twist.frame_id!r}, this robot takes 'odom'")
+            twist = self._gate.check(sample.payload, wall_ns=self._clock.wall_ns())
         except (AuthError, CodecError) as error:
             self._refuse(sample.key, error)
             return
@@ -171,7 +166,7 @@ def drive(
     keys: Keys,
     *,
     world: World,
-    gate: CommandGate,
+    receiver: CommandReceiver,
     name: str,
     duration_s: float,
     deadman_timeout_s: float,
@@ -187,7 +182,7 @@ def drive(
     with (
         bus.publisher(keys.odometry) as odometry_pub,
         bus.publisher(keys.scan) as scan_pub,
-        bus.subscribe(keys.cmd_vel, gate.offer),
+        bus.subscribe(keys.cmd_vel, receiver.offer),
         bus.declare_liveliness(keys.liveliness(name)),
     ):
         logger.info("publishing %s and %s every %.3f s", keys.odometry, keys.scan, step_s)
@@ -202,9 +197,9 @@ def drive(
                 break
             if pacer.last_overrun is not None:
                 logger.warning("cycle overran by %.1f ms", pacer.last_overrun.late_ns / 1e6)
-            velocity = gate.fresh_velocity_mps(timeout_s=deadman_timeout_s)
+            velocity = receiver.fresh_velocity_mps(timeout_s=deadman_timeout_s)
             if velocity is None:
-                if not stopped_by_deadman and gate.accepted:
+                if not stopped_by_deadman and receiver.accepted:
                     logger.warning(
                         "dead-man: no valid command for %.2f s, braking", deadman_timeout_s
                     )
@@ -221,8 +216,8 @@ def drive(
     logger.info(
         "stopped after %d cycles: %d commands accepted, %d refused",
         seq,
-        gate.accepted,
-        gate.refused,
+        receiver.accepted,
+        receiver.refused,
     )
     return seq
 
@@ -304,14 +299,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_BAD_CONFIG
     clock = SystemClock()
     world = World(scenario, seed=scenario.seed if args.seed is None else args.seed)
-    gate = CommandGate(signer=CommandSigner(key), max_age_s=args.max_command_age_s, clock=clock)
+    receiver = CommandReceiver(
+        gate=CommandGate(
+            key, key_expr=keys.cmd_vel, max_age_s=args.max_command_age_s, frames=("odom",)
+        ),
+        clock=clock,
+    )
     stop = threading.Event()
     with StopSignals(stop), ZenohBus(config) as bus:
         drive(
             bus,
             keys,
             world=world,
-            gate=gate,
+            receiver=receiver,
             name=args.name,
             duration_s=args.duration_s,
             deadman_timeout_s=args.deadman_timeout_s,

@@ -94,7 +94,7 @@ from mcap.writer import CompressionType, Writer
 from services.launcher.tools import add_connection_arguments, positive_float, positive_int
 from services.viewer.node import foxglove_available
 from shared.auth import TAG_BYTES
-from shared.bus import Bus, BusError, Publisher, Sample, ZenohBus
+from shared.bus import Bus, BusError, Publisher, Sample
 from shared.clock import NS_PER_S, Clock, SystemClock
 from shared.codec import (
     ArrayField,
@@ -127,7 +127,7 @@ from shared.messages import (
     decode,
 )
 from shared.service import StopSignals
-from shared.zenoh_config import ZenohOptions, build_zenoh_config
+from shared.tool_bus import DEFAULT_ENDPOINT, open_tool_bus, tool_session
 
 __all__ = [
     "COMMANDS",
@@ -157,7 +157,6 @@ logger = logging.getLogger(__name__)
 EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_BAD_ARGS = 2
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 METADATA_NAME = "pvonav"
 RECORDER_TOKEN = "recorder"
 SCHEMA_ENCODING = "jsonschema"
@@ -1254,17 +1253,22 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     _add_report_parser(sub)
 
 
-def _open_bus(args: argparse.Namespace) -> ZenohBus:
+def _open_bus(args: argparse.Namespace, *, keys: Keys, identity: str) -> Bus:
+    """The recorder's (``observer``) or replay's (``sensors``) session (:mod:`shared.tool_bus`)."""
     endpoints = tuple(args.connect) or (DEFAULT_ENDPOINT,)
     try:
-        options = ZenohOptions(
-            mode=args.mode, config_file=args.zenoh_config, connect=endpoints, listen=()
+        session = tool_session(
+            keys=keys,
+            endpoints=endpoints,
+            mode=args.mode,
+            config_file=args.zenoh_config,
+            credentials=args.credentials,
+            identity=args.identity or identity,
         )
-        config = build_zenoh_config(options)
     except ValueError as error:
         raise ToolError(str(error), exit_code=EXIT_BAD_ARGS) from None
     try:
-        return ZenohBus(config)
+        return open_tool_bus(session, keys=keys)
     except BusError as error:
         raise ToolError(
             f"cannot reach a Zenoh router at {', '.join(endpoints)}: is the stack up? ({error})"
@@ -1332,7 +1336,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         signals.__enter__()
     try:
         try:
-            bus = _open_bus(args)
+            bus = _open_bus(args, keys=keys, identity="observer")
         except ToolError as error:
             _stderr(f"pvonav: {error}")
             return error.exit_code
@@ -1439,7 +1443,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if signals is not None:
         signals.__enter__()
     try:
-        bus = _open_bus(args)
+        bus = _open_bus(args, keys=target, identity="sensors")
         with bus:
             messages = iter_recording(args.file, keys=only)
             progress = _progress_printer()

@@ -12,14 +12,22 @@ A stack across hosts (:mod:`services.launcher.stack_file`) runs as one part
 per host, each with its own launcher and router: one router also listens
 where the other hosts reach it (``listen``), the others join it
 (``connect``), and the routers route between them; a part can also join a
-router that is not ours (a robot's ``rmw_zenohd``). The services stay peers
-on their host's loopback. A part without the simulator has no ground truth:
+router that is not ours (a robot's ``rmw_zenohd``).
+
+Every session authenticates to the router (:mod:`shared.trust`): the
+launcher makes fresh credentials per run in a 0700 folder it removes at exit
+(:func:`shared.trust.stack_credentials_dir`, where this machine's tools find
+them), or uses the folder ``--credentials`` names (a stack across hosts: the
+same folder, made by ``pvonav keys``, on each host). The router applies the
+default-deny access control; every service joins it as a client with its
+own identity and seals what it publishes. A part without the simulator has no ground truth:
 it runs until it is signalled (or its timeout) and reports what it can
 (run time, the services' counters, the supervisor's).
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import errno
 import ipaddress
@@ -43,7 +51,6 @@ from pathlib import Path
 from services.launcher import stack_file
 from services.launcher.closed_loop import InputMode, ObstacleRecord, RunResult, StepRecord
 from services.launcher.stack_file import tcp_address
-from shared.auth import new_key_file
 from shared.bus import Bus, Sample, ZenohBus
 from shared.config import toml_text
 from shared.keys import Keys
@@ -57,6 +64,13 @@ from shared.messages import (
 )
 from shared.resources import deploy_dir
 from shared.scenario import Scenario
+from shared.secure_bus import SecureBus
+from shared.trust import (
+    load_credentials,
+    make_credentials,
+    stack_credentials_dir,
+    zenoh_settings,
+)
 from shared.zenoh_config import ZenohOptions, build_zenoh_config
 
 __all__ = [
@@ -199,7 +213,11 @@ class StackOptions:
         host: the name of this part's host (in the summary).
         listen: endpoints where the router also listens, for other hosts.
         connect: routers the router joins (another host's, or one such as rmw_zenohd).
-        key_file: the command key file to use (None: a fresh one in ``run_dir``).
+        key_file: the command key file to use (None: the credentials folder's).
+        credentials: the credentials folder to use (None: fresh ones for this run).
+        tls: make the fresh credentials with TLS certificates for the hosts the router
+            listens on beyond loopback, and listen there with mutual TLS (``tls/``).
+        tls_hosts: further names or addresses the fresh certificates are valid for.
         configs: per-service config file (None: the code defaults; a service not named
             here gets ``deploy/services/<name>.toml``).
         parameters: per-service values written over its config file, into
@@ -224,6 +242,9 @@ class StackOptions:
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     key_file: Path | None = None
+    credentials: Path | None = None
+    tls: bool = False
+    tls_hosts: tuple[str, ...] = ()
     configs: Mapping[str, Path | None] = field(default_factory=dict)
     parameters: Mapping[str, Mapping[str, object]] = field(default_factory=dict)
 
@@ -268,11 +289,19 @@ class Stack:
         self.port = options.port if options.port is not None else free_port()
         # The loopback endpoint this machine's services and tools connect to.
         self.endpoint, self.listen = router_endpoints(self.port, options.listen)
+        if options.tls:  # beyond loopback, mutual TLS; this machine's services stay on tcp
+            self.listen = tuple(
+                e if is_loopback(e) or not e.startswith("tcp/") else "tls/" + e[4:]
+                for e in self.listen
+            )
         self._tmp: tempfile.TemporaryDirectory[str] | None = None
         self.run_dir = options.run_dir or Path(self._make_tmp())
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.key_file = options.key_file or self.run_dir / "command.key"
+        self.fresh_credentials = options.credentials is None
+        self.credentials_dir = options.credentials or stack_credentials_dir(self.port)
+        self.key_file = options.key_file or self.credentials_dir / "command.key"
         self.processes: dict[str, ServiceProcess] = {}
+        self.refused = 0
         self.bus: Bus | None = None
         self._alive: set[str] = set()
         self._alive_cond = threading.Condition()
@@ -327,11 +356,11 @@ class Stack:
             "--threads",
             str(o.threads),
             "--mode",
-            "peer",
+            "client",
             "--connect",
             self.endpoint,
-            "--listen",
-            "tcp/127.0.0.1:0",
+            "--credentials",
+            str(self.credentials_dir),
         ]
         config = self.config_path(name)
         if config is not None:
@@ -363,7 +392,7 @@ class Stack:
             required += [s for s in ("sensor_sim", "bof_estimator", "ros2_bridge") if s in stack]
             for service in required:
                 argv += ["--require", service]
-            argv += ["--step-s", repr(o.scenario.planner.step_s)]
+            argv += ["--step-s", repr(o.scenario.planner.step_s), "--clock", o.clock]
         argv += list(o.extra_args.get(name, ()))
         return argv
 
@@ -460,12 +489,56 @@ class Stack:
 
     # --- context -------------------------------------------------------------
 
+    def _tls_hosts(self) -> list[str]:
+        """The names and addresses the router's certificate must carry: loopback, every
+        address it listens on, ``tls_hosts``, and, for a wildcard listener, this machine's
+        name and addresses."""
+        hosts = {"127.0.0.1", *self.options.tls_hosts}
+        for endpoint in self.options.listen:
+            address = tcp_address(endpoint)
+            if address is None:
+                continue
+            if address[0] in _WILDCARDS:
+                name = socket.gethostname()
+                hosts.add(name)
+                with contextlib.suppress(OSError):
+                    hosts.update(str(i[4][0]) for i in socket.getaddrinfo(name, None))
+            else:
+                hosts.add(address[0])
+        return sorted(h for h in hosts if "%" not in h)
+
+    def _make_credentials(self) -> None:
+        if self.credentials_dir.exists():  # left by a launcher killed hard on this port
+            shutil.rmtree(self.credentials_dir)
+        make_credentials(
+            self.credentials_dir, tls_hosts=self._tls_hosts() if self.options.tls else ()
+        )
+
     def __enter__(self) -> Stack:
-        if self.options.key_file is None:
-            new_key_file(self.key_file)
+        if self.fresh_credentials:
+            self._make_credentials()
+        try:
+            return self._open()
+        except BaseException:
+            self._remove_credentials()
+            raise
+
+    def _remove_credentials(self) -> None:
+        if self.fresh_credentials:
+            shutil.rmtree(self.credentials_dir, ignore_errors=True)
+
+    def _open(self) -> Stack:
         self._write_configs()
-        options = ZenohOptions(mode="router", listen=self.listen, connect=self.options.connect)
-        self.bus = ZenohBus(build_zenoh_config(options))
+        router = load_credentials(self.credentials_dir, "router")
+        options = ZenohOptions(
+            mode="router",
+            listen=self.listen,
+            connect=self.options.connect,
+            settings=zenoh_settings(router, keys=self.keys, router=True),
+        )
+        self.bus = SecureBus(
+            ZenohBus(build_zenoh_config(options)), router, self.keys, on_refused=self._refused
+        )
         logger.info(
             "stack router on %s%s (logs in %s)",
             ", ".join(self.listen),
@@ -475,6 +548,13 @@ class Stack:
         self._token_watch = self.bus.watch_liveliness(self.keys.liveliness_all, self._on_token)
         return self
 
+    def _refused(self, key: str, error: Exception) -> None:
+        self.refused += 1
+        if self.refused <= 3 or self.refused % 1000 == 0:
+            logger.warning(
+                "launcher refused a message on %s (%d so far): %s", key, self.refused, error
+            )
+
     def __exit__(self, *_exc: object) -> None:
         try:
             self.stop_all()
@@ -482,6 +562,7 @@ class Stack:
             if self.bus is not None:
                 self._token_watch.close()
                 self.bus.close()
+            self._remove_credentials()
             if self._tmp is not None:
                 self._tmp.cleanup()
 

@@ -63,9 +63,10 @@ from typing import TextIO
 
 import numpy as np
 
-from shared.auth import TAG_BYTES, AuthError, CommandSigner, load_key, new_nonce
-from shared.bus import Bus, BusError, Sample, ZenohBus
+from shared.auth import AuthError, CommandSigner, load_key, new_nonce
+from shared.bus import Bus, BusError, Sample
 from shared.clock import NS_PER_S, Clock, SystemClock
+from shared.command_gate import CommandVerifier, split_sealed
 from shared.keys import DEFAULT_PREFIX, DEFAULT_ROBOT, Keys, validate_key_expr
 from shared.logs import init_logging
 from shared.messages import (
@@ -82,7 +83,9 @@ from shared.messages import (
     encode,
 )
 from shared.service import StopSignals
-from shared.zenoh_config import ZenohOptions, build_zenoh_config
+from shared.tool_bus import DEFAULT_ENDPOINT, tool_session
+from shared.tool_bus import open_tool_bus as open_tool_bus_session
+from shared.trust import IDENTITIES
 
 __all__ = [
     "DEFAULT_ENDPOINT",
@@ -115,7 +118,6 @@ logger = logging.getLogger(__name__)
 EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_BAD_ARGS = 2
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 ESTOP_REPEAT_S = 0.2
 GOAL_REPEAT_S = 0.2
 PROGRESS_PERIOD_S = 1.0
@@ -252,28 +254,53 @@ def _keys_of(args: argparse.Namespace) -> Keys:
         raise ToolError(str(error), exit_code=EXIT_BAD_ARGS) from None
 
 
+_TOOL_IDENTITY = {"estop": "operator", "release": "operator", "goal": "operator"}
+"""Who each tool joins as (default observer: it only listens)."""
+
+
 @contextmanager
 def open_tool_bus(args: argparse.Namespace) -> Iterator[Bus]:
-    """The tool's Zenoh session (client of ``--connect`` by default), closed on exit.
+    """The tool's Zenoh session (client of ``--connect`` by default), closed on exit; with
+    credentials (given, or a local ``pvonav up``'s) it seals and checks
+    (:mod:`shared.tool_bus`).
 
     Raises:
-        ToolError: bad endpoint or config (exit 2), or nothing reachable (exit 1).
+        ToolError: bad endpoint, config or credentials (exit 2), or nothing reachable (exit 1).
     """
     endpoints = _endpoints(args)
+    keys = _keys_of(args)
     try:
-        options = ZenohOptions(
-            mode=args.mode, config_file=args.zenoh_config, connect=endpoints, listen=()
+        session = tool_session(
+            keys=keys,
+            endpoints=endpoints,
+            mode=args.mode,
+            config_file=args.zenoh_config,
+            credentials=getattr(args, "credentials", None),
+            identity=getattr(args, "identity", None)
+            or _TOOL_IDENTITY.get(getattr(args, "command", ""), "observer"),
         )
-        config = build_zenoh_config(options)
     except ValueError as error:
         raise ToolError(str(error), exit_code=EXIT_BAD_ARGS) from None
+    refused: list[str] = []
+
+    def on_refused(key: str, error: Exception) -> None:
+        if len(refused) < 3:
+            refused.append(f"{key}: {error}")
+            logger.warning("refused a message on %s: %s", key, error)
+
     try:
-        bus = ZenohBus(config)
+        bus = open_tool_bus_session(session, keys=keys, on_refused=on_refused)
     except BusError as error:
+        who = (
+            f" as {session.credentials.identity} ({session.credentials.folder})"
+            if session.credentials is not None
+            else " without credentials (give --credentials DIR for a stack that has them)"
+        )
         raise ToolError(
-            f"cannot reach a Zenoh router at {', '.join(endpoints)}: is the stack up "
+            f"cannot join a Zenoh router at {', '.join(endpoints)}{who}: is the stack up "
             f"(`pvonav up`, or `python -m services.router`), and is --connect right? ({error})"
         ) from None
+    args.found_credentials = session.credentials  # the e-stop release's command key
     with bus:
         yield bus
 
@@ -499,15 +526,25 @@ def decode_sample(
     payload = sample.payload
     signature = ""
     if sample.key == keys.cmd_vel:
-        if signer is None:
-            signature = "unchecked (no --command-key-file)"
-        else:
+        # The seal (shared.command_gate), its tag only: display is not the robot's gate.
+        signature = "unchecked (no --command-key-file)"
+        try:
+            payload = split_sealed(sample.payload).payload
+        except AuthError as error:
+            return EchoRecord(
+                key=sample.key,
+                received_wall_ns=received_wall_ns,
+                size_bytes=len(sample.payload),
+                message=None,
+                error=str(error),
+                signature=signature if signer is None else f"invalid: {error}",
+            )
+        if signer is not None:
             try:
-                signer.verify(payload)
+                CommandVerifier(signer, key_expr=sample.key).open(sample.payload)
                 signature = "verified"
             except AuthError as error:
                 signature = f"invalid: {error}"
-        payload = payload[TAG_BYTES:]
     message_type = keys.message_types.get(sample.key)
     try:
         message = decode(message_type, payload) if message_type else decode_any(payload)
@@ -788,7 +825,7 @@ def send_estop(
     sent = 0
     with (
         bus.subscribe(keys.supervisor_state, on_state),
-        bus.publisher(keys.estop, block_when_congested=True) as publisher,
+        bus.publisher(keys.estop, block_when_congested=True, urgent=True) as publisher,
     ):
         start_ns = clock.now_ns()
         deadline_ns = start_ns + round(timeout_s * NS_PER_S)
@@ -967,7 +1004,22 @@ def yaw_rad(text: str) -> float:
 
 
 def add_connection_arguments(p: argparse.ArgumentParser) -> None:
-    """``--connect``, ``--mode``, ``--zenoh-config``: how a tool joins the stack."""
+    """``--connect``, ``--mode``, ``--zenoh-config``, ``--credentials``, ``--identity``: how a
+    tool joins the stack."""
+    p.add_argument(
+        "--credentials",
+        type=Path,
+        metavar="DIR",
+        help="credentials folder (`pvonav keys`); default: the one a local `pvonav up` made "
+        "for the router port --connect names, if any",
+    )
+    p.add_argument(
+        "--identity",
+        choices=list(IDENTITIES),
+        metavar="NAME",
+        help="identity to join as (default: operator for estop, release and goal; observer "
+        "for the others)",
+    )
     p.add_argument(
         "--connect",
         action="append",
@@ -1134,10 +1186,9 @@ def add_tool_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
         p.add_argument(
             "--command-key-file",
             type=Path,
-            required=not engaged,
-            help="the stack's command key (pvonav up writes it as command.key in its run "
-            "folder): the supervisor releases the e-stop only on a message signed with it"
-            + ("" if not engaged else "; optional to engage"),
+            help="the stack's command key: the supervisor releases the e-stop only on a "
+            "message signed with it (default: command.key of the credentials found, which a "
+            "local pvonav up's are)" + ("" if not engaged else "; not needed to engage"),
         )
         p.add_argument(
             "--timeout-s",
@@ -1259,6 +1310,27 @@ def cmd_hz(args: argparse.Namespace) -> int:
     return _run(body)
 
 
+def _release_signer(args: argparse.Namespace, *, engaged: bool) -> CommandSigner | None:
+    """The command key that signs an e-stop message: ``--command-key-file``, else the one in
+    the credentials the session found; an engage needs none, a release does."""
+    path = args.command_key_file
+    found = getattr(args, "found_credentials", None)
+    if path is None and found is not None and found.command_key_file.is_file():
+        path = found.command_key_file
+    if path is None:
+        if engaged:
+            return None
+        raise ToolError(
+            "no command key to sign the release with: give --command-key-file FILE or "
+            "--credentials DIR (a local pvonav up's are found by themselves)",
+            exit_code=EXIT_BAD_ARGS,
+        )
+    try:
+        return CommandSigner(load_key(path))
+    except ValueError as error:
+        raise ToolError(str(error), exit_code=EXIT_BAD_ARGS) from None
+
+
 def _estop_command(*, engaged: bool) -> Callable[[argparse.Namespace], int]:
     def command(args: argparse.Namespace) -> int:
         def body() -> int:
@@ -1272,11 +1344,7 @@ def _estop_command(*, engaged: bool) -> Callable[[argparse.Namespace], int]:
                     source=source[:256],
                     timeout_s=args.timeout_s,
                     stop=stop,
-                    signer=(
-                        CommandSigner(load_key(args.command_key_file))
-                        if args.command_key_file is not None
-                        else None
-                    ),
+                    signer=_release_signer(args, engaged=engaged),
                 )
             what = "e-stop engaged" if engaged else "e-stop released"
             if outcome.confirmed:

@@ -39,6 +39,7 @@ from services.pvo_planner.planner import Planner, applied_diagnostics
 from shared.bus import Sample, Subscriber
 from shared.clock import NS_PER_S, Clock
 from shared.config import load_config_file
+from shared.envelope import Origin
 from shared.grid import DynamicGrid
 from shared.messages import (
     CodecError,
@@ -51,6 +52,7 @@ from shared.messages import (
     decode,
     encode,
 )
+from shared.ordering import SeqBaseline
 from shared.scenario import ROBOT_KINDS, Scenario, load_scenario, with_overrides
 from shared.service import ServiceContext, common_parser, run_service
 from shared.static_map import StaticMap, load_map_server
@@ -308,11 +310,16 @@ def newer_goal(payload: bytes, *, followed_seq: int) -> Goal | None:
 
 
 def _check_grid(
-    message: GridMsg, *, last_seq: int | None, age_ns: int, max_age_ns: int, planner: Planner
+    message: GridMsg,
+    *,
+    order: SeqBaseline,
+    origin: Origin | None,
+    age_ns: int,
+    max_age_ns: int,
+    planner: Planner,
 ) -> None:
     """Raises :class:`CodecError` for a grid the planner must not plan on."""
-    if last_seq is not None and message.seq <= last_seq:
-        raise CodecError(f"GridMsg.seq: {message.seq} not after {last_seq}")
+    order.check(message.seq, origin)
     if age_ns > max_age_ns:
         raise CodecError(f"GridMsg.stamp_ns: {age_ns / 1e6:.0f} ms old, stale grid")
     if message.geometry != planner.geometry:
@@ -331,7 +338,7 @@ def plan(
     """The planner's loop (see the module doc)."""
     planner = Planner(scenario, static_map=static_map)
     reporter = NavReporter(clock=ctx.clock)
-    last_grid_seq: int | None = None
+    grid_order = SeqBaseline("GridMsg.seq")
     seq = 0
     route_seq = 0
     published_route: object = _NOT_SENT
@@ -377,7 +384,8 @@ def plan(
                     message = decode(GridMsg, sample.payload)
                     _check_grid(
                         message,
-                        last_seq=last_grid_seq,
+                        order=grid_order,
+                        origin=sample.origin,
                         age_ns=ctx.clock.wall_ns() - message.stamp_ns,
                         max_age_ns=max_age_ns,
                         planner=planner,
@@ -387,7 +395,8 @@ def plan(
                     message = None
             if message is not None:
                 ctx.counters.count_in()
-                last_grid_seq = message.seq
+                assert sample is not None
+                grid_order.accept(message.seq, sample.origin)
                 proposal = propose(planner, message, seq=seq, clock=ctx.clock)
                 ctx.publish(proposals, encode(proposal))
                 seq += 1

@@ -6,10 +6,10 @@ order; when it arrives, the latest CDR ``Odometry`` is published on the
 stack's odometry key with that same ``seq`` (the estimator pairs scan and
 odometry by ``seq``), then the scan. A scan with no odometry yet, or whose
 odometry is older than ``max_odometry_lag_s``, is not forwarded (a fault is
-counted). Out: the supervisor's signed ``cmd_vel`` (refused unless correctly
-signed, fresh and in order) is rotated from the odometry frame into the
-body frame by the latest odometry yaw and sent as a CDR
-``geometry_msgs/msg/Twist``. Goals: a CDR ``geometry_msgs/msg/PoseStamped``
+counted). Out: the supervisor's sealed ``cmd_vel`` (refused unless correctly
+sealed for this robot, fresh and in order: :class:`shared.command_gate.CommandGate`)
+is rotated from the odometry frame into the body frame by the latest odometry
+yaw and sent as a CDR ``geometry_msgs/msg/Twist``. Goals: a CDR ``geometry_msgs/msg/PoseStamped``
 on ``goal_topic`` (RViz's "2D Goal Pose", ``/goal_pose``) in the ``map`` or
 ``odom`` frame is published on the stack's ``nav/goal``, numbered as ``pvonav
 goal`` numbers its goals, by the wall clock in ns (and above the last), so
@@ -28,11 +28,12 @@ from pathlib import Path
 
 from services.ros2_bridge.config import KEY_CONVENTIONS, BridgeConfig, RosKeys, ros_keys
 from services.ros2_bridge.ros_codec import RosCodec, RosCodecError, rotate_to_body
-from shared.auth import AuthError, CommandSigner, load_key
+from shared.auth import AuthError, load_key
 from shared.bus import Publisher, Sample
 from shared.clock import NS_PER_S
+from shared.command_gate import CommandGate
 from shared.config import load_config_file
-from shared.messages import CodecError, Odometry, Twist, decode, encode
+from shared.messages import CodecError, Odometry, encode
 from shared.service import ServiceContext, common_parser, run_service
 
 __all__ = ["Bridge", "main"]
@@ -54,7 +55,7 @@ class Bridge:
         ctx: ServiceContext,
         *,
         config: BridgeConfig,
-        signer: CommandSigner,
+        command_key: bytes,
         scan_out: Publisher,
         odometry_out: Publisher,
         twist_out: Publisher,
@@ -64,7 +65,15 @@ class Bridge:
         self._config = config
         self._keys: RosKeys = ros_keys(config)
         self._codec = RosCodec(config.ros_distro)
-        self._signer = signer
+        odom_frame = config.odom_frame_id or "odom"
+        # The stack calls the robot's body "base_link" (a differential-drive planner's
+        # commands); the robot may name it otherwise (base_footprint): the same frame.
+        self._command_gate = CommandGate(
+            command_key,
+            key_expr=ctx.keys.cmd_vel,
+            max_age_s=config.max_command_age_s,
+            frames=(odom_frame, config.base_frame_id, "base_link"),
+        )
         self._scan_out = scan_out
         self._odometry_out = odometry_out
         self._twist_out = twist_out
@@ -74,8 +83,6 @@ class Bridge:
         self._odometry: Odometry | None = None
         self._next_scan_seq = 0
         self._last_scan_stamp_ns: int | None = None
-        self._last_command_seq: int | None = None
-        self._max_command_age_ns = round(config.max_command_age_s * NS_PER_S)
         self._max_odometry_lag_ns = round(config.max_odometry_lag_s * NS_PER_S)
 
     @property
@@ -154,25 +161,12 @@ class Bridge:
 
     def on_command(self, sample: Sample) -> None:
         try:
-            twist = decode(Twist, self._signer.verify(sample.payload))
-            age_ns = self._ctx.clock.wall_ns() - twist.stamp_ns
-            if abs(age_ns) > self._max_command_age_ns:
-                raise CodecError(f"Twist.stamp_ns: {age_ns / 1e6:.0f} ms old, stale command")
+            # Seal, decode, frame (odometry or body), freshness, order (per supervisor epoch).
+            twist = self._command_gate.check(sample.payload, wall_ns=self._ctx.clock.wall_ns())
             with self._lock:
-                if self._last_command_seq is not None and twist.seq <= self._last_command_seq:
-                    raise CodecError(f"Twist.seq: {twist.seq} not after {self._last_command_seq}")
-                self._last_command_seq = twist.seq
                 odometry = self._odometry
             vx, vy = twist.linear_mps[0], twist.linear_mps[1]
             odom_frame = self._config.odom_frame_id or "odom"
-            # The stack calls the robot's body "base_link" (a differential-drive planner's
-            # commands); the robot may name it otherwise (base_footprint): the same frame.
-            body_frames = {self._config.base_frame_id, "base_link"}
-            if twist.frame_id not in {odom_frame, *body_frames}:
-                raise CodecError(
-                    f"Twist.frame_id: {twist.frame_id!r}, expected {odom_frame!r} "
-                    f"or the body frame ({self._config.base_frame_id!r} or 'base_link')"
-                )
             if twist.frame_id == odom_frame and (vx, vy) != (0.0, 0.0):
                 if odometry is None:
                     raise CodecError(f"Twist in {odom_frame!r}: no odometry yet to rotate by")
@@ -207,7 +201,7 @@ def bridge(ctx: ServiceContext, *, config: BridgeConfig, key: bytes) -> None:
         state = Bridge(
             ctx,
             config=config,
-            signer=CommandSigner(key),
+            command_key=key,
             scan_out=scan_out,
             odometry_out=odometry_out,
             twist_out=twist_out,

@@ -30,9 +30,10 @@ import numpy as np
 from services.sensor_sim.config import CLOCK_MODES, SensorSimConfig
 from services.sensor_sim.oracle import oracle_grid
 from services.sensor_sim.world import Scan, World
-from shared.auth import AuthError, CommandSigner, load_key
+from shared.auth import AuthError, load_key
 from shared.bus import Publisher, Sample
 from shared.clock import NS_PER_S, Pacer
+from shared.command_gate import COMMAND_FRAMES, CommandGate
 from shared.config import load_config_file
 from shared.messages import (
     CodecError,
@@ -41,7 +42,6 @@ from shared.messages import (
     GroundTruth,
     LaserScan,
     Odometry,
-    Twist,
     decode,
     encode,
     quaternion_from_yaw,
@@ -66,9 +66,6 @@ class ReceivedCommand:
     scan_seq: int
     braking: bool
     received_ns: int
-
-
-COMMAND_FRAMES = ("odom", "base_link")
 
 
 def apply_command(world: World, command: ReceivedCommand) -> None:
@@ -122,59 +119,42 @@ class GoalInbox:
 
 
 class CommandInbox:
-    """Signed velocity commands from the supervisor, checked and kept for the loop.
+    """Sealed velocity commands from the supervisor, checked and kept for the loop.
 
-    Runs on Zenoh's thread (``offer``): verify the signature, decode, check
-    freshness, store, notify; nothing else.
+    Runs on Zenoh's thread (``offer``): the gate (:class:`shared.command_gate.CommandGate`:
+    seal, decode, frame, freshness, order; a restarted supervisor's new epoch
+    resets the order), then store, notify; nothing else.
     """
 
-    def __init__(self, ctx: ServiceContext, *, signer: CommandSigner, max_age_s: float) -> None:
+    def __init__(self, ctx: ServiceContext, *, key: bytes, max_age_s: float) -> None:
         self._ctx = ctx
-        self._signer = signer
-        self._max_age_ns = round(max_age_s * NS_PER_S)
+        self._gate = CommandGate(
+            key, key_expr=ctx.keys.cmd_vel, max_age_s=max_age_s, frames=COMMAND_FRAMES
+        )
         self._cond = threading.Condition()
         self._latest: ReceivedCommand | None = None
         self._by_step: dict[int, ReceivedCommand] = {}
-        self._last_seq: int | None = None
 
     def offer(self, sample: Sample) -> None:
-        key = self._ctx.keys.cmd_vel
         try:
-            twist = decode(Twist, self._signer.verify(sample.payload))
-            age_ns = self._ctx.clock.wall_ns() - twist.stamp_ns
-            if abs(age_ns) > self._max_age_ns:
-                raise CodecError(f"Twist.stamp_ns: {age_ns / 1e6:.0f} ms old, stale command")
-            if self._last_seq is not None and twist.seq <= self._last_seq:
-                raise CodecError(f"Twist.seq: {twist.seq} not after {self._last_seq}")
-            if twist.frame_id not in COMMAND_FRAMES:
-                raise CodecError(
-                    f"Twist.frame_id: {twist.frame_id!r}, the robot takes {COMMAND_FRAMES}"
-                )
-            vx, vy = twist.linear_mps[0], twist.linear_mps[1]
+            twist = self._gate.check(sample.payload, wall_ns=self._ctx.clock.wall_ns())
         except (AuthError, CodecError) as error:
-            self._ctx.counters.reject(key, error)
+            self._ctx.counters.reject(self._ctx.keys.cmd_vel, error)
             return
         self._ctx.counters.count_in()
         command = ReceivedCommand(
             frame_id=twist.frame_id,
-            linear_mps=(vx, vy),
+            linear_mps=(twist.linear_mps[0], twist.linear_mps[1]),
             angular_radps=twist.angular_radps[2],
             scan_seq=twist.scan_seq,
             braking=twist.braking,
             received_ns=self._ctx.clock.now_ns(),
         )
         with self._cond:
-            self._last_seq = twist.seq
             self._latest = command
             if twist.scan_seq >= 0:
                 self._by_step[twist.scan_seq] = command
             self._cond.notify_all()
-
-    def on_supervisor(self, _key: str, alive: bool) -> None:
-        """A new supervisor numbers its commands from 0 again: forget the old one's."""
-        if alive:
-            with self._cond:
-                self._last_seq = None
 
     def wait_for_step(self, step: int, *, timeout_s: float) -> ReceivedCommand | None:
         """The first command answering ``step``, or None after ``timeout_s`` (or on stop)."""
@@ -346,7 +326,7 @@ def simulate(
     """The simulator's loop (see the module doc)."""
     world = World(scenario, seed=scenario.seed)
     oracle = scenario.input in ("perfect", "gaussian")
-    inbox = CommandInbox(ctx, signer=CommandSigner(key), max_age_s=config.max_command_age_s)
+    inbox = CommandInbox(ctx, key=key, max_age_s=config.max_command_age_s)
     goals = GoalInbox(ctx)
     step_s = scenario.planner.step_s
     required = list(config.required_services)
@@ -364,9 +344,6 @@ def simulate(
         ) as grid_pub,
         ctx.bus.subscribe(ctx.keys.cmd_vel, inbox.offer),
         ctx.bus.subscribe(ctx.keys.goal, goals.offer),
-        ctx.bus.watch_liveliness(
-            ctx.keys.liveliness("supervisor"), inbox.on_supervisor, history=False
-        ),
     ):
         ctx.ready()
         pubs = _Publishers(

@@ -67,9 +67,14 @@ class SupervisorConfig:
             bound (absolute below a bound of 1), for float rounding only.
         step_s: the planner's step ``tau`` (0 to ignore). The planner changes its
             velocity once per step, within ``accel_max * step_s`` of the robot's
-            velocity, and the robot needs a step to follow; so a new proposal may
-            differ from the command it replaces by ``accel_max * step_s`` however
-            soon it arrives (in lockstep, steps take less wall time than ``step_s``).
+            velocity, and the robot needs a step to follow; so the envelope is a
+            sliding window of ``step_s``: over any ``step_s`` each axis of the
+            forwarded command changes by at most ``accel_max * step_s``, however
+            often proposals come (a proposal per step at full acceleration is
+            forwarded exactly). Its time is ``Supervisor.tick``'s
+            ``envelope_now_ns``: simulated time in lockstep, where steps take
+            less wall time than ``step_s``. 0: no window, the bounds are per
+            tick interval and per time since the commanded proposal arrived.
     """
 
     command_rate_hz: float = 20.0

@@ -29,7 +29,9 @@ from services.supervisor.supervisor import Command, State, Supervisor
 from shared.auth import AuthError, CommandSigner, load_key
 from shared.bus import Sample
 from shared.clock import NS_PER_S
+from shared.command_gate import CommandSealer
 from shared.config import load_config_file
+from shared.envelope import Origin
 from shared.messages import (
     CodecError,
     EStop,
@@ -64,6 +66,7 @@ class _Event:
     service: str = ""
     alive: bool = False
     verified: bool = False  # an e-stop message signed with the command key
+    origin: Origin | None = None  # who sealed it (a sealed bus), for restarts
 
 
 INBOX_DATA_CAPACITY = 1024
@@ -72,9 +75,12 @@ INBOX_PRIORITY_CAPACITY = 256
 """E-stops and liveliness changes waiting (taken first; drop-oldest beyond)."""
 
 
-def supervise(ctx: ServiceContext, *, config: SupervisorConfig, key: bytes) -> None:
+def supervise(
+    ctx: ServiceContext, *, config: SupervisorConfig, key: bytes, lockstep: bool = False
+) -> None:
     """The supervisor's loop (see the module doc)."""
-    signer = CommandSigner(key)
+    signer = CommandSigner(key)  # e-stop releases
+    sealer = CommandSealer(key, key_expr=ctx.keys.cmd_vel)  # cmd_vel: one epoch per process
     events: Inbox[_Event] = Inbox(
         data_capacity=INBOX_DATA_CAPACITY, priority_capacity=INBOX_PRIORITY_CAPACITY
     )
@@ -88,7 +94,7 @@ def supervise(ctx: ServiceContext, *, config: SupervisorConfig, key: bytes) -> N
             except CodecError as error:
                 ctx.counters.reject(sample.key, error)
                 return
-            events.put(_Event(kind, message, clock.now_ns(), clock.wall_ns()))
+            events.put(_Event(kind, message, clock.now_ns(), clock.wall_ns(), origin=sample.origin))
 
         return on_sample
 
@@ -139,9 +145,11 @@ def supervise(ctx: ServiceContext, *, config: SupervisorConfig, key: bytes) -> N
     state_seq = 0
     last_state_ns = 0
     period_ns = round(config.command_period_s * NS_PER_S)
+    step_ns = round(config.step_s * NS_PER_S)
+    proposal_origin: Origin | None = None
 
     with (
-        ctx.bus.publisher(keys.cmd_vel) as cmd_pub,
+        ctx.bus.publisher(keys.cmd_vel, urgent=True) as cmd_pub,
         ctx.bus.publisher(keys.supervisor_state) as state_pub,
         ctx.bus.subscribe(keys.proposal, decoder("proposal", Proposal)),
         ctx.bus.subscribe(keys.grid, decoder("grid", GridMsg)),
@@ -172,7 +180,7 @@ def supervise(ctx: ServiceContext, *, config: SupervisorConfig, key: bytes) -> N
                 braking=command.braking,
                 reason="" if command.state == State.RUNNING else command.reason,
             )
-            ctx.publish(cmd_pub, signer.sign(encode(twist)))
+            ctx.publish(cmd_pub, sealer.seal(encode(twist)))
             command_seq += 1
             now_ns = clock.now_ns()
             if command.changed:
@@ -211,9 +219,25 @@ def supervise(ctx: ServiceContext, *, config: SupervisorConfig, key: bytes) -> N
                 state_seq += 1
                 last_state_ns = now_ns
 
+        def envelope_now_ns() -> int | None:
+            # Lockstep: the envelope's window runs on simulated time (steps the world has
+            # scanned), as the planner plans one step per scan however fast that goes.
+            return max(0, last_scan_seq) * step_ns if lockstep else None
+
+        def tick() -> Command:
+            return supervisor.tick(now_ns=clock.now_ns(), envelope_now_ns=envelope_now_ns())
+
         def on_proposal_event(event: _Event) -> None:
+            nonlocal proposal_origin
             proposal = event.message
             assert isinstance(proposal, Proposal)
+            if event.origin is not None and event.origin != proposal_origin:
+                # A new planner session (its epoch checked newer by the envelope): it
+                # numbers from 0 again.
+                if proposal_origin is not None:
+                    logger.info("planner session %s: a new seq baseline", event.origin.epoch)
+                    supervisor.forget_proposal_order()
+                proposal_origin = event.origin
             verdict = supervisor.on_proposal(
                 proposal, now_ns=event.received_ns, wall_ns=event.received_wall_ns
             )
@@ -224,7 +248,7 @@ def supervise(ctx: ServiceContext, *, config: SupervisorConfig, key: bytes) -> N
                 while len(scan_seq_of) > _KEPT_SCAN_SEQS:
                     scan_seq_of.popitem(last=False)
                 # Answered at once (in lockstep the world waits for it).
-                send(supervisor.tick(now_ns=clock.now_ns()))
+                send(tick())
             else:
                 # A fault: the next tick brakes. Not answered at once, so a flood of bad
                 # proposals cannot make a flood of commands.
@@ -262,7 +286,7 @@ def supervise(ctx: ServiceContext, *, config: SupervisorConfig, key: bytes) -> N
                         "engaged" if message.engaged else "released",
                         message.source,
                     )
-                    send(supervisor.tick(now_ns=clock.now_ns()))
+                    send(tick())
             elif event.kind == "liveliness":
                 if not event.alive:
                     logger.warning("liveliness lost: %s", event.service)
@@ -279,7 +303,7 @@ def supervise(ctx: ServiceContext, *, config: SupervisorConfig, key: bytes) -> N
                 on_input_event(event)
             # Due ticks go out between events too: a flood cannot starve the commands.
             if clock.now_ns() >= next_tick_ns:
-                send(supervisor.tick(now_ns=clock.now_ns()))
+                send(tick())
                 next_tick_ns += period_ns
                 if next_tick_ns < clock.now_ns():  # overrun: skip missed ticks, keep the phase
                     missed = (clock.now_ns() - next_tick_ns) // period_ns + 1
@@ -308,6 +332,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="a service whose liveliness is required (repeatable; overrides the config)",
     )
     parser.add_argument("--step-s", type=float, help="override the planner's step (tau)")
+    parser.add_argument(
+        "--clock",
+        choices=("realtime", "lockstep"),
+        default="realtime",
+        help="lockstep: the acceleration envelope's window runs on simulated time (scan "
+        "steps), as the world waits for each command (default realtime: the monotonic clock)",
+    )
 
     def prepare(args: argparse.Namespace) -> tuple[SupervisorConfig, bytes]:
         overrides: dict[str, object] = {"step_s": args.step_s}
@@ -318,6 +349,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     def body(ctx: ServiceContext, prepared: tuple[SupervisorConfig, bytes]) -> None:
         config, key = prepared
-        supervise(ctx, config=config, key=key)
+        supervise(ctx, config=config, key=key, lockstep=ctx.args.clock == "lockstep")
 
     return run_service(SERVICE, parser=parser, argv=argv, prepare=prepare, body=body)

@@ -44,10 +44,46 @@ Choices the design had to make, and why:
   its velocity once per planner step (e.g. 0.2 s), while ticks repeat the
   command at 20 Hz, so the tick interval would reject every legitimate
   change. In steady running this is exactly "the time the commanded velocity
-  has been held". ``envelope_tolerance`` only absorbs rounding: a planner at
-  full acceleration whose proposal arrives early (delivery jitter) is
-  refused, so a deployment gives the supervisor's ``accel_max_mps2`` a
-  margin over the planner's.
+  has been held". ``envelope_tolerance`` only absorbs rounding: without a
+  planner step (``step_s == 0``) a planner at full acceleration whose
+  proposal arrives early (delivery jitter) is refused, so a deployment gives
+  the supervisor's ``accel_max_mps2`` a margin over the planner's; with one,
+  that time is at least ``step_s`` and the window below bounds the output.
+* The output is bounded over time, not per proposal: over any window of
+  ``W = step_s`` (the planner's step) each axis of the forwarded output (x,
+  y, turn rate) changes by at most ``accel_max * W``, however fast proposals
+  come (a ramp step of one planner step per proposal let a 100 Hz producer
+  through at 20 times that). ``tick`` keeps the outputs of the last ``W``
+  (change points, and the one in effect when the window opens) and clamps
+  each axis of the new output into ``[max - C, min + C]`` over them,
+  ``C = accel_max * W``: the interval always holds the current output, so
+  holding is always allowed. While running, the ramp towards the latest
+  proposal may take a whole step (``accel_max * max(dt, step_s)``) at every
+  tick and the window is what bounds it: a planner at ``1 / step_s``
+  changing by up to ``C`` per proposal is forwarded exactly when it arrives;
+  a faster producer gets what the window leaves (a staircase of ``C`` per
+  ``W``), an output cut short goes on ramping at the following ticks until
+  it reaches the latest proposal, and a step that arrives a little early
+  (delivery jitter) is forwarded at the first tick the window allows it.
+  ``envelope_tolerance`` absorbs rounding at the interval's ends.
+  The window's clock is ``tick(envelope_now_ns=...)``: left out, ``now_ns``
+  (realtime, monotonic); in lockstep the node passes simulated time (the
+  latest scan's seq times the step), because there steps take less wall
+  time than ``step_s`` and a planner at one proposal per step must not be
+  throttled. It is kept monotonic: a regression holds the window still
+  (fail-safe) until that time is passed again. With ``step_s == 0`` there is
+  no window: the ramp moves by ``accel_max * dt`` of the tick interval and
+  forwarded proposals are held to the time since the commanded one arrived,
+  both bounds over time already.
+* The window bounds what is forwarded (``running``). The supervisor's own
+  brake ramps (``braking``, ``estop``) are not clamped by it: they go towards
+  zero by ``accel_max * dt`` of monotonic time per tick, which the window
+  would bind after a planner's step towards zero within ``W``, and in
+  lockstep whenever the simulation (so the window's time) stalls, e.g. when
+  the scans stop: braking must never wait. Their outputs still enter the
+  window, so running again after a fault starts from them. At start, the
+  ramp from the measured velocity (below) restarts the window there: the
+  robot's real velocity, not the zeros commanded while waiting.
 * Outside ``running`` the supervisor is not forwarding, so it does not
   reject a proposal for its acceleration (the planner's velocity window
   follows the decelerating robot and would be refused for it, resetting
@@ -74,7 +110,7 @@ Choices the design had to make, and why:
 from __future__ import annotations
 
 import math
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Mapping
 from dataclasses import dataclass
 from enum import StrEnum
@@ -287,7 +323,12 @@ class Supervisor:
         self._estop_engaged = False
         self._measured_mps: tuple[float, float] | None = None  # odometry, for the start ramp
         self._measured_body: tuple[float, float, float] | None = None  # (x, y) body, omega
-        self._ramp_seq: int | None = None  # the proposal whose step allowance is used
+        # The acceleration window (see the module doc): change points of the output as
+        # (envelope time, x, y, turn), oldest first; the first may predate the window
+        # (the output in effect when it opens). The last is always the current output.
+        self._window_ns = round(config.step_s * NS_PER_S)
+        self._window: deque[tuple[int, float, float, float]] = deque()
+        self._envelope_ns: int | None = None  # the latest envelope time (kept monotonic)
 
         self._accepted = 0
         self._rejected: Counter[str] = Counter()
@@ -340,6 +381,10 @@ class Supervisor:
             self._scan_deadline_ns = deadline_ns
         self._last_scan_seq = seq
         self._refresh(now_ns)
+
+    def forget_proposal_order(self) -> None:
+        """A new planner session (a new epoch on a sealed bus): its ``seq`` starts again."""
+        self._last_seq = None
 
     def on_liveliness(self, service: str, *, alive: bool, now_ns: int) -> None:
         """A liveliness token appeared (``alive``) or went away."""
@@ -395,12 +440,17 @@ class Supervisor:
 
     # --- output ------------------------------------------------------------
 
-    def tick(self, *, now_ns: int) -> Command:
-        """The command to send now; advances the ramps by the time since the last tick."""
+    def tick(self, *, now_ns: int, envelope_now_ns: int | None = None) -> Command:
+        """The command to send now; advances the ramps by the time since the last tick.
+
+        ``envelope_now_ns`` is the time of the acceleration window (see the module
+        doc): None for ``now_ns`` (realtime); the simulated time in lockstep.
+        """
         self._refresh(now_ns)
         dt_s = max(0, now_ns - self._last_tick_ns) / NS_PER_S
         self._last_tick_ns = max(self._last_tick_ns, now_ns)
         tol = self._config.envelope_tolerance
+        envelope_ns = self._envelope_time(now_ns if envelope_now_ns is None else envelope_now_ns)
 
         if self._state is State.WAITING and not self._missing():
             self._state = State.RUNNING
@@ -408,17 +458,17 @@ class Supervisor:
             measured = self._measured()
             if measured is not None:
                 self._output_mps, self._output_radps = measured
+                self._window.clear()  # the window restarts at the robot's real velocity
         elif self._state in (State.BRAKING, State.STOPPED) and self._can_resume():
             self._state = State.RUNNING
             self._ramping = True
+        if self._window_ns > 0 and not self._window:
+            self._window.append((envelope_ns, *self._output_mps, self._output_radps))
 
-        # A new proposal while running may move the output by one planner step's worth
-        # of acceleration (see SupervisorConfig.step_s); ticks in between by dt only.
-        ramp_s = dt_s
-        latest_seq = self._latest.seq if self._latest is not None else None
-        if self._state is State.RUNNING and latest_seq != self._ramp_seq:
-            ramp_s = max(dt_s, self._config.step_s)
-            self._ramp_seq = latest_seq
+        # Running, the ramp may take a planner step's worth of acceleration at every tick
+        # (see SupervisorConfig.step_s): the window clamp below bounds it over time. The
+        # brake ramps (and everything without a step) move by the tick interval only.
+        ramp_s = max(dt_s, self._config.step_s) if self._state is State.RUNNING else dt_s
         ax, ay = self._config.accel_max_mps2
         max_step = (ax * ramp_s, ay * ramp_s)
         max_turn = self._config.angular_accel_max_radps2 * ramp_s
@@ -429,20 +479,22 @@ class Supervisor:
             target = self._latest.velocity_mps
             target_turn = self._latest.angular_radps
             if self._ramping:
-                self._output_mps = _step_toward(
-                    self._output_mps, target, max_step=max_step, tolerance=tol
-                )
-                self._output_radps = _step_scalar(
+                output = _step_toward(self._output_mps, target, max_step=max_step, tolerance=tol)
+                turn = _step_scalar(
                     self._output_radps, target_turn, max_step=max_turn, tolerance=tol
                 )
-                self._ramping = self._output_mps != target or self._output_radps != target_turn
             else:
-                self._output_mps = target
-                self._output_radps = target_turn
+                output, turn = target, target_turn
+            self._output_mps, self._output_radps = self._clamp_to_window(
+                output, turn, envelope_ns=envelope_ns
+            )
+            # Cut short by the window: later ticks go on towards the proposal.
+            self._ramping = self._output_mps != target or self._output_radps != target_turn
             if not self._ramping:
                 self._output_since_ns = self._latest.arrival_ns
             source_seq = self._latest.seq
         else:
+            # The supervisor's own brake ramp: never clamped by the window (module doc).
             self._output_mps = _step_toward(
                 self._output_mps, (0.0, 0.0), max_step=max_step, tolerance=tol
             )
@@ -451,6 +503,7 @@ class Supervisor:
             )
             if self._state is State.BRAKING and not self._moving():
                 self._state = State.STOPPED
+        self._record_output(envelope_ns)
 
         reason = self.reason
         changed = self._emitted != (self._state, reason)
@@ -532,6 +585,58 @@ class Supervisor:
         )
 
     # --- internals ---------------------------------------------------------
+
+    def _envelope_time(self, envelope_ns: int) -> int:
+        """The window's time now, kept monotonic (a regression holds the window still)."""
+        if self._envelope_ns is not None:
+            envelope_ns = max(envelope_ns, self._envelope_ns)
+        self._envelope_ns = envelope_ns
+        return envelope_ns
+
+    def _clamp_to_window(
+        self, velocity: tuple[float, float], turn: float, *, envelope_ns: int
+    ) -> tuple[tuple[float, float], float]:
+        """Clamp each axis into ``[max - C, min + C]`` over the outputs of the last ``step_s``.
+
+        ``C = accel_max * step_s``; within ``envelope_tolerance`` of the interval the
+        value is kept as is. Should the window's outputs already spread wider than
+        that (a brake ramp in it: braking is not clamped), the output may still hold
+        or move towards the interval. No window (``step_s == 0``): unchanged.
+        """
+        if self._window_ns <= 0:
+            return velocity, turn
+        window = self._window
+        opens_ns = envelope_ns - self._window_ns
+        while len(window) >= 2 and window[1][0] <= opens_ns:
+            window.popleft()  # window[0] stays: the output in effect when the window opens
+        cfg = self._config
+        step_s = cfg.step_s
+        accels = (*cfg.accel_max_mps2, cfg.angular_accel_max_radps2)
+        current = (*self._output_mps, self._output_radps)
+        out: list[float] = []
+        for axis, (value, accel, cur) in enumerate(
+            zip((*velocity, turn), accels, current, strict=True)
+        ):
+            values = [entry[axis + 1] for entry in window]
+            change = accel * step_s
+            lo, hi = max(values) - change, min(values) + change
+            slack = cfg.envelope_tolerance * max(1.0, change)
+            if lo - slack <= value <= hi + slack:
+                out.append(value)
+            else:
+                out.append(min(max(value, min(lo, cur)), max(hi, cur)))
+        return (out[0], out[1]), out[2]
+
+    def _record_output(self, envelope_ns: int) -> None:
+        """Enter the output just decided in the window, if it changed."""
+        if self._window_ns <= 0:
+            return  # no window: nothing to keep
+        entry = (envelope_ns, *self._output_mps, self._output_radps)
+        if not self._window or self._window[-1][1:] != entry[1:]:
+            self._window.append(entry)
+        opens_ns = envelope_ns - self._window_ns
+        while len(self._window) >= 2 and self._window[1][0] <= opens_ns:
+            self._window.popleft()
 
     def _conditions(self, now_ns: int) -> tuple[str, ...]:
         """Fault conditions holding at ``now_ns``, in priority order; unseen inputs never hold."""

@@ -50,6 +50,7 @@ it the command exits with status 2.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
 import logging
 import sys
@@ -78,7 +79,10 @@ from shared.messages import (
     SupervisorState,
     decode,
 )
+from shared.secure_bus import SecureBus
 from shared.service import Counters, StopSignals, limit_torch_threads
+from shared.tool_bus import DEFAULT_ENDPOINT, add_trust_arguments, find_credentials
+from shared.trust import zenoh_settings
 from shared.zenoh_config import (
     ZenohOptions,
     add_zenoh_arguments,
@@ -140,6 +144,9 @@ class ViewerOptions:
     Attributes:
         keys: the robot's keys.
         zenoh: how to join the stack.
+        credentials: credentials folder; None: a local ``pvonav up``'s, if any
+            (:mod:`shared.tool_bus`), looked for at each attempt to join.
+        identity: who the viewer joins as.
         port: WebSocket port on 127.0.0.1 (0: any free one; the log says which).
         record_path: MCAP file to write (must not exist), or None.
         scenario: for the collision map's velocity window; None: no map.
@@ -151,6 +158,8 @@ class ViewerOptions:
 
     keys: Keys
     zenoh: ZenohOptions
+    credentials: Path | None = None
+    identity: str = "viewer"
     port: int = 8765
     record_path: Path | None = None
     scenario: Scenario | None = None
@@ -208,6 +217,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--threads", type=int, default=1, help="torch threads for the collision map")
     _add_viewer_arguments(p)
     add_zenoh_arguments(p)
+    add_trust_arguments(p, identity="viewer")
     p.set_defaults(mode="client")
 
 
@@ -220,6 +230,8 @@ def _options_from_args(args: argparse.Namespace) -> ViewerOptions:
     return ViewerOptions(
         keys=Keys(prefix=args.prefix, robot=args.robot),
         zenoh=zenoh_options_from_args(args),
+        credentials=args.credentials,
+        identity=args.identity,
         port=args.port,
         record_path=args.record,
         scenario=scenario,
@@ -445,13 +457,30 @@ def _where(zenoh: ZenohOptions) -> str:
     return f"the endpoints of {zenoh.resolved_config_file}"
 
 
+def _open_session(options: ViewerOptions) -> Bus:
+    """One attempt to join, with the credentials found now (:mod:`shared.tool_bus`)."""
+    endpoints = options.zenoh.connect or (DEFAULT_ENDPOINT,)
+    try:
+        found = find_credentials(
+            credentials=options.credentials, identity=options.identity, endpoints=endpoints
+        )
+    except ValueError as error:
+        raise BusError(str(error)) from None
+    zenoh_options = options.zenoh
+    if found is None:
+        return ZenohBus(build_zenoh_config(zenoh_options))
+    settings = zenoh_settings(found, keys=options.keys, router=False)
+    zenoh_options = dataclasses.replace(zenoh_options, settings=settings)
+    return SecureBus(ZenohBus(build_zenoh_config(zenoh_options)), found, options.keys)
+
+
 def _join_stack(options: ViewerOptions, *, stop: threading.Event, announce: Announce) -> Bus | None:
     """A session with the stack, retried every :data:`BUS_RETRY_S` until one opens or ``stop``
     is set (None then). A Zenoh client fails at once while no router is up."""
     waiting = False
     while True:
         try:
-            bus = ZenohBus(build_zenoh_config(options.zenoh))
+            bus = _open_session(options)
         except BusError as error:
             if not waiting:
                 announce(

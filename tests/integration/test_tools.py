@@ -31,6 +31,7 @@ from services.launcher.tools import (
 from shared.auth import CommandSigner, load_key, new_key_file
 from shared.bus import Bus, Sample, ZenohBus
 from shared.clock import NS_PER_S, Pacer, SystemClock
+from shared.command_gate import MAGIC, CommandSealer
 from shared.keys import Keys
 from shared.messages import (
     EStop,
@@ -246,12 +247,12 @@ def test_echo_strips_and_checks_the_command_signature(
 ) -> None:
     bus, endpoint = router
     key_file = tmp_path / "command.key"
-    signer = CommandSigner(new_key_file(key_file))
-    other = CommandSigner(b"x" * 32)
+    sealer = CommandSealer(new_key_file(key_file), key_expr=keys.cmd_vel)
+    other = CommandSealer(b"x" * 32, key_expr=keys.cmd_vel)
     payloads: list[Callable[[int], bytes]] = [
-        lambda i: signer.sign(encode(twist(i))),  # the supervisor's
-        lambda i: other.sign(encode(twist(i))),  # signed with another key
-        lambda i: b"\x01" * 32 + encode(twist(i)),  # a forged tag
+        lambda i: sealer.seal(encode(twist(i))),  # the supervisor's
+        lambda i: other.seal(encode(twist(i))),  # signed with another key
+        lambda i: MAGIC + sealer.epoch + b"\x01" * 32 + encode(twist(i)),  # a forged tag
         lambda i: b"not a command at all",  # garbage
     ]
     with ZenohBus(

@@ -36,9 +36,10 @@ import zenoh
 from services.launcher.stack import Stack, StackOptions, StackRun, monitored
 from services.sensor_sim.config import SensorSimConfig
 from services.supervisor.config import SupervisorConfig
-from shared.auth import AuthError, CommandSigner, load_key
+from shared.auth import AuthError, load_key
 from shared.bus import Publisher, Sample
 from shared.clock import NS_PER_S
+from shared.command_gate import CommandVerifier
 from shared.config import load_config_file, toml_text
 from shared.messages import (
     CodecError,
@@ -215,15 +216,15 @@ class _Log:
 
 
 class CommandLog(_Log):
-    """Every ``cmd_vel``: the signature checked with the stack's key, then decoded."""
+    """Every ``cmd_vel``: the seal checked with the stack's key, then decoded."""
 
-    def __init__(self, key: bytes) -> None:
+    def __init__(self, key: bytes, *, key_expr: str) -> None:
         super().__init__()
-        self._signer = CommandSigner(key)
+        self._verifier = CommandVerifier(key, key_expr=key_expr)
 
     def on_sample(self, sample: Sample) -> None:
         try:
-            self.add(decode(Twist, self._signer.verify(sample.payload)))
+            self.add(decode(Twist, self._verifier.open(sample.payload).payload))
         except (AuthError, CodecError) as error:
             with self.cond:
                 self.rejected.append(str(error))
@@ -387,7 +388,7 @@ def observed_stack(
     with ExitStack() as exits:
         stack = exits.enter_context(Stack(options))
         assert stack.bus is not None
-        commands = CommandLog(load_key(stack.key_file))
+        commands = CommandLog(load_key(stack.key_file), key_expr=stack.keys.cmd_vel)
         states = StateLog()
         proposals = ProposalLog()
         exits.enter_context(stack.bus.subscribe(stack.keys.cmd_vel, commands.on_sample))

@@ -50,7 +50,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from shared.auth import CommandSigner, load_key
+from shared.auth import load_key
 from shared.bus import Publisher, ZenohBus
 from shared.codec import (
     INT64_MAX,
@@ -64,6 +64,7 @@ from shared.codec import (
     OptionalArrayField,
     StrField,
 )
+from shared.command_gate import MAGIC, CommandSealer
 from shared.geometry import GridGeometry
 from shared.keys import Keys
 from shared.messages import (
@@ -610,7 +611,8 @@ class Robot:
     obs: Observed
     attacker: Attacker
     geometry: GridGeometry
-    signer: CommandSigner
+    signer: CommandSealer  # this test's own "supervisor": one epoch
+    key: bytes
 
 
 @pytest.fixture(scope="class")
@@ -630,8 +632,9 @@ def robot(
         keys = obs.stack.keys
         names = [keys.scan, keys.odometry, keys.grid, keys.proposal, keys.estop, keys.cmd_vel]
         attacker = open_attacker(obs, names, attacker_factory)
-        signer = CommandSigner(load_key(obs.stack.key_file))
-        yield Robot(obs=obs, attacker=attacker, geometry=scenario.geometry, signer=signer)
+        key = load_key(obs.stack.key_file)
+        signer = CommandSealer(key, key_expr=keys.cmd_vel)
+        yield Robot(obs=obs, attacker=attacker, geometry=scenario.geometry, signer=signer, key=key)
 
 
 def _twist(seq: int, *, vy_mps: float, stamp_ns: int | None = None) -> bytes:
@@ -643,28 +646,31 @@ def _twist(seq: int, *, vy_mps: float, stamp_ns: int | None = None) -> bytes:
 
 
 def bad_commands(
-    signer: CommandSigner, *, replay_seq: int, with_payloads: bool = True
+    signer: CommandSealer, *, key: bytes, replay_seq: int, with_payloads: bool = True
 ) -> list[Bad]:
     """Commands asking for 2 m/s that the robot must never act on."""
-    other = CommandSigner(b"another key, same length as ok!")
+    key_expr = signer.key_expr
+    other = CommandSealer(b"another key, same length as ok!", key_expr=key_expr)
+    elsewhere = CommandSealer(key, key_expr=key_expr.replace("/control/", "/other_robot/"))
     fast = _twist(10**6, vy_mps=2.0)
-    tampered = bytearray(signer.sign(_twist(10**6, vy_mps=0.0)))
+    tampered = bytearray(signer.seal(_twist(10**6, vy_mps=0.0)))
     tampered[-1] ^= 0x01  # changed after signing
     out = [
         Bad("unsigned", fast),
-        Bad("signed with another key", other.sign(fast)),
-        Bad("forged tag", b"\0" * 32 + fast),
+        Bad("signed with another key", other.seal(fast)),
+        Bad("forged tag", MAGIC + signer.epoch + b"\0" * 32 + fast),
         Bad("tampered", bytes(tampered)),
-        Bad("truncated tag", signer.sign(fast)[:20]),
+        Bad("truncated tag", signer.seal(fast)[:20]),
+        Bad("sealed for another robot", elsewhere.seal(fast)),
         Bad(
-            "stale", signer.sign(_twist(10**6 + 1, vy_mps=2.0, stamp_ns=time.time_ns() - 2 * 10**9))
+            "stale", signer.seal(_twist(10**6 + 1, vy_mps=2.0, stamp_ns=time.time_ns() - 2 * 10**9))
         ),
         Bad(
             "from the future",
-            signer.sign(_twist(10**6 + 2, vy_mps=2.0, stamp_ns=time.time_ns() + 2 * 10**9)),
+            signer.seal(_twist(10**6 + 2, vy_mps=2.0, stamp_ns=time.time_ns() + 2 * 10**9)),
         ),
-        Bad("replayed seq", signer.sign(_twist(replay_seq, vy_mps=2.0))),
-        Bad("regressing seq", signer.sign(_twist(replay_seq - 1, vy_mps=2.0))),
+        Bad("replayed seq", signer.seal(_twist(replay_seq, vy_mps=2.0))),
+        Bad("regressing seq", signer.seal(_twist(replay_seq - 1, vy_mps=2.0))),
     ]
     if not with_payloads:
         return out
@@ -672,7 +678,7 @@ def bad_commands(
     valid = Twist(seq=10**6 + 3, stamp_ns=time.time_ns(), frame_id="odom",
                   linear_mps=(0.0, 2.0, 0.0), angular_radps=(0.0, 0.0, 0.0), source_seq=-1,
                   scan_seq=-1, braking=False, reason="")  # fmt: skip
-    out += [Bad(f"signed, {b.kind}", signer.sign(b.payload)) for b in bad_payloads(valid)[:-1]]
+    out += [Bad(f"signed, {b.kind}", signer.seal(b.payload)) for b in bad_payloads(valid)[:-1]]
     return out
 
 
@@ -695,7 +701,7 @@ class TestTheRobot:
 
         # A valid "stand still" (seq 1): the robot's baseline for the replays below.
         baseline = fresh_stats(obs, ("sensor_sim",))
-        attacker.send(keys.cmd_vel, [signer.sign(_twist(1, vy_mps=0.0))], pace_s=0.0)
+        attacker.send(keys.cmd_vel, [signer.seal(_twist(1, vy_mps=0.0))], pace_s=0.0)
         assert wait_until(
             lambda: (
                 dict(obs.run.stats)["sensor_sim"].messages_in > baseline["sensor_sim"].messages_in
@@ -708,7 +714,7 @@ class TestTheRobot:
         started = time.monotonic()
         sent = 0
         for burst in range(8):  # 1.6 s, 8 simulator steps: every kind, then the forgeries
-            bads = bad_commands(signer, replay_seq=1, with_payloads=burst == 0)
+            bads = bad_commands(signer, key=robot.key, replay_seq=1, with_payloads=burst == 0)
             attacker.send(keys.cmd_vel, [b.payload for b in bads], pace_s=0.001)
             sent += len(bads)
             time.sleep(0.2)
@@ -740,7 +746,7 @@ class TestTheRobot:
             bads = bad_payloads(valid_message(name, seq=10**6, geometry=SMALL_GRID))
             attacker.send(_key(keys, name), [b.payload for b in bads], pace_s=0.0)
             to_supervisor += len(bads)
-        commands = bad_commands(robot.signer, replay_seq=1)
+        commands = bad_commands(robot.signer, key=robot.key, replay_seq=1)
         attacker.send(keys.cmd_vel, [b.payload for b in commands], pace_s=0.0)
 
         grown = wait_rejected(

@@ -46,8 +46,9 @@ import pytest
 
 # The monitor runs this file as a script: only light imports here (no torch), so that it
 # is listening within a second; the test's own heavy imports are in the fixture.
-from shared.auth import AuthError, CommandSigner, load_key, new_key_file
+from shared.auth import AuthError, load_key, new_key_file
 from shared.bus import BusError, Sample, ZenohBus
+from shared.command_gate import CommandVerifier
 from shared.keys import Keys
 from shared.messages import CodecError, GroundTruth, Proposal, SupervisorState, Twist, decode
 from shared.scenario import load_scenario, scenario_to_dict
@@ -478,7 +479,7 @@ def _monitor(argv: Sequence[str]) -> int:
     parser.add_argument("--connect-timeout-s", type=float, default=10.0)
     args = parser.parse_args(argv)
     keys = Keys(prefix=args.prefix, robot=args.robot)
-    signer = CommandSigner(load_key(args.command_key_file))
+    verifier = CommandVerifier(load_key(args.command_key_file), key_expr=keys.cmd_vel)
     lock = threading.Lock()
 
     def emit(kind: str, arrived_ns: int, **fields: object) -> None:
@@ -490,7 +491,7 @@ def _monitor(argv: Sequence[str]) -> int:
     def on_command(sample: Sample) -> None:
         arrived_ns = time.monotonic_ns()
         try:
-            twist = decode(Twist, signer.verify(sample.payload))
+            twist = decode(Twist, verifier.open(sample.payload).payload)
         except (AuthError, CodecError) as error:
             emit("refused", arrived_ns, key=sample.key, error=str(error))
             return

@@ -69,8 +69,9 @@ import pytest
 # The monitor runs this file as a module: only light imports here (no torch), so that it
 # is listening within a second; the heavy ones (the conftest's) are in the fixtures.
 from services.supervisor.config import SupervisorConfig, load_config
-from shared.auth import AuthError, CommandSigner, load_key, new_key_file
+from shared.auth import AuthError, load_key, new_key_file
 from shared.bus import Sample, ZenohBus
+from shared.command_gate import CommandVerifier
 from shared.keys import Keys
 from shared.messages import CodecError, GroundTruth, Proposal, SupervisorState, Twist, decode
 from shared.service import StopSignals
@@ -967,7 +968,7 @@ def _monitor(argv: Sequence[str]) -> int:
     parser.add_argument("--command-key-file", type=Path, required=True)
     args = parser.parse_args(argv)
     keys = Keys(prefix=args.prefix, robot=args.robot)
-    signer = CommandSigner(load_key(args.command_key_file))
+    verifier = CommandVerifier(load_key(args.command_key_file), key_expr=keys.cmd_vel)
     lock = threading.Lock()
 
     def emit(kind: str, **fields: object) -> None:
@@ -979,7 +980,7 @@ def _monitor(argv: Sequence[str]) -> int:
 
     def on_command(sample: Sample) -> None:
         try:
-            twist = decode(Twist, signer.verify(sample.payload))
+            twist = decode(Twist, verifier.open(sample.payload).payload)
         except (AuthError, CodecError) as error:
             emit("refused", key=sample.key, error=str(error))
             return

@@ -26,8 +26,9 @@ from services.launcher.stack import Stack, StackOptions, monitored
 from services.ros2_bridge.config import BridgeConfig, ros_keys
 from services.ros2_bridge.ros_codec import LASER_SCAN, ODOMETRY, TWIST, RosCodec
 from services.sensor_sim.world import World
-from shared.auth import AuthError, CommandSigner, load_key
+from shared.auth import AuthError, load_key
 from shared.bus import Sample
+from shared.command_gate import CommandVerifier
 from shared.messages import CodecError, LaserScan, Odometry, Twist, decode
 from shared.scenario import load_scenario, with_overrides
 
@@ -91,8 +92,8 @@ class _Robot:
     """What the ROS robot hears: the stack's commands (to know which step they answer) and the
     bridge's CDR Twists (what it moves by)."""
 
-    def __init__(self, signer: CommandSigner) -> None:
-        self._signer = signer
+    def __init__(self, verifier: CommandVerifier) -> None:
+        self._verifier = verifier
         self._cond = threading.Condition()
         self.answers: dict[int, Twist] = {}
         self.forwarded: dict[int, int] = {}  # stack scan stamp_ns -> the seq the bridge gave it
@@ -102,7 +103,7 @@ class _Robot:
 
     def on_command(self, sample: Sample) -> None:
         try:
-            twist = decode(Twist, self._signer.verify(sample.payload))
+            twist = decode(Twist, self._verifier.open(sample.payload).payload)
         except (AuthError, CodecError):
             return
         with self._cond:
@@ -195,7 +196,7 @@ def test_ros_robot_reaches_the_crossroad_goal_through_the_bridge(
     started = time.monotonic()
     with Stack(options) as stack, monitored(stack) as run:
         assert stack.bus is not None
-        robot = _Robot(CommandSigner(load_key(stack.key_file)))
+        robot = _Robot(CommandVerifier(load_key(stack.key_file), key_expr=stack.keys.cmd_vel))
         with (
             stack.bus.subscribe(stack.keys.cmd_vel, robot.on_command),
             stack.bus.subscribe(rkeys.cmd_vel, robot.on_ros_twist),

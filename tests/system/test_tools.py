@@ -28,8 +28,9 @@ from pathlib import Path
 import pytest
 
 from services.launcher.tools import TOOL_COMMANDS
-from shared.auth import CommandSigner, load_key, new_key_file
+from shared.auth import load_key, new_key_file
 from shared.bus import Sample, ZenohBus
+from shared.command_gate import MAGIC, CommandSealer
 from shared.messages import CodecError, Odometry, Twist, decode, encode
 from shared.zenoh_config import ZenohOptions, build_zenoh_config
 
@@ -186,20 +187,20 @@ def _command(seq: int, *, stamp_ns: int, vy_mps: float) -> bytes:
     )  # fmt: skip
 
 
-def _bad_commands(key: bytes) -> Sequence[bytes]:
-    """Commands asking for 2 m/s that a driver must refuse."""
-    signer, other = CommandSigner(key), CommandSigner(b"k" * 32)
+def _bad_commands(signer: CommandSealer) -> Sequence[bytes]:
+    """Commands asking for 2 m/s that a driver must refuse (``signer``: the valid ones')."""
+    other = CommandSealer(b"k" * 32, key_expr=signer.key_expr)
     now = time.time_ns()
     fast = _command(10**6, stamp_ns=now, vy_mps=2.0)
-    tampered = bytearray(signer.sign(_command(10**6, stamp_ns=now, vy_mps=0.0)))
+    tampered = bytearray(signer.seal(_command(10**6, stamp_ns=now, vy_mps=0.0)))
     tampered[-1] ^= 0x01  # the signed payload changed after signing
     return [
         fast,  # unsigned
-        other.sign(fast),  # signed with another key
-        b"\x00" * 32 + fast,  # a forged tag
+        other.seal(fast),  # signed with another key
+        MAGIC + signer.epoch + b"\x00" * 32 + fast,  # a forged tag
         bytes(tampered),
-        signer.sign(_command(10**6 + 1, stamp_ns=now - 2 * 10**9, vy_mps=2.0)),  # stale
-        signer.sign(_command(5, stamp_ns=now, vy_mps=2.0)),  # a replay of seq 5 (below)
+        signer.seal(_command(10**6 + 1, stamp_ns=now - 2 * 10**9, vy_mps=2.0)),  # stale
+        signer.seal(_command(5, stamp_ns=now, vy_mps=2.0)),  # a replay of seq 5 (below)
     ]
 
 
@@ -228,7 +229,7 @@ def test_the_example_publisher_is_a_robot_the_stack_drives(tmp_path: Path) -> No
                 # No supervisor yet: the dead-man holds the robot, and no unsigned, forged,
                 # stale or replayed command may move it.
                 assert wait_until(lambda: odometry.speeds()[-1:] == [0.0], timeout_s=10.0)
-                signer = CommandSigner(load_key(stack.key_file))
+                signer = CommandSealer(load_key(stack.key_file), key_expr=stack.keys.cmd_vel)
                 client = ZenohOptions(mode="client", connect=(stack.endpoint,), listen=())
                 with ZenohBus(build_zenoh_config(client)) as attacker, attacker.publisher(
                     stack.keys.cmd_vel, block_when_congested=True
@@ -239,12 +240,12 @@ def test_the_example_publisher_is_a_robot_the_stack_drives(tmp_path: Path) -> No
                     seq = 5
                     while "valid commands again" not in driver_log_path.read_text():
                         assert seq < 5 + 100, "the driver never took a valid command"
-                        pub.put(signer.sign(_command(seq, stamp_ns=time.time_ns(), vy_mps=0.0)))
+                        pub.put(signer.seal(_command(seq, stamp_ns=time.time_ns(), vy_mps=0.0)))
                         seq += 1
                         time.sleep(0.05)
                     mark = len(odometry.items)
                     for _ in range(20):  # 1 s of bad commands at 20 Hz
-                        for payload in _bad_commands(load_key(stack.key_file)):
+                        for payload in _bad_commands(signer):
                             pub.put(payload)
                         time.sleep(0.05)
                 assert len(odometry.items) - mark >= 4

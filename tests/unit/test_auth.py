@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import hashlib
+import hmac
 from pathlib import Path
 
 import pytest
@@ -26,6 +28,17 @@ def test_tampered_or_unsigned_commands_are_refused(tamper) -> None:  # type: ign
     signer = CommandSigner(b"k" * 32)
     with pytest.raises(AuthError):
         signer.verify(tamper(signer.sign(b"velocity command")))
+
+
+def test_digest_is_the_keyed_hmac_and_checks_in_constant_time() -> None:
+    # What shared.command_gate seals cmd_vel with; sign/verify stay the e-stop's format.
+    signer = CommandSigner(b"k" * 32)
+    tag = signer.digest(b"data")
+    assert tag == hmac.digest(b"k" * 32, b"data", hashlib.sha256)
+    assert signer.sign(b"data") == tag + b"data"
+    assert signer.check_digest(tag, b"data")
+    assert not signer.check_digest(tag, b"date")
+    assert not CommandSigner(b"x" * 32).check_digest(tag, b"data")
 
 
 def test_a_different_key_is_refused() -> None:

@@ -14,7 +14,6 @@ from hypothesis import strategies as st
 from services.ros2_bridge.config import BridgeConfig, ros_keys
 from services.ros2_bridge.node import Bridge
 from services.ros2_bridge.ros_codec import POSE_STAMPED, TWIST, RosCodec, RosCodecError
-from shared.auth import CommandSigner
 from shared.bus import InMemoryBus, Sample
 from shared.clock import FakeClock
 from shared.keys import Keys
@@ -150,7 +149,7 @@ def test_bridge_publishes_each_ros_goal_numbered_by_the_wall_clock() -> None:
     bridge = Bridge(
         ctx,
         config=config,
-        signer=CommandSigner(b"k" * 32),
+        command_key=b"k" * 32,
         scan_out=_Recorder(),
         odometry_out=_Recorder(),
         twist_out=_Recorder(),

@@ -26,6 +26,7 @@ from services.ros2_bridge.ros_codec import (
 from shared.auth import CommandSigner
 from shared.bus import InMemoryBus, Sample
 from shared.clock import SystemClock
+from shared.command_gate import CommandSealer
 from shared.keys import Keys
 from shared.messages import CodecError, LaserScan, Odometry, Twist, decode, encode
 from shared.service import Counters, ServiceContext
@@ -276,7 +277,7 @@ def _bridge(config: BridgeConfig) -> tuple[Bridge, ServiceContext, dict[str, _Re
     bridge = Bridge(
         ctx,
         config=config,
-        signer=CommandSigner(b"k" * 32),
+        command_key=b"k" * 32,
         scan_out=out["scan"],
         odometry_out=out["odometry"],
         twist_out=out["twist"],
@@ -316,7 +317,7 @@ def test_bridge_pairs_odometry_with_each_scan_and_checks_the_hash() -> None:
 def test_bridge_forwards_signed_fresh_commands_rotated_into_the_body_frame() -> None:
     config = BridgeConfig(key_convention="ros2dds")
     bridge, ctx, out = _bridge(config)
-    signer = CommandSigner(b"k" * 32)
+    sealer = CommandSealer(b"k" * 32, key_expr=ctx.keys.cmd_vel)
     now = ctx.clock.wall_ns()
     bridge.on_odometry(Sample(key="odom", payload=ros_odometry(stamp_ns=now, yaw_rad=math.pi / 2)))
 
@@ -335,28 +336,42 @@ def test_bridge_forwards_signed_fresh_commands_rotated_into_the_body_frame() -> 
         return encode(twist)
 
     key = ctx.keys.cmd_vel
-    bridge.on_command(Sample(key=key, payload=signer.sign(command(0, stamp_ns=now))))
+    bridge.on_command(Sample(key=key, payload=sealer.seal(command(0, stamp_ns=now))))
     assert len(out["twist"].payloads) == 1
     ros: Any = TS.deserialize_cdr(out["twist"].payloads[0], TWIST)
     assert (ros.linear.x, ros.linear.y) == pytest.approx((1.0, 0.0))
     refused = [
         command(1, stamp_ns=now),  # unsigned
-        CommandSigner(b"x" * 32).sign(command(2, stamp_ns=now)),  # wrong key
-        signer.sign(command(3, stamp_ns=now - 2_000_000_000)),  # stale
-        signer.sign(command(0, stamp_ns=now)),  # not after the last seq
-        signer.sign(command(5, stamp_ns=now, frame="map")),  # unknown frame
+        CommandSigner(b"k" * 32).sign(command(1, stamp_ns=now)),  # the old format (no seal)
+        CommandSealer(b"x" * 32, key_expr=key).seal(command(2, stamp_ns=now)),  # wrong key
+        CommandSealer(b"k" * 32, key_expr="t/r1/control/cmd_vel").seal(
+            command(2, stamp_ns=now)
+        ),  # sealed for another robot
+        sealer.seal(command(3, stamp_ns=now - 2_000_000_000)),  # stale
+        sealer.seal(command(0, stamp_ns=now)),  # not after the last seq
+        sealer.seal(command(5, stamp_ns=now, frame="map")),  # unknown frame
     ]
     for payload in refused:
         bridge.on_command(Sample(key=key, payload=payload))
     assert len(out["twist"].payloads) == 1
     assert ctx.counters.rejected == len(refused)
+    # A restarted supervisor (a new epoch, seq from 0 again) is forwarded at once; the old
+    # one's commands are not.
+    restarted = CommandSealer(b"k" * 32, key_expr=key)
+    for seq in range(3):
+        stamp = now + 1 + seq  # later than the old supervisor's last
+        bridge.on_command(Sample(key=key, payload=restarted.seal(command(seq, stamp_ns=stamp))))
+    assert len(out["twist"].payloads) == 4
+    bridge.on_command(Sample(key=key, payload=sealer.seal(command(10, stamp_ns=now))))
+    assert len(out["twist"].payloads) == 4
+    assert ctx.counters.rejected == len(refused) + 1
 
 
 def test_a_differential_drive_command_reaches_a_base_whose_body_frame_has_another_name() -> None:
     # A TurtleBot-like base: its odometry's child frame is base_footprint.
     config = BridgeConfig(key_convention="ros2dds", base_frame_id="base_footprint")
     bridge, ctx, out = _bridge(config)
-    signer = CommandSigner(b"k" * 32)
+    sealer = CommandSealer(b"k" * 32, key_expr=ctx.keys.cmd_vel)
     now = ctx.clock.wall_ns()
     twist = Twist(
         seq=0,
@@ -369,7 +384,7 @@ def test_a_differential_drive_command_reaches_a_base_whose_body_frame_has_anothe
         braking=False,
         reason="",
     )
-    bridge.on_command(Sample(key=ctx.keys.cmd_vel, payload=signer.sign(encode(twist))))
+    bridge.on_command(Sample(key=ctx.keys.cmd_vel, payload=sealer.seal(encode(twist))))
     assert ctx.counters.rejected == 0
     ros: Any = TS.deserialize_cdr(out["twist"].payloads[0], TWIST)
     assert (ros.linear.x, ros.linear.y, ros.angular.z) == pytest.approx((0.4, 0.0, 0.7))

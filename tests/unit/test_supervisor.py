@@ -71,6 +71,8 @@ class Rig:
         self.sup = Supervisor(config, now_ns=self.clock.now_ns())
         self.next_seq = 1
         self.last_accepted_seq = 0
+        # The acceleration window's time: None for the clock's (realtime), else lockstep's.
+        self.envelope_ns: int | None = None
 
     def propose(
         self,
@@ -118,7 +120,7 @@ class Rig:
         self.sup.on_estop(engaged=engaged, now_ns=self.clock.now_ns())
 
     def tick(self) -> Command:
-        return self.sup.tick(now_ns=self.clock.now_ns())
+        return self.sup.tick(now_ns=self.clock.now_ns(), envelope_now_ns=self.envelope_ns)
 
     def cycle(
         self,
@@ -996,8 +998,10 @@ STEP_CFG = SupervisorConfig(
 def test_a_new_proposal_may_change_by_one_planner_step_however_soon_it_comes() -> None:
     """Lockstep: steps take 30 ms of wall time, the planner changes by a * tau per step."""
     rig = Rig(STEP_CFG)
+    rig.envelope_ns = 0  # lockstep: the window runs on simulated time, as the node passes it
     rig.start_running((0.0, 0.5))
     rig.clock.advance(30 * MS)
+    rig.envelope_ns += round(STEP_CFG.step_s * NS_PER_S)  # the next simulated step
     assert rig.propose((0.0, 1.5)).accepted  # 5 m/s^2 * 0.2 s = 1 m/s
     assert rig.tick().velocity_mps == (0.0, 1.5)
     rig.clock.advance(30 * MS)
