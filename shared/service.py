@@ -23,7 +23,7 @@ from pathlib import Path
 from types import FrameType
 from typing import TypeVar
 
-from shared.bus import Bus, Declaration, Publisher, ZenohBus
+from shared.bus import Bus, BusError, Declaration, Publisher, ZenohBus
 from shared.clock import Clock, SystemClock
 from shared.keys import Keys
 from shared.logs import init_logging
@@ -54,6 +54,7 @@ _P = TypeVar("_P")
 
 EXIT_OK = 0
 EXIT_BAD_CONFIG = 2
+EXIT_NO_BUS = 1
 STATS_PERIOD_S = 1.0
 REJECT_LOG_INTERVAL_S = 5.0
 # A service must be gone within 2 s of a signal. Zenoh's undeclare can block when a
@@ -371,8 +372,14 @@ def run_service(
             )
             exit_process(EXIT_OK)
 
+    try:
+        opened = open_bus()
+    except BusError as error:
+        # A client cannot open without its router: say so in one line, not a traceback.
+        logger.error("cannot join the bus (is the router up, are the credentials its?): %s", error)
+        return EXIT_NO_BUS
     threading.Thread(target=teardown_guard, name="teardown-guard", daemon=True).start()
-    with StopSignals(stop), open_bus() as bus:
+    with StopSignals(stop), opened as bus:
         ctx = ServiceContext(
             service=service,
             args=args,

@@ -5,14 +5,14 @@ by broadcast):
 
 * The launcher starts one **router** first: ``--mode router --listen
   tcp/127.0.0.1:7447`` (``router.json5`` itself listens on
-  ``tcp/0.0.0.0:7447`` for a robot reachable from other machines).
-* Every service is a **peer** (``peer.json5``): it connects to the router at
-  ``tcp/127.0.0.1:7447`` and listens on ``tcp/127.0.0.1:0`` (a free loopback
-  port). The router's gossip tells peers of each other, so they then talk
-  over direct links; the router is only the rendezvous. A peer started
-  before the router keeps retrying in the background (it does not fail).
-* Tools (``pvonav echo``) are **clients** (``client.json5``): they connect to
-  the router and fail at once if it is not there.
+  ``tcp/0.0.0.0:7447`` for a robot reachable from other machines). It
+  authenticates every session and applies the access control of
+  :mod:`shared.trust` (settings added through :attr:`ZenohOptions.settings`).
+* Every service and tool is a **client** (``client.json5``) of it, with its
+  identity's credentials: clients reach each other only through the router,
+  so its access control sees every message (peers with gossip would make
+  direct links and bypass it; ``peer.json5`` remains for ``--insecure``
+  benches). A client fails at once if no router is there.
 
 The lease is shortened from Zenoh's 10 s to 3 s in all three files, so that
 a killed process's liveliness tokens vanish within about 3 s.

@@ -186,7 +186,8 @@ def _add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument(
         "--out",
         type=Path,
-        help="JSON output file (default out/bench.json; with --stack, out/bench_stack.json)",
+        help="JSON output file (default out/bench.json; with --stack, out/bench_stack.json; "
+        "with --trust, out/bench_trust.json)",
     )
     p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     p.add_argument("--repeats", type=int, default=30, help="timed repetitions per case")
@@ -195,6 +196,12 @@ def _add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         action="store_true",
         help="instead, the whole stack as processes in realtime (laser input, 128x128x81 grid): "
         "scan-to-command latency, per-hop latency and CPU per service at each --rates-hz",
+    )
+    p.add_argument(
+        "--trust",
+        action="store_true",
+        help="instead, what sealing and checking cost per message (grid, scan, proposal, "
+        "cmd_vel): medians in microseconds",
     )
     p.add_argument(
         "--rates-hz",
@@ -212,6 +219,12 @@ def _add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
+    if args.trust:
+        from services.launcher.bench_trust import run_trust_bench
+
+        return run_trust_bench(
+            out=args.out or Path("out/bench_trust.json"), repeats=max(args.repeats, 50)
+        )
     if args.stack:
         from services.launcher.bench_stack import DEFAULT_RATES_HZ, run_stack_bench
 
