@@ -16,13 +16,18 @@ hashing first keeps signing a 1.4 MiB grid at the cost of one SHA-256.
 * ``counter``: per key, from 0, +1 per sealed message.
 * ``stamp_ns``: the producer's wall clock when it sealed.
 
-A :class:`Verifier` keeps, per (key, identity), the current epoch, its last
-counter and the newest stamp. It accepts a message when the identity may put
-the key, the signature holds, and either the epoch is the current one and
-the counter is after the last (no replay, no reordering), or the epoch is new
-and its stamp is after the newest accepted (a restarted producer: the
-baseline starts again from its first message); an epoch once superseded is
-refused for good (a bounded memory of :data:`RETIRED_EPOCHS` per stream).
+A :class:`Verifier` keeps, per (key, identity), the live epochs, the last
+counter of each and the newest stamp. It accepts a message when the identity
+may put the key, the signature holds, its stamp is not ahead of the
+consumer's clock by more than :data:`MAX_FUTURE_S`, and either the epoch is
+live and the counter is after its last (no replay, no reordering), or the
+epoch is new and its stamp is after the newest accepted (a restarted
+producer: the baseline starts again from its first message, and the old
+epoch is superseded). A shared identity (tools, sensor drivers: several
+processes at once) keeps up to :data:`LIVE_EPOCHS` sessions live side by
+side, and a new one may be stamped up to a second before the newest. An
+epoch once superseded is refused for good (a bounded memory of
+:data:`RETIRED_EPOCHS` per stream).
 A replay of a capture from an epoch this verifier never saw is refused by
 the stamp rule once the real producer has spoken; before that, by the
 message's own stamp checks downstream (scan and grid age, proposal age).
@@ -48,13 +53,16 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import (
 from shared.auth import AuthError
 
 __all__ = [
+    "LIVE_EPOCHS",
     "MAGIC",
+    "MAX_FUTURE_S",
     "RETIRED_EPOCHS",
     "Opened",
     "Origin",
     "Sealer",
     "Verifier",
     "is_sealed",
+    "peek",
 ]
 
 MAGIC = b"PVS1"
@@ -62,6 +70,12 @@ EPOCH_BYTES = 8
 SIGNATURE_BYTES = 64
 RETIRED_EPOCHS = 64
 """Superseded epochs remembered per (key, identity): a restart loop cannot grow memory."""
+LIVE_EPOCHS = 8
+"""Sessions of one shared identity (tools, sensor drivers) live side by side per key."""
+MAX_FUTURE_S = 1.0
+"""How far ahead of the consumer's clock a stamp may be (clock offset between hosts)."""
+NEW_SESSION_SLACK_NS = 1_000_000_000
+"""How much older than the newest message a new session of a shared identity may start."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -80,6 +94,25 @@ class Opened:
     origin: Origin
     counter: int
     stamp_ns: int
+
+
+def peek(data: bytes) -> tuple[str, bytes]:
+    """The identity and payload a sealed message claims, UNVERIFIED: only for what is safe
+    to act on before the check (an e-stop engage).
+
+    Raises:
+        AuthError: not a sealed message, or truncated.
+    """
+    if data[:4] != MAGIC or len(data) < 5:
+        raise AuthError("not sealed (no PVS1 envelope): refused")
+    n = data[4]
+    head = 5 + n + EPOCH_BYTES + 16 + SIGNATURE_BYTES
+    if len(data) < head:
+        raise AuthError(f"sealed message truncated: {len(data)} bytes, header needs {head}")
+    try:
+        return data[5 : 5 + n].decode(), data[head:]
+    except UnicodeDecodeError:
+        raise AuthError("sealed message: identity is not UTF-8") from None
 
 
 def is_sealed(data: bytes) -> bool:
@@ -162,8 +195,7 @@ class Sealer:
 
 @dataclass(slots=True)
 class _Stream:
-    epoch: bytes
-    counter: int
+    live: OrderedDict[bytes, int]  # epoch -> last counter, oldest first
     newest_stamp_ns: int
     retired: OrderedDict[bytes, None]
 
@@ -174,15 +206,30 @@ class Verifier:
     Args:
         public_keys: every trusted identity's public key.
         producers: per concrete key, the identities that may put it.
+        concurrent: identities held by several processes at once (tools,
+            sensor drivers): up to :data:`LIVE_EPOCHS` of their sessions stay
+            live side by side, each in order; a service's new session
+            supersedes its old one.
+        wall_ns: the consumer's wall clock.
+        max_future_s: a stamp further ahead of ``wall_ns`` is refused before
+            it changes anything (else one message stamped far ahead would make
+            every later session of its identity look older).
     """
 
     def __init__(
         self,
         public_keys: Mapping[str, Ed25519PublicKey],
         producers: Mapping[str, frozenset[str]],
+        *,
+        concurrent: frozenset[str] = frozenset(),
+        wall_ns: Callable[[], int] = time.time_ns,
+        max_future_s: float = MAX_FUTURE_S,
     ) -> None:
         self._public = dict(public_keys)
         self._producers = dict(producers)
+        self._concurrent = concurrent
+        self._wall_ns = wall_ns
+        self._max_future_ns = round(max_future_s * 1e9)
         self._streams: dict[tuple[str, str], _Stream] = {}
         self._lock = threading.Lock()
 
@@ -240,30 +287,46 @@ class Verifier:
         )
 
     def _admit(self, key: str, identity: str, *, epoch: bytes, counter: int, stamp: int) -> None:
+        ahead_ns = stamp - self._wall_ns()
+        if ahead_ns > self._max_future_ns:
+            raise AuthError(
+                f"{identity!r} on {key}: stamped {ahead_ns / 1e9:.1f} s ahead of this "
+                f"clock (at most {self._max_future_ns / 1e9:g} s)"
+            )
         stream = self._streams.get((key, identity))
         if stream is None:
-            self._streams[(key, identity)] = _Stream(epoch, counter, stamp, OrderedDict())
+            self._streams[(key, identity)] = _Stream(
+                OrderedDict({epoch: counter}), stamp, OrderedDict()
+            )
             return
-        if epoch == stream.epoch:
-            if counter <= stream.counter:
+        last = stream.live.get(epoch)
+        if last is not None:
+            if counter <= last:
                 raise AuthError(
-                    f"{identity!r} on {key}: counter {counter} not after {stream.counter} "
+                    f"{identity!r} on {key}: counter {counter} not after {last} "
                     "(a replay or reordering)"
                 )
-            stream.counter = counter
+            stream.live[epoch] = counter
             stream.newest_stamp_ns = max(stream.newest_stamp_ns, stamp)
             return
         if epoch in stream.retired:
             raise AuthError(f"{identity!r} on {key}: epoch {epoch.hex()} was superseded (a replay)")
-        if stamp <= stream.newest_stamp_ns:
+        concurrent = identity in self._concurrent
+        # A new session of a service must be newer than everything its predecessor said;
+        # one of a shared identity may start while another runs, so only not older by more
+        # than the slack (a capture of a session this consumer never heard, replayed later).
+        floor = stream.newest_stamp_ns - (NEW_SESSION_SLACK_NS if concurrent else 0)
+        if stamp <= floor:
             raise AuthError(
                 f"{identity!r} on {key}: new epoch {epoch.hex()} stamped "
-                f"{(stream.newest_stamp_ns - stamp) / 1e6:.0f} ms before the current one's "
-                "newest message (a replay of an older session)"
+                f"{(stream.newest_stamp_ns - stamp) / 1e6:.0f} ms before the newest message "
+                "of a current one (a replay of an older session)"
             )
-        stream.retired[stream.epoch] = None
+        stream.live[epoch] = counter
+        stream.newest_stamp_ns = max(stream.newest_stamp_ns, stamp)
+        keep = LIVE_EPOCHS if concurrent else 1
+        while len(stream.live) > keep:
+            old, _ = stream.live.popitem(last=False)
+            stream.retired[old] = None
         while len(stream.retired) > RETIRED_EPOCHS:
             stream.retired.popitem(last=False)
-        stream.epoch = epoch
-        stream.counter = counter
-        stream.newest_stamp_ns = stamp

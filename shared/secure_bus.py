@@ -32,7 +32,7 @@ from shared.bus import (
 )
 from shared.envelope import Sealer, Verifier
 from shared.keys import Keys
-from shared.trust import Credentials, producers
+from shared.trust import SHARED_IDENTITIES, Credentials, producers
 
 __all__ = ["RefusedCallback", "SecureBus"]
 
@@ -101,8 +101,15 @@ class SecureBus:
             return inner
         return _SealingPublisher(inner, self._sealer)
 
+    def verifier(self) -> Verifier:
+        """A fresh verifier with this bus's trust (for a raw subscription that checks some
+        samples itself)."""
+        return Verifier(
+            self._credentials.public_keys, self._producers, concurrent=SHARED_IDENTITIES
+        )
+
     def _opener(self, deliver: Callable[[Sample], None]) -> Callable[[Sample], None]:
-        verifier = Verifier(self._credentials.public_keys, self._producers)
+        verifier = self.verifier()
         passthrough = self._passthrough
 
         def on_sample(sample: Sample) -> None:

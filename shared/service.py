@@ -173,6 +173,9 @@ class ServiceContext:
     counters: Counters
     started_ns: int
     liveliness: Declaration | None = None
+    open_session: Callable[[], Bus] | None = None
+    """Opens another session like ``bus`` (same identity, options): a lane of its own for
+    traffic that must not queue behind the rest (the supervisor's e-stop)."""
 
     def ready(self) -> None:
         """Declare the service's liveliness token: call once its subscriptions exist, so
@@ -389,6 +392,7 @@ def run_service(
             stop=stop,
             counters=counters,
             started_ns=clock.now_ns(),
+            open_session=open_bus,
         )
         with (
             bus.publisher(keys.stats(service)) as stats_publisher,

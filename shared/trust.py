@@ -59,6 +59,7 @@ from shared.keys import Keys
 __all__ = [
     "IDENTITIES",
     "SERVICE_IDENTITY",
+    "SHARED_IDENTITIES",
     "TRUST_FILE",
     "Credentials",
     "Identity",
@@ -169,6 +170,10 @@ IDENTITIES: Mapping[str, Identity] = {
     )
 }
 
+SHARED_IDENTITIES: frozenset[str] = frozenset({"sensors", "operator", "viewer", "observer"})
+"""Identities several processes hold at once (tools, sensor drivers): their sessions live
+side by side (:class:`shared.envelope.Verifier`); a service's new session supersedes the old."""
+
 SERVICE_IDENTITY: Mapping[str, str] = {
     "sensor_sim": "sensor_sim",
     "bof_estimator": "bof_estimator",
@@ -274,6 +279,11 @@ def access_control(keys: Keys, *, tls: bool) -> dict[str, object]:
                 }
             )
             names.append(f"cert-{identity.name}")
+            if identity.name == "router":
+                # A router that joins another authenticates it by its certificate only
+                # (user and password prove the joiner to the joined, not the reverse).
+                subjects.append({"id": "cert-router-link", "cert_common_names": ["router"]})
+                names.append("cert-router-link")
         policies.append({"rules": ["listen", "hear", *own], "subjects": names})
     return {
         "enabled": True,

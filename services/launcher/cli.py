@@ -322,7 +322,7 @@ def _add_up(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         action="append",
         default=[],
         metavar="ENDPOINT",
-        help="join the router at ENDPOINT (another host's pvonav up, or a robot's rmw_zenohd) "
+        help="join the router at ENDPOINT (another host's pvonav up; with --credentials, --tls) "
         "instead of listening for other hosts (repeatable; replaces the stack host's connect, "
         "and its listen unless --listen is given)",
     )
@@ -437,11 +437,20 @@ def _up_credentials(args: argparse.Namespace, stack: StackFile) -> Path | None:
 
 
 def _up_check_credentials_shared(stack: StackFile, options: StackOptions) -> None:
-    """The parts of a stack across hosts must share one credentials folder."""
-    if options.credentials is None and len(stack.hosts) > 1:
+    """The parts of a stack across hosts share one credentials folder, and their routers
+    prove themselves to each other with certificates."""
+    across = len(stack.hosts) > 1 or bool(options.connect)
+    if options.credentials is None and across:
+        where = f"{stack.source} spans hosts" if len(stack.hosts) > 1 else "--connect"
         raise _UpRefused(
-            f"{stack.source} spans hosts: every host needs the same identities; make "
-            "them once with `pvonav keys DIR`, copy DIR to each host, give --credentials DIR"
+            f"{where}: every host needs the same identities; make them once with "
+            "`pvonav keys DIR --tls-host ROUTER_ADDRESS`, copy DIR to each host, give "
+            "--credentials DIR --tls"
+        )
+    if across and not options.tls:
+        raise _UpRefused(
+            "routers of different hosts authenticate each other by certificate: give --tls "
+            "(with credentials made by `pvonav keys DIR --tls-host ROUTER_ADDRESS`)"
         )
 
 
@@ -582,7 +591,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
     import dataclasses
 
     from services.launcher.report import write_report
-    from services.launcher.stack import is_loopback, run_stack
+    from services.launcher.stack import is_loopback, run_stack, tls_beyond_loopback
     from services.launcher.stack_file import DEFAULT_STACK, StackFileError, load_stack
 
     try:
@@ -608,10 +617,13 @@ def _cmd_up(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
     where = f"tcp/127.0.0.1:{options.port}" if options.port is not None else "a free port"
+    listen, connect = options.listen, options.connect
+    if options.tls:
+        listen, connect = tls_beyond_loopback(listen), tls_beyond_loopback(connect)
     others = "".join(
         [
-            f", listening for other hosts on {', '.join(options.listen)}" if options.listen else "",
-            f", joining {', '.join(options.connect)}" if options.connect else "",
+            f", listening for other hosts on {', '.join(listen)}" if listen else "",
+            f", joining {', '.join(connect)}" if connect else "",
         ]
     )
     from shared.trust import stack_credentials_dir

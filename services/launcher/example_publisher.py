@@ -1,22 +1,36 @@
-"""A real robot's driver in miniature: publish LaserScan + Odometry, obey only signed cmd_vel.
+"""A real robot's driver in miniature: publish LaserScan + Odometry, obey only sealed cmd_vel.
 
 Start the stack without the simulator, then this in its place::
 
-    pvonav up --scenario crossroad --input sensor --without sensor_sim --clock realtime \\
-        --out run/
-    python -m services.launcher.example_publisher --connect tcp/127.0.0.1:PORT \\
-        --command-key-file run/command.key --scenario crossroad
+    pvonav up --scenario crossroad --input sensor --without sensor_sim --clock realtime
+    python -m services.launcher.example_publisher --scenario crossroad
+
+On the machine of that ``pvonav up`` it needs no more: it connects to
+``tcp/127.0.0.1:7447`` and finds the credentials the launcher made for that
+port. Elsewhere, or for a stack given ``--credentials DIR``, add ``--connect
+tcp/HOST:PORT --credentials DIR``.
 
 Its "robot" is the simulator's world (:class:`services.sensor_sim.world.World`)
 stepped in wall time: the scans it publishes are that world's, and the world's
 robot moves only by the velocity commands it accepts. Everything else is what
 a real driver must do, in this order:
 
-1. **Join the bus**: one Zenoh session connected to the stack's router
-   (``--connect``; multicast scouting off), keys from ``--prefix``/``--robot``
-   (:class:`shared.keys.Keys`).
+1. **Join the bus**: one Zenoh session, a *client* of the stack's router
+   (``--connect``; multicast scouting off), authenticated as the identity
+   ``sensors`` (``--identity``; :mod:`shared.trust`) with the credentials of
+   ``--credentials DIR`` (``pvonav keys DIR``), or of a local ``pvonav up``
+   (:func:`shared.tool_bus.tool_session`). The router lets ``sensors`` put
+   only ``sensor/scan`` and ``sensor/odometry`` and declare only
+   ``alive/example_publisher``; everything it publishes is sealed with its
+   signing key (:class:`shared.secure_bus.SecureBus`), which the estimator and
+   the supervisor check. Not a peer: peers reach each other directly and
+   bypass the router's access control. Keys come from ``--prefix``/``--robot``
+   (:class:`shared.keys.Keys`). A stack run ``--insecure`` has no credentials:
+   then a plain session, and ``--command-key-file`` is needed.
 2. **Listen before announcing**: subscribe to ``control/cmd_vel``, then
-   declare the liveliness token ``alive/<--name>`` (``pvonav list`` shows it).
+   declare the liveliness token ``alive/<--name>`` (``pvonav list`` shows
+   it; with credentials only the identity's own, ``example_publisher`` for
+   ``sensors``).
 3. **Every sensor cycle** (the scenario's ``step_s``): publish
    :class:`~shared.messages.Odometry` first, then the
    :class:`~shared.messages.LaserScan` taken at the same pose, both with the
@@ -31,13 +45,14 @@ a real driver must do, in this order:
    :class:`~shared.messages.Twist`; the tag covers the magic, this robot's
    ``cmd_vel`` key, the epoch and the payload. Put each one through a
    :class:`shared.command_gate.CommandGate` built with the key shared with
-   the supervisor (``--command-key-file``) and the ``cmd_vel`` key: it
-   checks the tag, decodes, refuses a frame other than ``odom``, a command
-   stamped more than ``--max-command-age-s`` away from now, a ``seq`` that
-   does not increase within the epoch (a replay), and an old epoch; a
-   restarted supervisor's new epoch is taken at once. Apply
-   ``linear_mps[0:2]``, a velocity in the ``odom`` frame (the robot is
-   holonomic). Anything refused is logged (rate-limited) and ignored.
+   the supervisor (the credentials' ``command.key``, or
+   ``--command-key-file``) and the ``cmd_vel`` key: it checks the tag,
+   decodes, refuses a frame other than ``odom``, a command stamped more than
+   ``--max-command-age-s`` away from now, a ``seq`` that does not increase
+   within the epoch (a replay), and an old epoch; a restarted supervisor's
+   new epoch is taken at once. Apply ``linear_mps[0:2]``, a velocity in the
+   ``odom`` frame (the robot is holonomic). Anything refused is logged
+   (rate-limited) and ignored.
 5. **Dead-man**: with no valid command for ``--deadman-timeout-s`` the robot
    brakes to a stop by itself (the world clamps to its deceleration).
 6. **Stop cleanly**: SIGINT/SIGTERM or ``--duration-s`` end the loop; the
@@ -57,7 +72,7 @@ from pathlib import Path
 from services.sensor_sim.node import scan_message
 from services.sensor_sim.world import World
 from shared.auth import AuthError, load_key
-from shared.bus import Sample, ZenohBus
+from shared.bus import Bus, BusError, Sample
 from shared.clock import NS_PER_S, Clock, Pacer, SystemClock
 from shared.command_gate import CommandGate
 from shared.keys import DEFAULT_PREFIX, DEFAULT_ROBOT, Keys
@@ -70,14 +85,17 @@ from shared.messages import (
 )
 from shared.scenario import load_scenario
 from shared.service import StopSignals
-from shared.zenoh_config import ZenohOptions, build_zenoh_config
+from shared.tool_bus import DEFAULT_ENDPOINT, add_trust_arguments, open_tool_bus, tool_session
+from shared.trust import IDENTITIES
 
 __all__ = ["CommandReceiver", "main", "odometry"]
 
 logger = logging.getLogger(__name__)
 
 EXIT_OK = 0
+EXIT_NO_BUS = 1
 EXIT_BAD_CONFIG = 2
+IDENTITY = "sensors"
 REFUSAL_LOG_INTERVAL_S = 5.0
 
 
@@ -162,7 +180,7 @@ def odometry(world: World, *, seq: int, stamp_ns: int) -> Odometry:
 
 
 def drive(
-    bus: ZenohBus,
+    bus: Bus,
     keys: Keys,
     *,
     world: World,
@@ -226,22 +244,25 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m services.launcher.example_publisher",
         description="Example real-sensor publisher: LaserScan + Odometry from a synthetic "
-        "robot (the scenario's simulated world) on the stack's keys, moved only by signed "
-        "cmd_vel. See the module documentation for what a real driver must do.",
+        "robot (the scenario's simulated world) on the stack's keys, moved only by sealed "
+        "cmd_vel; joins the stack's router as the identity sensors. See the module "
+        "documentation for what a real driver must do.",
     )
     parser.add_argument(
         "--connect",
         action="append",
         default=[],
         metavar="ENDPOINT",
-        help="Zenoh endpoint of the stack's router, e.g. tcp/127.0.0.1:7447 (repeatable)",
+        help=f"Zenoh endpoint of the stack's router (default {DEFAULT_ENDPOINT}; repeatable)",
     )
     parser.add_argument(
         "--mode",
-        choices=("peer", "client"),
-        default="peer",
-        help="Zenoh session mode (default peer, like the services)",
+        choices=("client", "peer"),
+        default="client",
+        help="Zenoh session mode (default client: with credentials it must be, since peers "
+        "bypass the router's access control; peer only for a stack run --insecure)",
     )
+    add_trust_arguments(parser, identity=IDENTITY)
     parser.add_argument("--robot", default=DEFAULT_ROBOT, help="robot name in the keys")
     parser.add_argument("--prefix", default=DEFAULT_PREFIX, help="key prefix")
     parser.add_argument(
@@ -253,13 +274,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--command-key-file",
         type=Path,
-        required=True,
-        help="hex key shared with the supervisor (pvonav up writes RUN_DIR/command.key)",
+        help="hex key shared with the supervisor (default: the credentials' command.key)",
     )
     parser.add_argument(
         "--name",
         default="example_publisher",
-        help="liveliness token name, alive/<name> (default example_publisher)",
+        help="liveliness token name, alive/<name> (default example_publisher, the only one "
+        "the sensors identity may declare)",
     )
     parser.add_argument(
         "--duration-s", type=float, default=60.0, help="stop after this long (default 60)"
@@ -280,6 +301,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _command_key_file(args: argparse.Namespace, credentials_key: Path | None) -> Path:
+    if args.command_key_file is not None:
+        return Path(args.command_key_file)
+    if credentials_key is None:
+        raise ValueError(
+            "no credentials found (a stack run --insecure?): give --command-key-file, the key "
+            "the supervisor seals cmd_vel with"
+        )
+    return credentials_key
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     init_logging(args.name, level=str(args.log_level).upper())
@@ -289,11 +321,27 @@ def main(argv: Sequence[str] | None = None) -> int:
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"--{flag.replace('_', '-')} must be > 0, got {value}")
         scenario = load_scenario(args.scenario)
-        key = load_key(args.command_key_file)
         keys = Keys(prefix=args.prefix, robot=args.robot)
         keys.liveliness(args.name)  # refuses a name that is no single key chunk
-        options = ZenohOptions(mode=args.mode, connect=tuple(args.connect) or None)
-        config = build_zenoh_config(options)
+        session = tool_session(
+            keys=keys,
+            endpoints=tuple(args.connect) or (DEFAULT_ENDPOINT,),
+            mode=args.mode,
+            credentials=args.credentials,
+            identity=args.identity,
+        )
+        credentials = session.credentials
+        if credentials is not None:
+            token = IDENTITIES[credentials.identity].token
+            if args.name != token:
+                allowed = f"only alive/{token}" if token else "no liveliness token"
+                raise ValueError(
+                    f"--name {args.name}: the router lets {credentials.identity} declare {allowed}"
+                )
+        key_file = _command_key_file(
+            args, None if credentials is None else credentials.command_key_file
+        )
+        key = load_key(key_file)
     except ValueError as error:  # ScenarioError included
         logger.error("refused configuration: %s", error)
         return EXIT_BAD_CONFIG
@@ -305,8 +353,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         ),
         clock=clock,
     )
+    endpoints = ", ".join(session.options.connect or ())
+    if credentials is None:
+        logger.warning("no credentials: joining %s unauthenticated, publishing unsealed", endpoints)
+    else:
+        logger.info(
+            "joining %s as %s (%s), command key %s",
+            endpoints,
+            credentials.identity,
+            credentials.folder,
+            key_file,
+        )
     stop = threading.Event()
-    with StopSignals(stop), ZenohBus(config) as bus:
+    try:
+        bus = open_tool_bus(session, keys=keys)
+    except BusError as error:
+        logger.error("cannot join the stack's router at %s: %s", endpoints, error)
+        return EXIT_NO_BUS
+    with StopSignals(stop), bus:
         drive(
             bus,
             keys,

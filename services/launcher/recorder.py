@@ -5,9 +5,12 @@ and writes two kinds of channels into each file:
 
 * **pvonav channels**, one per concrete key, what ``replay`` and ``report`` read:
   message encoding ``msgpack`` (the stack's own codec, :mod:`shared.messages`);
-  ``cmd_vel`` is ``pvonav.hmac-sha256+msgpack``: the supervisor's 32-byte
-  HMAC-SHA256 tag (:mod:`shared.auth`) followed by the msgpack ``Twist``; its
-  channel metadata says ``payload_prefix_bytes = 32``. A key that carries no
+  ``cmd_vel`` is ``pvonav.hmac-sha256+msgpack``: the supervisor's sealed command
+  (``PVC2``, :mod:`shared.command_gate`), a 44-byte header (``b"PVC2"``, an
+  8-byte epoch, a 32-byte HMAC-SHA256 tag) followed by the msgpack ``Twist``;
+  its channel metadata says ``payload_prefix_bytes = 44``. Files recorded
+  before PVC2 hold a bare 32-byte tag there (``payload_prefix_bytes = 32``) and
+  still read (:func:`command_payload`). A key that carries no
   known message type is recorded as ``application/octet-stream`` without a
   schema. The schema is named after the message type (``LaserScan``,
   ``GridMsg``, ...), encoding ``jsonschema``: a JSON Schema (draft 2020-12)
@@ -93,7 +96,7 @@ from mcap.writer import CompressionType, Writer
 
 from services.launcher.tools import add_connection_arguments, positive_float, positive_int
 from services.viewer.node import foxglove_available
-from shared.auth import TAG_BYTES
+from shared.auth import TAG_BYTES, AuthError
 from shared.bus import Bus, BusError, Publisher, Sample
 from shared.clock import NS_PER_S, Clock, SystemClock
 from shared.codec import (
@@ -109,6 +112,7 @@ from shared.codec import (
     OptionalFloatField,
     StrField,
 )
+from shared.command_gate import HEADER_BYTES, MAGIC, split_sealed
 from shared.keys import DEFAULT_PREFIX, DEFAULT_ROBOT, Keys
 from shared.messages import (
     MESSAGE_TYPES,
@@ -131,6 +135,7 @@ from shared.tool_bus import DEFAULT_ENDPOINT, open_tool_bus, tool_session
 
 __all__ = [
     "COMMANDS",
+    "LEGACY_PREFIX_BYTES",
     "METADATA_NAME",
     "PVONAV_ENCODINGS",
     "RECORDER_TOKEN",
@@ -143,6 +148,7 @@ __all__ = [
     "RunTracker",
     "add_parsers",
     "channel_spec",
+    "command_payload",
     "iter_recording",
     "json_schema",
     "read_metadata",
@@ -282,8 +288,9 @@ def json_schema(message_type: type[MessageBase], *, signed: bool = False) -> dic
     description = (message_type.__doc__ or message_type.type_tag).strip().split("\n\n")[0]
     if signed:
         description += (
-            f" On the wire: a {TAG_BYTES}-byte HMAC-SHA256 tag over the msgpack bytes, "
-            "then the msgpack map this schema describes."
+            f' On the wire: a {HEADER_BYTES}-byte header (b"PVC2", an 8-byte epoch, a '
+            "32-byte HMAC-SHA256 tag over the magic, the key, the epoch and the msgpack "
+            "bytes), then the msgpack map this schema describes."
         )
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
@@ -318,8 +325,8 @@ def channel_spec(keys: Keys, key: str) -> ChannelSpec:
     schema = json.dumps(json_schema(message_type, signed=signed), indent=1).encode()
     metadata = {"message_type": message_type.type_tag}
     if signed:
-        metadata["payload_prefix_bytes"] = str(TAG_BYTES)
-        metadata["payload_prefix"] = "hmac-sha256 tag"
+        metadata["payload_prefix_bytes"] = str(HEADER_BYTES)
+        metadata["payload_prefix"] = "PVC2 magic, epoch, hmac-sha256 tag"
     return ChannelSpec(
         message_encoding=SIGNED_MESSAGE_ENCODING if signed else MESSAGE_ENCODING,
         schema_name=message_type.type_tag,
@@ -923,12 +930,45 @@ def iter_recording(path: Path, *, keys: Sequence[str] | None = None) -> Iterator
             logger.warning("%s ends early (%r): the rest is lost", path, error)
 
 
+LEGACY_PREFIX_BYTES = TAG_BYTES
+"""A recorded ``cmd_vel``'s prefix before PVC2: the bare HMAC-SHA256 tag."""
+
+
+def command_payload(data: bytes, *, prefix_bytes: int | None = None) -> bytes:
+    """The msgpack ``Twist`` of a recorded ``cmd_vel``, its seal cut off, not checked.
+
+    ``prefix_bytes`` is the channel's ``payload_prefix_bytes`` metadata:
+    :data:`shared.command_gate.HEADER_BYTES` (PVC2) or :data:`LEGACY_PREFIX_BYTES`
+    (a file recorded before PVC2). Without it (mcap's decoders see no channel
+    metadata) the PVC2 magic tells them apart: a bare tag begins with it once in
+    2**32 commands, and such a command then loses 12 bytes of its ``Twist``, which
+    the decoder refuses.
+
+    Raises:
+        AuthError: too short for its prefix, or a PVC2 prefix without the magic.
+        ValueError: a prefix size neither format has.
+    """
+    if prefix_bytes is None:
+        prefix_bytes = HEADER_BYTES if data[: len(MAGIC)] == MAGIC else LEGACY_PREFIX_BYTES
+    if prefix_bytes == HEADER_BYTES:
+        return split_sealed(data).payload
+    if prefix_bytes == LEGACY_PREFIX_BYTES:
+        if len(data) < LEGACY_PREFIX_BYTES:
+            raise AuthError(f"recorded command too short: {len(data)} bytes")
+        return bytes(data[LEGACY_PREFIX_BYTES:])
+    raise ValueError(
+        f"payload_prefix_bytes {prefix_bytes}: neither PVC2's {HEADER_BYTES} "
+        f"nor the bare tag's {LEGACY_PREFIX_BYTES}"
+    )
+
+
 class PvonavDecoderFactory(DecoderFactory):
     """Decodes the pvonav channels for mcap's reader, with :func:`shared.messages.decode`.
 
     ``make_reader(f, decoder_factories=[PvonavDecoderFactory()]).iter_decoded_messages()``
-    yields :mod:`shared.messages` objects; ``cmd_vel``'s HMAC tag is cut off, not
-    checked (:class:`shared.auth.CommandSigner` checks it). Channels of other
+    yields :mod:`shared.messages` objects; ``cmd_vel``'s seal (PVC2, or a file's
+    older bare tag) is cut off, not checked (:func:`command_payload`;
+    :class:`shared.command_gate.CommandVerifier` checks it). Channels of other
     encodings (the Foxglove view, raw bytes) are left to other factories
     (``mcap_protobuf.decoder.DecoderFactory`` reads the protobuf ones).
     """
@@ -944,7 +984,7 @@ class PvonavDecoderFactory(DecoderFactory):
         if message_encoding == MESSAGE_ENCODING:
             return lambda data: decode(message_type, data)
         if message_encoding == SIGNED_MESSAGE_ENCODING:
-            return lambda data: decode(message_type, data[TAG_BYTES:])
+            return lambda data: decode(message_type, command_payload(data))
         return None
 
 

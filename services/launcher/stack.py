@@ -11,8 +11,9 @@ hard.
 A stack across hosts (:mod:`services.launcher.stack_file`) runs as one part
 per host, each with its own launcher and router: one router also listens
 where the other hosts reach it (``listen``), the others join it
-(``connect``), and the routers route between them; a part can also join a
-router that is not ours (a robot's ``rmw_zenohd``).
+(``connect``), and the routers route between them, over mutual TLS
+(``--tls``: a joining router proves itself by password and certificate, the
+joined one by its certificate).
 
 Every session authenticates to the router (:mod:`shared.trust`): the
 launcher makes fresh credentials per run in a 0700 folder it removes at exit
@@ -83,6 +84,7 @@ __all__ = [
     "port_in_use",
     "router_endpoints",
     "run_stack",
+    "tls_beyond_loopback",
 ]
 
 logger = logging.getLogger(__name__)
@@ -179,6 +181,13 @@ def router_endpoints(port: int, listen: Sequence[str]) -> tuple[str, tuple[str, 
     return local, tuple(listen) if covered else (local, *listen)
 
 
+def tls_beyond_loopback(endpoints: Sequence[str]) -> tuple[str, ...]:
+    """``tcp/`` endpoints beyond loopback as ``tls/`` ones (same address and port)."""
+    return tuple(
+        e if is_loopback(e) or not e.startswith("tcp/") else "tls/" + e[4:] for e in endpoints
+    )
+
+
 def _die_with_parent() -> None:  # runs in the child between fork and exec
     libc = ctypes.CDLL("libc.so.6", use_errno=True)
     libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
@@ -212,7 +221,7 @@ class StackOptions:
         only: the services this launcher runs, its host's part (None: all of them).
         host: the name of this part's host (in the summary).
         listen: endpoints where the router also listens, for other hosts.
-        connect: routers the router joins (another host's, or one such as rmw_zenohd).
+        connect: routers the router joins (another host's part of the stack).
         key_file: the command key file to use (None: the credentials folder's).
         credentials: the credentials folder to use (None: fresh ones for this run).
         tls: make the fresh credentials with TLS certificates for the hosts the router
@@ -289,11 +298,10 @@ class Stack:
         self.port = options.port if options.port is not None else free_port()
         # The loopback endpoint this machine's services and tools connect to.
         self.endpoint, self.listen = router_endpoints(self.port, options.listen)
-        if options.tls:  # beyond loopback, mutual TLS; this machine's services stay on tcp
-            self.listen = tuple(
-                e if is_loopback(e) or not e.startswith("tcp/") else "tls/" + e[4:]
-                for e in self.listen
-            )
+        # Beyond loopback, mutual TLS (listening and joining); this machine's services stay
+        # on tcp.
+        self.listen = tls_beyond_loopback(self.listen) if options.tls else self.listen
+        self.connect = tls_beyond_loopback(options.connect) if options.tls else options.connect
         self._tmp: tempfile.TemporaryDirectory[str] | None = None
         self.run_dir = options.run_dir or Path(self._make_tmp())
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -533,7 +541,7 @@ class Stack:
         options = ZenohOptions(
             mode="router",
             listen=self.listen,
-            connect=self.options.connect,
+            connect=self.connect,
             settings=zenoh_settings(router, keys=self.keys, router=True),
         )
         self.bus = SecureBus(
@@ -542,7 +550,7 @@ class Stack:
         logger.info(
             "stack router on %s%s (logs in %s)",
             ", ".join(self.listen),
-            f", joining {', '.join(self.options.connect)}" if self.options.connect else "",
+            f", joining {', '.join(self.connect)}" if self.connect else "",
             self.run_dir,
         )
         self._token_watch = self.bus.watch_liveliness(self.keys.liveliness_all, self._on_token)

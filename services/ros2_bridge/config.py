@@ -11,6 +11,13 @@ Two key conventions, the two ways a ROS 2 robot reaches Zenoh:
 * ``ros2dds`` (DDS robots behind ``zenoh-bridge-ros2dds``): the key is the
   topic name without its leading ``/``, ``[<namespace>/]<topic>``; the bridge's
   own ``namespace`` option, if set there, is part of ``namespace`` here.
+
+The ROS side is reached through a Zenoh session of the bridge's own
+(:func:`ros_zenoh_options`): ``ros_mode = "client"`` of the router at
+``ros_connect`` (rmw_zenohd, or zenoh-bridge-ros2dds, on the robot:
+``tcp/127.0.0.1:7447`` by default), or ``"peer"``, which also listens at
+``ros_listen``. It is plain Zenoh, without pvonav's credentials: outside the
+stack's trust boundary (:mod:`services.ros2_bridge.node`).
 """
 
 from __future__ import annotations
@@ -30,12 +37,23 @@ from services.ros2_bridge.ros_codec import (
     dds_type_name,
 )
 from shared.keys import validate_key
+from shared.zenoh_config import ZenohOptions
 
-__all__ = ["KEY_CONVENTIONS", "BridgeConfig", "RosKeys", "ros_keys"]
+__all__ = [
+    "KEY_CONVENTIONS",
+    "ROS_MODES",
+    "BridgeConfig",
+    "RosKeys",
+    "ros_keys",
+    "ros_zenoh_options",
+]
 
 KeyConvention = Literal["rmw_zenoh", "ros2dds"]
 KEY_CONVENTIONS: Final[tuple[str, ...]] = ("rmw_zenoh", "ros2dds")
 TYPE_HASH_MODES: Final[tuple[str, ...]] = ("rihs01", "not_supported")
+ROS_MODES: Final[tuple[str, ...]] = ("client", "peer")
+DEFAULT_ROS_CONNECT: Final[tuple[str, ...]] = ("tcp/127.0.0.1:7447",)
+"""Where rmw_zenohd (and zenoh-bridge-ros2dds) listens on the robot by default."""
 _MAX_DOMAIN_ID = 232  # ROS 2's documented range (DDS ports); rmw_zenoh keeps it
 
 
@@ -73,6 +91,12 @@ class BridgeConfig:
         is stale: refused, not forwarded.
     max_odometry_lag_s: a scan stamped more than this after the latest
         odometry is not forwarded (the pair would lie about the pose).
+    ros_mode: the ROS-side Zenoh session's mode: ``client`` (of the router at
+        ``ros_connect``) or ``peer`` (connects there and listens at ``ros_listen``).
+    ros_connect: the ROS side's Zenoh router: rmw_zenohd, or zenoh-bridge-ros2dds
+        (``tcp/127.0.0.1:7447`` by default: the bridge runs on the robot).
+    ros_listen: where a ``peer`` ROS-side session listens (none by default); a
+        client listens nowhere.
     """
 
     key_convention: str = "rmw_zenoh"
@@ -89,6 +113,9 @@ class BridgeConfig:
     laser_frame_id: str = ""
     max_command_age_s: float = 0.5
     max_odometry_lag_s: float = 0.5
+    ros_mode: str = "client"
+    ros_connect: tuple[str, ...] = DEFAULT_ROS_CONNECT
+    ros_listen: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.key_convention not in KEY_CONVENTIONS:
@@ -116,6 +143,39 @@ class BridgeConfig:
             value = getattr(self, field)
             if not (isinstance(value, int | float) and math.isfinite(value) and 0 < value <= 60):
                 raise ValueError(f"{field} must be in (0, 60] s, got {value!r}")
+        _check_ros_session(self.ros_mode, self.ros_connect, self.ros_listen)
+
+
+def _check_ros_session(mode: str, connect: tuple[str, ...], listen: tuple[str, ...]) -> None:
+    if mode not in ROS_MODES:
+        raise ValueError(f"ros_mode must be one of {', '.join(ROS_MODES)}, got {mode!r}")
+    for field, endpoints in (("ros_connect", connect), ("ros_listen", listen)):
+        if not isinstance(endpoints, tuple):  # a TOML string instead of a list
+            raise ValueError(f"{field} must be a list of endpoints, got {endpoints!r}")
+        for endpoint in endpoints:
+            try:
+                ZenohOptions(connect=(endpoint,))
+            except ValueError:
+                raise ValueError(
+                    f"{field}: {endpoint!r} is not an endpoint like tcp/127.0.0.1:7447"
+                ) from None
+    if mode == "client" and not connect:
+        raise ValueError(
+            "ros_connect must name the ROS side's Zenoh router (rmw_zenohd or "
+            'zenoh-bridge-ros2dds), e.g. ["tcp/127.0.0.1:7447"]'
+        )
+    if mode == "client" and listen:
+        raise ValueError(
+            f'ros_listen {list(listen)}: a client listens nowhere (ros_mode = "peer" does)'
+        )
+    if not connect and not listen:
+        raise ValueError('ros_mode = "peer" needs ros_connect or ros_listen (scouting is off)')
+
+
+def ros_zenoh_options(config: BridgeConfig) -> ZenohOptions:
+    """The ROS-side session of ``config``: plain Zenoh (no pvonav credentials), multicast
+    scouting off, the endpoints of ``ros_connect`` and ``ros_listen`` only."""
+    return ZenohOptions(mode=config.ros_mode, connect=config.ros_connect, listen=config.ros_listen)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

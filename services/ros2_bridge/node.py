@@ -1,6 +1,32 @@
 """The ROS 2 bridge as a service: a ROS 2 robot's scan and odometry in, its velocity commands out,
 and goals from ROS tools in, all in CDR over Zenoh (rmw_zenoh's keys, or zenoh-bridge-ros2dds's).
 
+Two Zenoh sessions, one on each side of pvonav's trust boundary:
+
+* **The pvonav bus** (``ctx.bus``): the stack's router, authenticated as
+  identity ``ros2_bridge`` (:mod:`shared.trust`), every message sealed
+  (:class:`shared.secure_bus.SecureBus`). The bridge publishes scans,
+  odometry and goals there and takes the supervisor's ``cmd_vel``.
+* **The ROS side**: a plain :class:`shared.bus.ZenohBus` the bridge opens
+  itself from its configuration (``ros_mode``, ``ros_connect``,
+  ``ros_listen``; ``--ros-connect`` overrides): a client of the robot's
+  rmw_zenohd (or zenoh-bridge-ros2dds), ``tcp/127.0.0.1:7447`` by default.
+  It carries the CDR keys (``0/scan/...``), which lie outside the robot's
+  root ``<prefix>/<robot>/``.
+
+Why two: the ROS nodes hold no pvonav credentials and sign nothing, so the
+ROS network is outside pvonav's trust boundary. The stack's router does not
+join rmw_zenohd (its default-deny access control would refuse the ROS keys
+anyway), and the ROS-side session is not connected to the stack's router:
+no ROS message, and no ROS node, can reach the pvonav bus except through
+this bridge's checks (type hash, CDR decoding, frames, stamps, the odometry
+pairing below), and what comes out is sealed as ``ros2_bridge``. Only
+``geometry_msgs/msg/Twist`` goes the other way, made by the bridge from
+commands that passed :class:`shared.command_gate.CommandGate`. A client
+session opened before rmw_zenohd is up is retried every
+:data:`ROS_RETRY_S`; the bridge declares its liveliness token (and so the
+supervisor starts driving) only once both sides are open.
+
 In: each CDR ``LaserScan`` is numbered ``seq`` = 0, 1, 2, ... in arrival
 order; when it arrives, the latest CDR ``Odometry`` is published on the
 stack's odometry key with that same ``seq`` (the estimator pairs scan and
@@ -20,27 +46,38 @@ and counted.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import logging
 import threading
 from collections.abc import Sequence
 from pathlib import Path
 
-from services.ros2_bridge.config import KEY_CONVENTIONS, BridgeConfig, RosKeys, ros_keys
+from services.ros2_bridge.config import (
+    KEY_CONVENTIONS,
+    BridgeConfig,
+    RosKeys,
+    ros_keys,
+    ros_zenoh_options,
+)
 from services.ros2_bridge.ros_codec import RosCodec, RosCodecError, rotate_to_body
 from shared.auth import AuthError, load_key
-from shared.bus import Publisher, Sample
+from shared.bus import Bus, BusError, Publisher, Sample, ZenohBus
 from shared.clock import NS_PER_S
 from shared.command_gate import CommandGate
 from shared.config import load_config_file
 from shared.messages import CodecError, Odometry, encode
 from shared.service import ServiceContext, common_parser, run_service
+from shared.zenoh_config import build_zenoh_config
 
-__all__ = ["Bridge", "main"]
+__all__ = ["ROS_RETRY_S", "Bridge", "bridge", "main", "open_ros_bus"]
 
 logger = logging.getLogger(__name__)
 
 SERVICE = "ros2_bridge"
+ROS_RETRY_S = 1.0
+"""How often a ROS-side client retries while no router answers at ``ros_connect``."""
+ROS_RETRY_LOG_EVERY = 30
 
 
 def _hash_chunk(key: str) -> str:
@@ -181,8 +218,48 @@ class Bridge:
         self._ctx.publish(self._twist_out, payload)
 
 
-def bridge(ctx: ServiceContext, *, config: BridgeConfig, key: bytes) -> None:
-    """The bridge's loop: declare everything, say ready, serve until stopped."""
+def open_ros_bus(config: BridgeConfig, *, stop: threading.Event) -> Bus | None:
+    """The ROS-side session (module doc), retried every :data:`ROS_RETRY_S` while no router
+    answers at ``ros_connect``; None if ``stop`` is set first.
+
+    Raises:
+        ValueError: Zenoh refuses the configuration.
+    """
+    options = ros_zenoh_options(config)
+    zenoh_config = build_zenoh_config(options)
+    where = ", ".join(options.connect or ()) or "nowhere"
+    attempts = 0
+    while not stop.is_set():
+        try:
+            bus = ZenohBus(zenoh_config)
+        except BusError as error:
+            if attempts % ROS_RETRY_LOG_EVERY == 0:
+                logger.warning(
+                    "ROS side: no Zenoh router at %s yet (is rmw_zenohd or zenoh-bridge-ros2dds "
+                    "running?), retrying every %.0f s: %s",
+                    where,
+                    ROS_RETRY_S,
+                    error,
+                )
+            attempts += 1
+            stop.wait(ROS_RETRY_S)
+            continue
+        listen = f", listening on {', '.join(options.listen)}" if options.listen else ""
+        logger.info(
+            "ROS side: %s of %s%s (plain Zenoh, outside pvonav's trust boundary)",
+            config.ros_mode,
+            where,
+            listen,
+        )
+        return bus
+    return None
+
+
+def bridge(
+    ctx: ServiceContext, *, config: BridgeConfig, key: bytes, ros_bus: Bus | None = None
+) -> None:
+    """The bridge's loop: open the ROS side (unless ``ros_bus`` is given), declare
+    everything on both sides, say ready, serve until stopped."""
     keys = ros_keys(config)
     logger.info(
         "%s keys: scan %s, odometry %s, cmd_vel %s, goal %s",
@@ -192,12 +269,16 @@ def bridge(ctx: ServiceContext, *, config: BridgeConfig, key: bytes) -> None:
         keys.cmd_vel,
         keys.goal,
     )
-    with (
-        ctx.bus.publisher(ctx.keys.scan) as scan_out,
-        ctx.bus.publisher(ctx.keys.odometry) as odometry_out,
-        ctx.bus.publisher(keys.cmd_vel) as twist_out,
-        ctx.bus.publisher(ctx.keys.goal) as goal_out,
-    ):
+    ros = ros_bus if ros_bus is not None else open_ros_bus(config, stop=ctx.stop)
+    if ros is None:
+        return  # stopped before the ROS side answered
+    with contextlib.ExitStack() as exits:
+        if ros_bus is None:
+            exits.enter_context(ros)
+        scan_out = exits.enter_context(ctx.bus.publisher(ctx.keys.scan))
+        odometry_out = exits.enter_context(ctx.bus.publisher(ctx.keys.odometry))
+        goal_out = exits.enter_context(ctx.bus.publisher(ctx.keys.goal))
+        twist_out = exits.enter_context(ros.publisher(keys.cmd_vel))
         state = Bridge(
             ctx,
             config=config,
@@ -207,14 +288,12 @@ def bridge(ctx: ServiceContext, *, config: BridgeConfig, key: bytes) -> None:
             twist_out=twist_out,
             goal_out=goal_out,
         )
-        with (
-            ctx.bus.subscribe(keys.odometry, state.on_odometry),
-            ctx.bus.subscribe(keys.scan, state.on_scan),
-            ctx.bus.subscribe(keys.goal, state.on_goal),
-            ctx.bus.subscribe(ctx.keys.cmd_vel, state.on_command),
-        ):
-            ctx.ready()
-            ctx.stop.wait()
+        exits.enter_context(ros.subscribe(keys.odometry, state.on_odometry))
+        exits.enter_context(ros.subscribe(keys.scan, state.on_scan))
+        exits.enter_context(ros.subscribe(keys.goal, state.on_goal))
+        exits.enter_context(ctx.bus.subscribe(ctx.keys.cmd_vel, state.on_command))
+        ctx.ready()
+        ctx.stop.wait()
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -228,14 +307,31 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--key-convention", choices=KEY_CONVENTIONS, help="ROS-side key layout")
     parser.add_argument("--domain-id", type=int, help="override the ROS domain id")
     parser.add_argument("--namespace", help="override the robot's ROS namespace")
+    parser.add_argument(
+        "--ros-connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="the ROS side's Zenoh router (rmw_zenohd, zenoh-bridge-ros2dds), e.g. "
+        "tcp/127.0.0.1:7447; repeatable; replaces the config's ros_connect. A plain Zenoh "
+        "session of its own, never the stack's router",
+    )
 
     def prepare(args: argparse.Namespace) -> tuple[BridgeConfig, bytes]:
         overrides = {
             "key_convention": args.key_convention,
             "domain_id": args.domain_id,
             "namespace": args.namespace,
+            "ros_connect": tuple(args.ros_connect) or None,
         }
         config = load_config_file(BridgeConfig, args.config, overrides=overrides)
+        stack_side = set(args.connect) & set(config.ros_connect)
+        if stack_side:
+            raise ValueError(
+                f"ros_connect {sorted(stack_side)} is the stack's router (--connect): the ROS "
+                "side is a router of its own (rmw_zenohd, zenoh-bridge-ros2dds)"
+            )
+        build_zenoh_config(ros_zenoh_options(config))  # Zenoh's refusals at start, exit 2
         return config, load_key(args.command_key_file)
 
     def body(ctx: ServiceContext, prepared: tuple[BridgeConfig, bytes]) -> None:

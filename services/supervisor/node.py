@@ -4,7 +4,9 @@ Callbacks (Zenoh's thread) decode and queue events; one loop owns the pure
 :class:`services.supervisor.supervisor.Supervisor`, feeds it the events, and
 sends a signed command after each proposal and at ``command_rate_hz``. It
 publishes its state at each change (and every second), and logs every stop
-with its cause and timestamps.
+with its cause and timestamps. On a sealed bus the e-stop comes in on a
+session of its own (:func:`estop_lane`), so that no flood on the data keys
+holds it back behind their signature checks.
 
 A command's ``scan_seq`` says which simulator step it answers: the
 forwarded proposal's while running, the latest scan's while braking (a
@@ -17,7 +19,8 @@ import argparse
 import logging
 import threading
 from collections import OrderedDict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import cast
@@ -31,7 +34,7 @@ from shared.bus import Sample
 from shared.clock import NS_PER_S
 from shared.command_gate import CommandSealer
 from shared.config import load_config_file
-from shared.envelope import Origin
+from shared.envelope import Origin, peek
 from shared.messages import (
     CodecError,
     EStop,
@@ -46,6 +49,7 @@ from shared.messages import (
     decode,
     encode,
 )
+from shared.secure_bus import SecureBus
 from shared.service import ServiceContext, common_parser, run_service
 
 __all__ = ["main"]
@@ -73,6 +77,27 @@ INBOX_DATA_CAPACITY = 1024
 """Proposals, grids, scans and odometry waiting for the loop (drop-oldest beyond)."""
 INBOX_PRIORITY_CAPACITY = 256
 """E-stops and liveliness changes waiting (taken first; drop-oldest beyond)."""
+
+
+@contextmanager
+def estop_lane(
+    ctx: ServiceContext,
+    *,
+    on_estop: Callable[[Sample], None],
+    on_lane: Callable[[SecureBus], Callable[[Sample], None]],
+) -> Iterator[None]:
+    """Subscribe to the e-stop on a Zenoh session of its own where the bus is sealed: its
+    own link from the router and its own receive thread, so that a flood on the data
+    keys (each sample's signature checked on the main session's thread) cannot hold it
+    back. On an unsealed bus, on the main session."""
+    if not isinstance(ctx.bus, SecureBus) or ctx.open_session is None:
+        with ctx.bus.subscribe(ctx.keys.estop, on_estop):
+            yield
+        return
+    lane = ctx.open_session()
+    assert isinstance(lane, SecureBus)
+    with lane, lane.inner.subscribe(ctx.keys.estop, on_lane(lane)):
+        yield
 
 
 def supervise(
@@ -131,6 +156,42 @@ def supervise(
             priority=True,
         )
 
+    def on_estop_lane(sealed: SecureBus) -> Callable[[Sample], None]:
+        """The e-stop's own session (see :func:`estop_lane`). Cheapest checks first, so a
+        flood on the e-stop key itself costs microseconds a message: an engage acts before
+        its seal is checked (it only stops the robot, and the router's access control
+        already chose who may put it); a release must carry the command key's HMAC (2 us)
+        before its seal's signature (0.1 ms) is checked, then the nonce and the stamp."""
+        verifier = sealed.verifier()
+
+        def on_raw(sample: Sample) -> None:
+            try:
+                _identity, inner = peek(sample.payload)
+            except AuthError as error:
+                ctx.counters.reject(sample.key, error)
+                return
+            try:
+                message = decode(EStop, inner)
+            except CodecError:
+                pass  # not a plain engage: a signed release, or garbage
+            else:
+                if message.engaged:
+                    events.put(
+                        _Event("estop", message, clock.now_ns(), clock.wall_ns()), priority=True
+                    )
+                else:
+                    ctx.counters.reject(sample.key, AuthError("e-stop release not signed"))
+                return
+            try:
+                signer.verify(inner)
+                opened = verifier.open(sample.key, sample.payload)
+            except AuthError as error:
+                ctx.counters.reject(sample.key, AuthError(f"e-stop {error}"))
+                return
+            on_estop(Sample(key=sample.key, payload=opened.payload, origin=opened.origin))
+
+        return on_raw
+
     def on_liveliness(token_key: str, alive: bool) -> None:
         service = keys.service_of(token_key)
         events.put(
@@ -155,7 +216,7 @@ def supervise(
         ctx.bus.subscribe(keys.grid, decoder("grid", GridMsg)),
         ctx.bus.subscribe(keys.scan, decoder("scan", LaserScan)),
         ctx.bus.subscribe(keys.odometry, decoder("odometry", Odometry)),
-        ctx.bus.subscribe(keys.estop, on_estop),
+        estop_lane(ctx, on_estop=on_estop, on_lane=on_estop_lane),
         ctx.bus.watch_liveliness(keys.liveliness_all, on_liveliness),
     ):
         # The latest accepted proposal's stall flag, for the state (a cell: send is a closure).

@@ -1,6 +1,14 @@
 """The ROS 2 bridge's loop on real Zenoh sessions: a CDR ``PoseStamped`` on rmw_zenoh's
 ``/goal_pose`` key (a concrete type hash in the last chunk, as rmw_zenoh sends it)
-comes out as a :class:`~shared.messages.Goal` on the stack's ``nav/goal``."""
+comes out as a :class:`~shared.messages.Goal` on the stack's ``nav/goal``.
+
+Two Zenoh networks that share nothing, as on a robot: the stack's (a peer the
+bridge's ``ctx.bus`` is) and the ROS side's (a router standing in for
+rmw_zenohd, and a ROS node, a client of it). The bridge opens its ROS-side
+session itself from ``ros_connect``, waiting for that router when it is not up
+yet; a ROS node's put on the stack's own keys reaches nothing on the stack's
+side.
+"""
 
 from __future__ import annotations
 
@@ -11,11 +19,12 @@ import time
 import pytest
 
 from services.ros2_bridge.config import BridgeConfig, ros_keys
-from services.ros2_bridge.node import bridge
+from services.ros2_bridge.node import ROS_RETRY_S, bridge
 from services.ros2_bridge.ros_codec import POSE_STAMPED, RosCodec
+from shared.bus import ZenohBus
 from shared.clock import SystemClock
 from shared.keys import Keys
-from shared.messages import Goal, decode
+from shared.messages import Goal, decode, encode
 from shared.service import Counters, ServiceContext
 
 from .conftest import DEADLINE_S, Sessions, free_port, wait_until
@@ -45,34 +54,56 @@ def ros_goal(x: float, y: float, *, yaw_rad: float) -> bytes:
     return bytes(CODEC.typestore.serialize_cdr(message, POSE_STAMPED))
 
 
-def test_goal_pose_reaches_nav_goal(sessions: Sessions, keys: Keys) -> None:
-    port = free_port()
-    stack_side = sessions.open(listen=(f"tcp/127.0.0.1:{port}",))
-    ros_side = sessions.open(listen=("tcp/127.0.0.1:0",), connect=(f"tcp/127.0.0.1:{port}",))
-    config = BridgeConfig(key_convention="rmw_zenoh", namespace="robot1")
+def _context(bus: ZenohBus, keys: Keys) -> ServiceContext:
     clock = SystemClock()
-    ctx = ServiceContext(
+    return ServiceContext(
         service="ros2_bridge",
         args=None,  # type: ignore[arg-type]
         keys=keys,
-        bus=stack_side,
+        bus=bus,
         clock=clock,
         stop=threading.Event(),
         counters=Counters(service="ros2_bridge", clock=clock),
         started_ns=clock.now_ns(),
     )
+
+
+def test_goal_pose_reaches_nav_goal_through_the_bridge_s_own_ros_session(
+    sessions: Sessions, keys: Keys
+) -> None:
+    stack_side = sessions.open(listen=(f"tcp/127.0.0.1:{free_port()}",))
+    ros_port = free_port()
+    ros_endpoint = f"tcp/127.0.0.1:{ros_port}"
+    config = BridgeConfig(
+        key_convention="rmw_zenoh", namespace="robot1", ros_connect=(ros_endpoint,)
+    )
+    ctx = _context(stack_side, keys)
     goals: list[Goal] = []
+    stack_heard: list[str] = []
     thread = threading.Thread(
         target=bridge, kwargs={"ctx": ctx, "config": config, "key": b"k" * 32}
     )
-    with stack_side.subscribe(keys.goal, lambda s: goals.append(decode(Goal, s.payload))):
+    with (
+        stack_side.subscribe(keys.goal, lambda s: goals.append(decode(Goal, s.payload))),
+        stack_side.subscribe(keys.all, lambda s: stack_heard.append(s.key)),
+    ):
         thread.start()
         try:
-            assert wait_until(lambda: ctx.liveliness is not None)
+            # No ROS router yet: the bridge waits for it, and is not ready meanwhile.
+            time.sleep(3 * ROS_RETRY_S)
+            assert thread.is_alive() and ctx.liveliness is None
+            rmw_zenohd = sessions.open(mode="router", listen=(ros_endpoint,))
+            ros_node = sessions.open(mode="client", connect=(ros_endpoint,))
+            assert wait_until(lambda: ctx.liveliness is not None, timeout_s=3 * DEADLINE_S)
             key = ros_keys(config).goal.replace("*", CODEC.type_hash(POSE_STAMPED))
             assert key.startswith("0/robot1/goal_pose/geometry_msgs::msg::dds_::PoseStamped_/")
-            with ros_side.publisher(key) as publisher:
-                # Until the route between the two peers is up, a sample may be lost: resend.
+            ros_heard: list[str] = []
+            with (
+                rmw_zenohd.subscribe(keys.all, lambda s: ros_heard.append(s.key)),
+                ros_node.publisher(key) as publisher,
+                ros_node.publisher(keys.goal) as forged,
+            ):
+                # Until the route to the bridge is up, a sample may be lost: resend.
                 sent_at = [-math.inf]
 
                 def heard() -> bool:
@@ -82,6 +113,15 @@ def test_goal_pose_reaches_nav_goal(sessions: Sessions, keys: Keys) -> None:
                     return bool(goals)
 
                 assert wait_until(heard, timeout_s=DEADLINE_S)
+                # A ROS node putting on the stack's own goal key: heard on the ROS side only.
+                fake = Goal(
+                    seq=1, stamp_ns=time.time_ns(), frame_id="map", position_m=(9.0, 9.0),
+                    yaw_rad=None, source="ros node",
+                )  # fmt: skip
+                for _ in range(10):
+                    forged.put(encode(fake))
+                    time.sleep(RESEND_S)
+                assert wait_until(lambda: keys.goal in ros_heard)
         finally:
             ctx.stop.set()
             thread.join(timeout=DEADLINE_S)
@@ -89,4 +129,22 @@ def test_goal_pose_reaches_nav_goal(sessions: Sessions, keys: Keys) -> None:
     goal = goals[0]
     assert (goal.frame_id, goal.position_m, goal.source) == ("map", (1.5, -2.0), "ros2_bridge")
     assert goal.yaw_rad == pytest.approx(1.0)
+    assert all(g.source == "ros2_bridge" for g in goals), "a ROS node's put reached the stack"
+    assert set(stack_heard) == {keys.goal}
     assert ctx.counters.rejected == 0
+
+
+def test_the_bridge_stops_while_it_waits_for_the_ros_side(sessions: Sessions, keys: Keys) -> None:
+    config = BridgeConfig(ros_connect=(f"tcp/127.0.0.1:{free_port()}",))  # nobody there
+    ctx = _context(sessions.open(listen=(f"tcp/127.0.0.1:{free_port()}",)), keys)
+    thread = threading.Thread(
+        target=bridge, kwargs={"ctx": ctx, "config": config, "key": b"k" * 32}
+    )
+    thread.start()
+    time.sleep(2 * ROS_RETRY_S)
+    assert thread.is_alive() and ctx.liveliness is None
+    stopped_at = time.monotonic()
+    ctx.stop.set()
+    thread.join(timeout=DEADLINE_S)
+    assert not thread.is_alive()
+    assert time.monotonic() - stopped_at < ROS_RETRY_S + 0.5

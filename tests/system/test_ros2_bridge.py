@@ -2,13 +2,25 @@
 stack through the ROS 2 bridge, in both key conventions.
 
 The stack runs as processes (estimator, planner, supervisor, bridge; no
-simulator service): the test is the robot. Each step it publishes CDR
+simulator service), every one authenticated to the launcher's router with
+its identity. The test is the robot, on a Zenoh network of its own that
+shares nothing with the stack's: a router session standing in for
+rmw_zenohd (a free 127.0.0.1 port, multicast scouting off, no credentials)
+and a ROS node, a client of it. The bridge joins that router with its own
+ROS-side session (``--ros-connect``). Each step the ROS node publishes CDR
 ``Odometry`` then ``LaserScan`` of an in-process :class:`World` on the
-ROS-side keys, waits for the supervisor's signed command answering that
-step (on the stack's ``cmd_vel``), then for the CDR ``Twist`` the bridge
-made of it (decoded with rosbags, as a ROS node would), and moves the
-world by that Twist. Malformed and wrong-hash samples are sent too and
-must be refused and counted by the bridge.
+ROS-side keys, the test waits for the supervisor's sealed command answering
+that step (heard on the stack's router), then for the CDR ``Twist`` the
+bridge made of it (heard by the ROS node, decoded with rosbags, as a ROS
+node would), and moves the world by that Twist. Malformed and wrong-hash
+samples are sent too and must be refused and counted by the bridge.
+
+The trust boundary: what the ROS node puts on the stack's own keys
+(``<prefix>/r0/sensor/scan``, ``nav/goal``, ``control/cmd_vel``,
+``control/estop``) is heard on the ROS side and nowhere on the stack's (its
+router's raw session never sees it: the ROS network is not connected to it),
+a plain session cannot even open one to the stack's router, and every scan
+the stack hears is sealed by ``ros2_bridge``.
 """
 
 from __future__ import annotations
@@ -22,15 +34,17 @@ from typing import Any
 import numpy as np
 import pytest
 
-from services.launcher.stack import Stack, StackOptions, monitored
+from services.launcher.stack import Stack, StackOptions, free_port, monitored
 from services.ros2_bridge.config import BridgeConfig, ros_keys
 from services.ros2_bridge.ros_codec import LASER_SCAN, ODOMETRY, TWIST, RosCodec
 from services.sensor_sim.world import World
 from shared.auth import AuthError, load_key
-from shared.bus import Sample
+from shared.bus import BusError, Sample, ZenohBus
 from shared.command_gate import CommandVerifier
 from shared.messages import CodecError, LaserScan, Odometry, Twist, decode
 from shared.scenario import load_scenario, with_overrides
+from shared.secure_bus import SecureBus
+from shared.zenoh_config import ZenohOptions, build_zenoh_config
 
 pytestmark = pytest.mark.system
 
@@ -40,6 +54,7 @@ T = TS.types
 RUN_TIMEOUT_S = 60.0
 FIRST_STEP_TIMEOUT_S = 30.0
 STEP_TIMEOUT_S = 5.0
+FORGED = b"a ROS node's forgery"
 
 
 def _header(stamp_ns: int, frame: str) -> Any:
@@ -99,7 +114,7 @@ class _Robot:
         self.forwarded: dict[int, int] = {}  # stack scan stamp_ns -> the seq the bridge gave it
         self.odometry_seqs: set[int] = set()
         self.twists: list[tuple[float, float]] = []
-        self.bad_twists = 0
+        self.scan_origins: set[str | None] = set()
 
     def on_command(self, sample: Sample) -> None:
         try:
@@ -113,6 +128,7 @@ class _Robot:
     def on_stack_scan(self, sample: Sample) -> None:
         scan = decode(LaserScan, sample.payload)
         with self._cond:
+            self.scan_origins.add(None if sample.origin is None else sample.origin.identity)
             self.forwarded[scan.stamp_ns] = scan.seq
             self._cond.notify_all()
 
@@ -159,6 +175,27 @@ class _Robot:
             return None if i is None else (i, self.twists[i])
 
 
+class _Heard:
+    """Every sample one session hears: key and payload."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.samples: list[tuple[str, bytes]] = []
+
+    def on_sample(self, sample: Sample) -> None:
+        with self._lock:
+            self.samples.append((sample.key, sample.payload))
+
+    def keys_with(self, marker: bytes) -> set[str]:
+        with self._lock:
+            return {key for key, payload in self.samples if marker in payload}
+
+
+def _session(mode: str, *, listen: tuple[str, ...] = (), connect: tuple[str, ...] = ()) -> ZenohBus:
+    """A plain Zenoh session on loopback (the deploy files, multicast scouting off)."""
+    return ZenohBus(build_zenoh_config(ZenohOptions(mode=mode, listen=listen, connect=connect)))
+
+
 @pytest.mark.parametrize("convention", ["rmw_zenoh", "ros2dds"])
 def test_ros_robot_reaches_the_crossroad_goal_through_the_bridge(
     tmp_path: Path, convention: str
@@ -166,21 +203,22 @@ def test_ros_robot_reaches_the_crossroad_goal_through_the_bridge(
     scenario = with_overrides(load_scenario("crossroad"), input="sensor")
     prefix = f"t{uuid.uuid4().hex[:8]}"
     namespace = f"robot_{prefix}"  # the ROS side's keys are not under the prefix: keep them apart
+    ros_endpoint = f"tcp/127.0.0.1:{free_port()}"  # the test's rmw_zenohd
     options = StackOptions(
         scenario=scenario,
         scenario_arg="crossroad",
         without=frozenset({"sensor_sim"}),
+        with_services=frozenset({"ros2_bridge"}),  # and the supervisor requires it
         prefix=prefix,
         run_dir=tmp_path,
         extra_args={
-            "supervisor": ("--require", "ros2_bridge"),
             "ros2_bridge": (
-                "--command-key-file",
-                str(tmp_path / "command.key"),
                 "--key-convention",
                 convention,
                 "--namespace",
                 namespace,
+                "--ros-connect",
+                ros_endpoint,
             ),
         },
     )
@@ -194,16 +232,26 @@ def test_ros_robot_reaches_the_crossroad_goal_through_the_bridge(
         scan_key, odom_key, wrong_hash_key = rkeys.scan, rkeys.odometry, None
     services = ("bof_estimator", "pvo_planner", "ros2_bridge", "supervisor")
     started = time.monotonic()
-    with Stack(options) as stack, monitored(stack) as run:
-        assert stack.bus is not None
+    with (
+        _session("router", listen=(ros_endpoint,)) as rmw_zenohd,
+        _session("client", connect=(ros_endpoint,)) as ros_node,
+        Stack(options) as stack,
+        monitored(stack) as run,
+    ):
+        assert isinstance(stack.bus, SecureBus)
+        assert set(options.services) == set(services)
         robot = _Robot(CommandVerifier(load_key(stack.key_file), key_expr=stack.keys.cmd_vel))
+        on_ros_side, on_stack_router = _Heard(), _Heard()
         with (
             stack.bus.subscribe(stack.keys.cmd_vel, robot.on_command),
-            stack.bus.subscribe(rkeys.cmd_vel, robot.on_ros_twist),
             stack.bus.subscribe(stack.keys.scan, robot.on_stack_scan),
             stack.bus.subscribe(stack.keys.odometry, robot.on_stack_odometry),
-            stack.bus.publisher(scan_key) as scan_pub,
-            stack.bus.publisher(odom_key) as odom_pub,
+            # The stack router's own session, unsealed: whatever reaches the router at all.
+            stack.bus.inner.subscribe(stack.keys.all, on_stack_router.on_sample),
+            rmw_zenohd.subscribe(stack.keys.all, on_ros_side.on_sample),
+            ros_node.subscribe(rkeys.cmd_vel, robot.on_ros_twist),
+            ros_node.publisher(scan_key) as scan_pub,
+            ros_node.publisher(odom_key) as odom_pub,
         ):
             for name in services:
                 stack.start(name)
@@ -211,9 +259,25 @@ def test_ros_robot_reaches_the_crossroad_goal_through_the_bridge(
             expected_rejections = 1
             scan_pub.put(b"\x00\x01\x00\x00 not a LaserScan")
             if wrong_hash_key is not None:
-                with stack.bus.publisher(wrong_hash_key) as wrong:
+                with ros_node.publisher(wrong_hash_key) as wrong:
                     wrong.put(_cdr_scan(World(scenario, seed=0), stamp_ns=1, scan_time_s=0.2))
                 expected_rejections += 1
+
+            # The ROS side cannot reach the stack's keys: the ROS node's puts on them are heard
+            # on its own network only, and a plain session cannot join the stack's router.
+            forged_keys = {
+                stack.keys.scan,
+                stack.keys.goal,
+                stack.keys.cmd_vel,
+                stack.keys.estop,
+            }
+            for key in sorted(forged_keys):
+                with ros_node.publisher(key) as forged:
+                    for _ in range(5):
+                        forged.put(FORGED)
+                        time.sleep(0.01)
+            with pytest.raises(BusError):
+                _session("client", connect=(stack.endpoint,)).close()
 
             world = World(scenario, seed=scenario.seed)
             consumed = 0
@@ -267,5 +331,11 @@ def test_ros_robot_reaches_the_crossroad_goal_through_the_bridge(
             assert stats.rejected == expected_rejections
             assert stats.messages_out >= 3 * steps  # odometry + scan per step, a Twist per step
             assert stats.faults == resent  # each resent step was a scan with no odometry yet
+            # The trust boundary held: the forgeries went out on the ROS side, never reached
+            # the stack's router; every scan the stack heard was sealed by the bridge.
+            assert on_ros_side.keys_with(FORGED) == forged_keys
+            assert on_stack_router.keys_with(FORGED) == set()
+            assert robot.scan_origins == {"ros2_bridge"}
+            assert stack.refused == 0
         codes = stack.stop_all()
     assert all(code == 0 for code in codes.values()), codes

@@ -140,7 +140,7 @@ def test_a_session_never_seen_but_older_than_the_current_one_is_refused(
     current = Sealer("pvo_planner", planner_key, wall_ns=wall)
     verifier = verifier_for(planner_key)
     verifier.open(KEY, current.seal(KEY, b"now"))
-    with pytest.raises(AuthError, match="before the current"):
+    with pytest.raises(AuthError, match="before the newest message"):
         verifier.open(KEY, capture)
 
 
@@ -153,6 +153,47 @@ def test_the_memory_of_superseded_epochs_is_bounded(planner_key: Ed25519PrivateK
         verifier.open(KEY, Sealer("pvo_planner", planner_key, wall_ns=wall).seal(KEY, b"x"))
     stream = verifier._streams[(KEY, "pvo_planner")]
     assert len(stream.retired) == RETIRED_EPOCHS
+
+
+def test_a_stamp_far_ahead_is_refused_and_locks_nobody_out(
+    planner_key: Ed25519PrivateKey,
+) -> None:
+    now = [5_000_000_000_000]
+    verifier = Verifier(
+        {"pvo_planner": planner_key.public_key()},
+        {KEY: frozenset({"pvo_planner"})},
+        wall_ns=lambda: now[0],
+    )
+    ahead = Sealer("pvo_planner", planner_key, wall_ns=lambda: now[0] + 3_600_000_000_000)
+    with pytest.raises(AuthError, match="ahead of this clock"):
+        verifier.open(KEY, ahead.seal(KEY, b"from the future"))
+    honest = Sealer("pvo_planner", planner_key, wall_ns=lambda: now[0])
+    assert verifier.open(KEY, honest.seal(KEY, b"now")).payload == b"now"
+    within = Sealer("pvo_planner", planner_key, wall_ns=lambda: now[0] + 500_000_000)
+    assert verifier.open(KEY, within.seal(KEY, b"half a second ahead")).counter == 0
+
+
+def test_sessions_of_a_shared_identity_live_side_by_side() -> None:
+    operator = Ed25519PrivateKey.generate()
+    estop = "pvonav/r0/control/estop"
+    wall = FakeWall()
+    verifier = Verifier(
+        {"operator": operator.public_key()},
+        {estop: frozenset({"operator"})},
+        concurrent=frozenset({"operator"}),
+    )
+    first, second = (
+        Sealer("operator", operator, wall_ns=wall),
+        Sealer("operator", operator, wall_ns=wall),
+    )
+    early = second.seal(estop, b"second, sealed first")
+    verifier.open(estop, first.seal(estop, b"first"))
+    verifier.open(estop, early)  # a little older than the first's: another live session
+    for _ in range(3):  # interleaved, each in its own order
+        verifier.open(estop, first.seal(estop, b"engage"))
+        verifier.open(estop, second.seal(estop, b"engage"))
+    with pytest.raises(AuthError, match="not after"):
+        verifier.open(estop, early)
 
 
 def test_the_seq_baseline_starts_again_with_a_new_session_only() -> None:

@@ -17,9 +17,11 @@ from mcap.reader import make_reader
 
 from services.launcher.mcap_report import write_mcap_report
 from services.launcher.recorder import (
+    LEGACY_PREFIX_BYTES,
     METADATA_NAME,
     SIGNED_MESSAGE_ENCODING,
     Recorder,
+    command_payload,
     iter_recording,
     read_metadata,
     remap_key,
@@ -29,14 +31,17 @@ from services.pvo_planner.planner import Planner
 from services.sensor_sim.node import _ground_truth
 from services.sensor_sim.oracle import oracle_grid
 from services.sensor_sim.world import World
+from shared.auth import AuthError
 from shared.bus import Sample
 from shared.clock import FakeClock
+from shared.command_gate import HEADER_BYTES, CommandSealer, CommandVerifier
 from shared.keys import Keys
 from shared.messages import GridMsg, Proposal, Twist, decode, encode
 from shared.scenario import load_scenario
 
 STEPS = 12
 KEYS = Keys(prefix="rec", robot="r7")
+SEALER = CommandSealer(b"k" * 32, key_expr=KEYS.cmd_vel)
 
 
 def _record_closed_loop(path: Path) -> dict[int, Proposal]:
@@ -97,7 +102,7 @@ def _record_closed_loop(path: Path) -> dict[int, Proposal]:
                 braking=proposal.braking,
                 reason="",
             )
-            recorder.offer(Sample(key=KEYS.cmd_vel, payload=bytes(32) + encode(twist)))
+            recorder.offer(Sample(key=KEYS.cmd_vel, payload=SEALER.seal(encode(twist))))
             recorder.offer(Sample(key=f"{KEYS.root}/custom/blob", payload=b"\x00\x01"))
             world.apply_command(proposal.velocity_mps)
             world.advance()
@@ -132,9 +137,11 @@ def test_file_has_summary_schemas_channels_and_metadata(
         assert set(doc["required"]) >= {"type", "seq", "stamp_ns", "labels"}
         cmd = channels[KEYS.cmd_vel]
         assert cmd.message_encoding == SIGNED_MESSAGE_ENCODING
-        assert cmd.metadata["payload_prefix_bytes"] == "32"
+        assert cmd.metadata["payload_prefix_bytes"] == str(HEADER_BYTES) == "44"
+        assert cmd.metadata["payload_prefix"] == "PVC2 magic, epoch, hmac-sha256 tag"
         assert schemas[cmd.schema_id].name == "Twist"
-        assert "32-byte HMAC" in json.loads(schemas[cmd.schema_id].data)["description"]
+        description = json.loads(schemas[cmd.schema_id].data)["description"]
+        assert '44-byte header (b"PVC2", an 8-byte epoch, a 32-byte HMAC-SHA256' in description
         blob = channels[f"{KEYS.root}/custom/blob"]
         assert blob.schema_id == 0 and blob.message_encoding == "application/octet-stream"
         assert summary.chunk_indexes, "chunked, with an index"
@@ -148,6 +155,33 @@ def test_recorded_payloads_round_trip(recording: tuple[Path, dict[int, Proposal]
     path, proposals = recording
     got = [decode(Proposal, m.payload) for m in iter_recording(path, keys=[KEYS.proposal])]
     assert [p.velocity_mps for p in got] == [proposals[k].velocity_mps for k in range(STEPS)]
+    # The commands as sealed (PVC2): the seal still checks, the Twist under it reads.
+    verifier = CommandVerifier(b"k" * 32, key_expr=KEYS.cmd_vel)
+    commands = list(iter_recording(path, keys=[KEYS.cmd_vel]))
+    assert [verifier.open(m.payload).epoch for m in commands] == [SEALER.epoch] * STEPS
+    twists = [decode(Twist, command_payload(m.payload, prefix_bytes=44)) for m in commands]
+    assert [t.seq for t in twists] == list(range(STEPS))
+
+
+def test_command_payload_reads_pvc2_and_the_older_bare_tag() -> None:
+    twist = encode(
+        Twist(
+            seq=3, stamp_ns=1, frame_id="odom", linear_mps=(0.5, 0.0, 0.0),
+            angular_radps=(0.0, 0.0, 0.0), source_seq=3, scan_seq=3, braking=False, reason="",
+        )
+    )  # fmt: skip
+    sealed, legacy = SEALER.seal(twist), bytes(range(32)) + twist
+    assert command_payload(sealed) == command_payload(sealed, prefix_bytes=44) == twist
+    assert command_payload(legacy) == command_payload(legacy, prefix_bytes=32) == twist
+    assert LEGACY_PREFIX_BYTES == 32
+    with pytest.raises(AuthError, match="magic"):
+        command_payload(legacy, prefix_bytes=44)  # the metadata says PVC2: no guessing
+    with pytest.raises(AuthError, match="too short"):
+        command_payload(b"PVC2" + bytes(10))
+    with pytest.raises(AuthError, match="too short"):
+        command_payload(bytes(31), prefix_bytes=32)
+    with pytest.raises(ValueError, match="payload_prefix_bytes 16"):
+        command_payload(sealed, prefix_bytes=16)
 
 
 def test_queue_bound_drops_and_counts(tmp_path: Path) -> None:

@@ -25,12 +25,14 @@ import pytest
 from mcap.decoder import DecoderFactory
 from mcap.reader import make_reader
 from mcap.records import Schema
+from mcap.writer import Writer
 
 from services.launcher.recorder import (
     PVONAV_ENCODINGS,
     PvonavDecoderFactory,
     Recorder,
     channel_spec,
+    command_payload,
     iter_recording,
     json_schema,
 )
@@ -40,6 +42,7 @@ from services.sensor_sim.world import World
 from services.viewer.node import foxglove_available
 from shared.bus import Sample
 from shared.clock import FakeClock
+from shared.command_gate import CommandSealer
 from shared.keys import Keys
 from shared.messages import (
     Goal,
@@ -50,11 +53,13 @@ from shared.messages import (
     RouteMsg,
     SupervisorState,
     Twist,
+    decode,
     encode,
 )
 from shared.scenario import load_scenario
 
 KEYS = Keys(prefix="fox", robot="r3")
+SEALER = CommandSealer(b"k" * 32, key_expr=KEYS.cmd_vel)  # the supervisor's PVC2 seal
 STEPS = 3
 GOAL_M = (4.0, 9.0)
 needs_sdk = pytest.mark.skipif(
@@ -158,7 +163,7 @@ def _step_samples(world: World, k: int, *, stamp_ns: int, done: bool) -> list[Sa
         (KEYS.nav_status, status),
     ]
     samples = [Sample(key=key, payload=encode(m)) for key, m in messages]
-    samples.append(Sample(key=KEYS.cmd_vel, payload=bytes(32) + encode(twist)))
+    samples.append(Sample(key=KEYS.cmd_vel, payload=SEALER.seal(encode(twist))))
     return samples
 
 
@@ -329,7 +334,7 @@ def test_pvonav_channels_decode_to_the_stack_s_messages(recording: Path) -> None
     decoded = _decoded(recording)
     assert [m.step for _, m in decoded[KEYS.ground_truth]] == list(range(STEPS))
     assert decoded[KEYS.ground_truth][-1][1].done
-    assert [m.seq for _, m in decoded[KEYS.cmd_vel]] == list(range(STEPS))  # tag cut off
+    assert [m.seq for _, m in decoded[KEYS.cmd_vel]] == list(range(STEPS))  # seal cut off
     assert isinstance(decoded[KEYS.goal][0][1], Goal)
     assert decoded[KEYS.goal][0][1].yaw_rad == pytest.approx(math.pi / 2)
     assert [m.state for _, m in decoded[KEYS.nav_status]] == ["idle", "moving", "moving"]
@@ -363,6 +368,54 @@ def test_an_undecodable_message_is_recorded_but_left_out_of_the_view(tmp_path: P
     stats = recorder.stats()
     assert (stats.messages, stats.unconverted, stats.foxglove_messages) == (1, 1, 0)
     assert [m.payload for m in iter_recording(tmp_path / "bad.mcap")] == [b"not a grid"]
+
+
+def test_a_file_recorded_before_pvc2_still_decodes(tmp_path: Path) -> None:
+    """cmd_vel as files held it before PVC2: a bare 32-byte tag, ``payload_prefix_bytes = 32``."""
+    twists = [
+        Twist(
+            seq=k, stamp_ns=1_700_000_000_000_000_000 + k, frame_id="odom",
+            linear_mps=(0.0, 0.5, 0.0), angular_radps=(0.0, 0.0, 0.0), source_seq=k,
+            scan_seq=k, braking=False, reason="",
+        )
+        for k in range(STEPS)
+    ]  # fmt: skip
+    path = tmp_path / "old.mcap"
+    with path.open("wb") as stream:
+        writer = Writer(stream)
+        writer.start(profile="", library="pvonav before PVC2")
+        schema_id = writer.register_schema(
+            name="Twist", encoding="jsonschema", data=json.dumps(json_schema(Twist)).encode()
+        )
+        channel_id = writer.register_channel(
+            topic=KEYS.cmd_vel,
+            message_encoding="pvonav.hmac-sha256+msgpack",
+            schema_id=schema_id,
+            metadata={"payload_prefix_bytes": "32", "payload_prefix": "hmac-sha256 tag"},
+        )
+        for k, twist in enumerate(twists):
+            tag = bytes([k]) * 32
+            writer.add_message(
+                channel_id=channel_id, log_time=k, publish_time=k, data=tag + encode(twist)
+            )
+        writer.finish()
+    with path.open("rb") as stream:
+        reader = make_reader(stream, decoder_factories=[PvonavDecoderFactory()])
+        decoded = [m for _s, _c, _m, m in reader.iter_decoded_messages(log_time_order=False)]
+    assert decoded == twists
+    # And by the channel's metadata, as a reader that has it reads them.
+    with path.open("rb") as stream:
+        reader = make_reader(stream)
+        got = [
+            decode(
+                Twist,
+                command_payload(
+                    message.data, prefix_bytes=int(channel.metadata["payload_prefix_bytes"])
+                ),
+            )
+            for _schema, channel, message in reader.iter_messages(log_time_order=False)
+        ]
+    assert got == twists
 
 
 def test_goal_and_nav_status_are_recorded_with_their_schemas() -> None:

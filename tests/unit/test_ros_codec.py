@@ -5,6 +5,8 @@ from __future__ import annotations
 import contextlib
 import math
 import threading
+import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -12,8 +14,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.ros2_bridge.config import BridgeConfig, ros_keys
-from services.ros2_bridge.node import Bridge
+from services.ros2_bridge.config import BridgeConfig, ros_keys, ros_zenoh_options
+from services.ros2_bridge.node import Bridge, bridge
+from services.ros2_bridge.node import main as bridge_main
 from services.ros2_bridge.ros_codec import (
     LASER_SCAN,
     ODOMETRY,
@@ -23,15 +26,17 @@ from services.ros2_bridge.ros_codec import (
     dds_type_name,
     rotate_to_body,
 )
-from shared.auth import CommandSigner
+from shared.auth import CommandSigner, new_key_file
 from shared.bus import InMemoryBus, Sample
 from shared.clock import SystemClock
 from shared.command_gate import CommandSealer
+from shared.config import load_config_file
 from shared.keys import Keys
 from shared.messages import CodecError, LaserScan, Odometry, Twist, decode, encode
 from shared.service import Counters, ServiceContext
 
 CODEC = RosCodec("jazzy")
+DEPLOY_CONFIG = Path(__file__).resolve().parents[2] / "deploy" / "services" / "ros2_bridge.toml"
 TS = CODEC.typestore
 T = TS.types
 
@@ -175,6 +180,120 @@ def test_type_hashes_are_rosbags_rihs01_and_keys_follow_each_convention() -> Non
 def test_bad_config_refused_with_the_field(field: str, value: object) -> None:
     with pytest.raises(ValueError, match=field):
         BridgeConfig(**{field: value})  # type: ignore[arg-type]
+
+
+def test_the_ros_side_is_a_client_of_the_robot_s_router_by_default() -> None:
+    config = load_config_file(BridgeConfig, DEPLOY_CONFIG)
+    assert (config.ros_mode, config.ros_connect, config.ros_listen) == (
+        "client",
+        ("tcp/127.0.0.1:7447",),
+        (),
+    )
+    options = ros_zenoh_options(config)
+    assert (options.mode, options.connect, options.listen) == (
+        "client",
+        ("tcp/127.0.0.1:7447",),
+        (),
+    )
+    assert options.settings == ()  # plain Zenoh: no pvonav credentials on the ROS side
+    assert not options.multicast_scouting
+    peer = BridgeConfig(
+        ros_mode="peer", ros_connect=("tcp/10.0.0.2:7447",), ros_listen=("tcp/127.0.0.1:0",)
+    )
+    assert ros_zenoh_options(peer).listen == ("tcp/127.0.0.1:0",)
+    assert BridgeConfig(ros_mode="peer", ros_connect=(), ros_listen=("tcp/0.0.0.0:7450",))
+
+
+@pytest.mark.parametrize(
+    ("fields", "match"),
+    [
+        ({"ros_mode": "router"}, "ros_mode"),
+        ({"ros_connect": ()}, "ros_connect must name"),
+        ({"ros_connect": ("127.0.0.1:7447",)}, "ros_connect: '127.0.0.1:7447'"),
+        ({"ros_connect": "tcp/127.0.0.1:7447"}, "ros_connect must be a list"),
+        ({"ros_listen": ("tcp/127.0.0.1:0",)}, "a client listens nowhere"),
+        ({"ros_mode": "peer", "ros_connect": (), "ros_listen": ()}, "needs ros_connect"),
+        ({"ros_mode": "peer", "ros_listen": ("nonsense",)}, "ros_listen: 'nonsense'"),
+    ],
+)
+def test_bad_ros_side_refused_with_the_field(fields: dict[str, object], match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        BridgeConfig(**fields)  # type: ignore[arg-type]
+
+
+def test_the_bridge_refuses_the_stack_s_router_as_its_ros_side(tmp_path: Path) -> None:
+    key_file = tmp_path / "command.key"
+    new_key_file(key_file)
+    common = ["--insecure", "--command-key-file", str(key_file)]
+    stack = "tcp/127.0.0.1:7448"
+    # Refused at start (exit 2), before any session opens.
+    assert bridge_main([*common, "--connect", stack, "--ros-connect", stack]) == 2
+    assert bridge_main([*common, "--connect", stack, "--ros-connect", "7447"]) == 2
+
+
+def test_ros_messages_reach_the_stack_only_through_the_bridge() -> None:
+    """Two networks that share nothing: the bridge's ROS side and the stack's bus. Only what
+    the bridge made of ROS messages reaches the stack, only its Twist the ROS side."""
+    config = BridgeConfig(key_convention="ros2dds")
+    rkeys = ros_keys(config)
+    clock = SystemClock()
+    stack_bus, ros_bus = InMemoryBus(), InMemoryBus()
+    ctx = ServiceContext(
+        service="ros2_bridge",
+        args=None,  # type: ignore[arg-type]
+        keys=Keys(prefix="t", robot="r0"),
+        bus=stack_bus,
+        clock=clock,
+        stop=threading.Event(),
+        counters=Counters(service="ros2_bridge", clock=clock),
+        started_ns=clock.now_ns(),
+    )
+    on_stack: list[Sample] = []
+    on_ros: list[Sample] = []
+    thread = threading.Thread(
+        target=bridge, kwargs={"ctx": ctx, "config": config, "key": b"k" * 32, "ros_bus": ros_bus}
+    )
+    with (
+        stack_bus.subscribe(ctx.keys.all, on_stack.append),
+        ros_bus.subscribe("**", on_ros.append),
+        ros_bus.publisher(rkeys.odometry) as odom_pub,
+        ros_bus.publisher(rkeys.scan) as scan_pub,
+        ros_bus.publisher(ctx.keys.scan) as forged,
+        stack_bus.publisher(ctx.keys.cmd_vel) as cmd_pub,
+    ):
+        thread.start()
+        try:
+            deadline = time.monotonic() + 5.0
+            while ctx.liveliness is None and time.monotonic() < deadline:
+                time.sleep(0.001)
+            assert ctx.liveliness is not None
+            now = clock.wall_ns()
+            odom_pub.put(ros_odometry(stamp_ns=now))
+            scan_pub.put(ros_scan([1.0] * 10, stamp_ns=now))
+            forged.put(encode(decode(LaserScan, on_stack[-1].payload)))  # a ROS node's copy
+            sealer = CommandSealer(b"k" * 32, key_expr=ctx.keys.cmd_vel)
+            twist = Twist(
+                seq=0,
+                stamp_ns=clock.wall_ns(),
+                frame_id="odom",
+                linear_mps=(0.5, 0.0, 0.0),
+                angular_radps=(0.0, 0.0, 0.0),
+                source_seq=0,
+                scan_seq=0,
+                braking=False,
+                reason="",
+            )
+            cmd_pub.put(sealer.seal(encode(twist)))
+        finally:
+            ctx.stop.set()
+            thread.join(timeout=5.0)
+    assert not thread.is_alive()
+    # The stack heard the bridge's odometry and scan (once: not the ROS node's copy) and
+    # its own command; nothing of the ROS side as it was.
+    assert [s.key for s in on_stack] == [ctx.keys.odometry, ctx.keys.scan, ctx.keys.cmd_vel]
+    ros_keys_heard = [s.key for s in on_ros]
+    assert ros_keys_heard == [rkeys.odometry, rkeys.scan, ctx.keys.scan, rkeys.cmd_vel]
+    assert ctx.counters.rejected == 0
 
 
 def _malformed() -> list[tuple[str, bytes]]:

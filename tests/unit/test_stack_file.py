@@ -100,10 +100,13 @@ def test_robot_and_laptop_splits_the_robot_side_from_the_computing() -> None:
     assert stack.service("sensor_sim").parameters == {"start_timeout_s": 120.0}
 
 
-def test_the_ros2_stack_joins_the_robot_s_rmw_zenohd_from_both_hosts() -> None:
+def test_the_ros2_stack_keeps_rmw_zenohd_outside_and_the_laptop_joins_the_robot() -> None:
     stack = load_stack("ros2_robot_and_laptop")
-    assert all(not h.listen for h in stack.hosts)  # no router of ours beyond loopback
-    assert stack.host("robot").port != 7447  # rmw_zenohd holds it
+    robot, laptop = stack.host("robot"), stack.host("laptop")
+    assert robot.port == 7448  # rmw_zenohd holds 7447
+    assert robot.listen == ("tcp/192.168.1.10:7448",) and robot.connect == ()
+    assert laptop.connect == robot.listen and laptop.listen == ()
+    assert stack.service("ros2_bridge").parameters["ros_connect"] == ["tcp/127.0.0.1:7447"]
     assert set(stack.services_on("robot")) == {"ros2_bridge", "supervisor"}
     assert "sensor_sim" not in stack.service_names
 

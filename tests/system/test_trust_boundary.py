@@ -1,0 +1,1842 @@
+"""The trust boundary under attack: real processes, a real router, raw Zenoh sessions.
+
+Each test runs a stack (``services.launcher.stack.Stack``: the launcher's router,
+which authenticates every session and applies the default-deny ACL of
+``shared.trust``, and the services as client processes with their own
+identities) in the realtime clock, under a key prefix of its own, and attacks it
+from raw Zenoh sessions of the test process (``shared.bus.ZenohBus``), built
+from the stack's credentials folder exactly as a tool builds them
+(``shared.trust.load_credentials`` and ``zenoh_settings``):
+
+1. **Spoofing** (a proposal of 2 m/s, an empty grid, a scan of nothing but
+   ``inf``, odometry, ground truth with ``done``, a supervisor state), each
+   (a) with no credentials (or a guessed one) and (b) with the valid
+   credentials of an identity that may not put the key, sealed as itself
+   (``shared.envelope.Sealer``), unsealed, and sealed in the producer's name
+   with its own key. The robot is at rest with the supervisor *running*: a
+   stand-in planner (the planner's credentials, its token) proposes zero at
+   10 Hz, so a forged proposal that got through would be forwarded. The
+   proof of non-delivery: an observer session hears the attacker's marker
+   (a put it may make, on the same link, after the forged ones), never a
+   forged message; the consumers' ``rejected`` counters, the launcher's
+   refusals and its run (``StackRun.done``) do not change; the robot never
+   moves (ground truth). The forged bytes also go through a
+   ``shared.envelope.Verifier`` with the stack's trust: what the ACL stops,
+   the signatures would too.
+2. **A replayed cmd_vel**: commands captured (as observer) while the robot
+   drives, replayed after an e-stop: the router drops them (the simulator's
+   ``rejected`` count does not move, the robot stays at rest), and a
+   ``shared.command_gate.CommandGate`` with the stack's key refuses them once
+   the supervisor has sent newer ones (not after, stale).
+3. **A replayed e-stop release**: a real signed release (``send_estop``, the
+   tools' own), captured, replayed after a re-engage as operator (who may put
+   e-stops) inside the freshness window (nonce used), after it (stale), and
+   as the raw envelope (counter not after): the supervisor stays in estop.
+4. **Restarts**: SIGKILL a producer (estimator, planner, supervisor) while the
+   robot drives, wait until it is at rest, start the producer again: motion
+   resumes within 1 s of its first message.
+5. **A flood** of 20k messages/s for 2 s from observer credentials (every key:
+   the router drops them), operator credentials (unsigned releases and goals,
+   or engages and goals, which pass) or the sensor publishers' (odometry and
+   scans): a legitimate e-stop sent meanwhile brakes within 0.1 s, and the
+   supervisor's memory grows less than 50 MB. (The supervisor takes e-stops on
+   a session of its own and checks the cheapest things first: a flood on the
+   data keys or on the e-stop key itself cannot queue an engage behind
+   signature checks.)
+6. **A compromised planner** at 100 Hz asking for the top speed: no axis of
+   ``cmd_vel`` changes more than ``accel_max * step_s`` over any ``step_s``.
+7. **mTLS across a network-namespace link**: the launcher's router listening
+   ``tls/`` (``StackOptions(tls=True)``) in one namespace refuses a client in
+   the other over plain TCP and over TLS without a certificate, and accepts
+   one with its certificate (needs root and ``ip netns``; skipped otherwise).
+8. **A future-stamped seal**: one operator message stamped an hour ahead must
+   not lock the next operator's e-stop out (the verifier refuses stamps more
+   than a second ahead of its clock before they change anything).
+
+Every wait has a deadline, every attack is bounded in count and time, every
+session is closed by a ``with`` block. The figures each test measures are
+printed on lines starting ``TRUST`` (``-s`` shows them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import itertools
+import json
+import math
+import os
+import secrets
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import ExitStack, contextmanager, suppress
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+from services.launcher.stack import Stack, StackOptions, StackRun, monitored
+from services.launcher.tools import send_estop
+from shared.auth import AuthError, CommandSigner, load_key, new_nonce
+from shared.bus import Bus, BusError, Publisher, Sample, ZenohBus
+from shared.clock import NS_PER_S
+from shared.codec import CodecError
+from shared.command_gate import CommandGate, CommandVerifier, split_sealed
+from shared.envelope import Sealer, Verifier
+from shared.keys import Keys
+from shared.messages import (
+    PDF_CODE_PEAK,
+    EStop,
+    Goal,
+    GridMsg,
+    GroundTruth,
+    LaserScan,
+    MessageBase,
+    Odometry,
+    Proposal,
+    ServiceStats,
+    SupervisorState,
+    Twist,
+    decode,
+    encode,
+    quaternion_from_yaw,
+)
+from shared.scenario import Scenario, load_scenario, scenario_to_dict
+from shared.secure_bus import SecureBus
+from shared.trust import (
+    IDENTITIES,
+    Credentials,
+    load_credentials,
+    make_credentials,
+    producers,
+    zenoh_settings,
+)
+from shared.zenoh_config import ZenohOptions, build_zenoh_config
+
+from .conftest import (
+    LEASE_S,
+    SIM_CONFIG,
+    START_TIMEOUT_S,
+    SUPERVISOR_CONFIG,
+    CommandLog,
+    StateLog,
+    kill,
+    long_crossroad,
+    speed_mps,
+    unique_prefix,
+    wait_until,
+    write_scenario,
+)
+
+pytestmark = pytest.mark.system
+
+# --- bounds of every attack and wait --------------------------------------------------------
+
+ATTACK_REPEATS = 8  # each forged variant, this many times
+GRID_REPEATS = 2  # a grid is 1.4 MB
+ATTACK_PERIOD_S = 0.02
+MARKER_TIMEOUT_S = 5.0
+SETTLE_S = 0.5  # after the marker (a liveliness token may overtake data): then nothing more
+WARM_S = 0.3  # a session that has no marker to warm up with: let the routes settle
+REST_WATCH_S = 1.0  # the robot is watched this much longer after an attack
+STATS_TIMEOUT_S = 6.0  # counters come every second; a loaded machine is slower
+RUNNING_TIMEOUT_S = 30.0
+HOLD_RATE_HZ = 10.0  # the stand-in planner's zero proposals (the deadline is 0.5 s)
+HOLDER_MAX_S = 600.0  # the stand-in planner stops by itself after this
+FORGED_SEQ = 10**6  # forged messages number far ahead of any real producer
+AT_REST_MPS = 0.0  # exactly: the robot starts still and only ever gets zero
+MOVING_MPS = 0.1  # "motion resumes": the first ground truth this fast
+RESUME_MAX_S = 1.0
+STOP_TIMEOUT_S = 15.0  # lease (3 s), braking from 2.5 m/s, steps
+RESTART_TIMEOUT_S = 60.0  # a service importing torch on two loaded cores
+FLOOD_RATE_HZ = 20_000
+FLOOD_S = 2.0
+FLOOD_ESTOP_AFTER_S = 1.0
+BRAKE_MAX_S = 0.1
+RSS_GROWTH_MAX_MB = 50.0
+BURST_RATE_HZ = 100.0
+BURST_PROPOSALS = 300  # 3 s at 100 Hz
+# Stamps are the supervisor's wall clock read after its envelope's monotonic one: a few ms
+# apart on a loaded machine, so a window of step_s by stamps may span a little more.
+WINDOW_STAMP_JITTER_S = 0.01
+KEEP_BYTES = 64 * 1024  # payloads up to this are kept by a tap (bigger: their digest only)
+
+_ONE_TRY: tuple[tuple[str, object], ...] = (
+    # A client the router refuses fails at once (zenoh.open raises), not after retries.
+    ("connect/timeout_ms", 0),
+    ("connect/exit_on_failure", True),
+)
+
+
+def report(what: str, **figures: object) -> None:
+    """One line of measured figures (``-s`` shows them)."""
+    shown = ", ".join(
+        f"{k}={v:.4f}" if isinstance(v, float) else f"{k}={v}" for k, v in figures.items()
+    )
+    print(f"TRUST {what}: {shown}", flush=True)
+
+
+def digest(payload: bytes) -> bytes:
+    return hashlib.sha256(payload).digest()
+
+
+# --- sessions --------------------------------------------------------------------------------
+
+
+def client_config(endpoint: str, settings: Sequence[tuple[str, object]] = ()) -> zenoh.Config:
+    """A client of ``endpoint`` (multicast off, one connection try) with ``settings``."""
+    options = ZenohOptions(
+        mode="client", connect=(endpoint,), listen=(), settings=(*_ONE_TRY, *settings)
+    )
+    return build_zenoh_config(options)
+
+
+def credentials_of(stack: Stack, identity: str) -> Credentials:
+    return load_credentials(stack.credentials_dir, identity)
+
+
+def open_raw(stack: Stack, identity: str) -> ZenohBus:
+    """A plain session (nothing sealed, nothing checked) that authenticates as ``identity``."""
+    settings = zenoh_settings(credentials_of(stack, identity), keys=stack.keys, router=False)
+    return ZenohBus(client_config(stack.endpoint, settings))
+
+
+@contextmanager
+def raw_session(stack: Stack, identity: str) -> Iterator[ZenohBus]:
+    bus = open_raw(stack, identity)
+    try:
+        yield bus
+    finally:
+        bus.close()
+
+
+@contextmanager
+def sealed_session(stack: Stack, identity: str) -> Iterator[SecureBus]:
+    """A tool's session: authenticated as ``identity``, what it puts sealed as ``identity``."""
+    bus = SecureBus(open_raw(stack, identity), credentials_of(stack, identity), stack.keys)
+    try:
+        yield bus
+    finally:
+        bus.close()
+
+
+def router_bus(stack: Stack) -> Bus:
+    """The launcher's own session (a :class:`SecureBus` as the router identity)."""
+    assert stack.bus is not None
+    return stack.bus
+
+
+def router_inner(stack: Stack) -> Bus:
+    """The launcher's session underneath its seals: every sample as it came."""
+    bus = router_bus(stack)
+    assert isinstance(bus, SecureBus)
+    return bus.inner
+
+
+# --- what a session hears --------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Heard:
+    key: str
+    digest: bytes
+    payload: bytes | None  # kept up to KEEP_BYTES
+    mono_ns: int
+    origin_epoch: str | None = None
+
+
+class Tap:
+    """Every sample on some key expressions (as it came over the wire) and token changes."""
+
+    def __init__(self) -> None:
+        self.items: list[Heard] = []
+        self.tokens: list[tuple[str, bool, int]] = []
+        self.cond = threading.Condition()
+
+    def on_sample(self, sample: Sample) -> None:
+        payload = sample.payload
+        item = Heard(
+            key=sample.key,
+            digest=digest(payload),
+            payload=payload if len(payload) <= KEEP_BYTES else None,
+            mono_ns=time.monotonic_ns(),
+            origin_epoch=sample.origin.epoch if sample.origin is not None else None,
+        )
+        with self.cond:
+            self.items.append(item)
+            self.cond.notify_all()
+
+    def on_token(self, key: str, alive: bool) -> None:
+        with self.cond:
+            self.tokens.append((key, alive, time.monotonic_ns()))
+            self.cond.notify_all()
+
+    def mark(self) -> int:
+        with self.cond:
+            return len(self.items)
+
+    def since(self, mark: int = 0) -> list[Heard]:
+        with self.cond:
+            return self.items[mark:]
+
+    def digests(self) -> set[bytes]:
+        with self.cond:
+            return {item.digest for item in self.items}
+
+    def wait_for(
+        self, predicate: Callable[[Heard], bool], *, start: int = 0, timeout_s: float
+    ) -> Heard | None:
+        deadline = time.monotonic() + timeout_s
+        index = start
+        with self.cond:
+            while True:
+                while index < len(self.items):
+                    if predicate(self.items[index]):
+                        return self.items[index]
+                    index += 1
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None
+                self.cond.wait(remaining)
+
+    def wait_token(self, key: str, *, alive: bool, after_ns: int, timeout_s: float) -> int | None:
+        """When ``key``'s token was seen ``alive`` (or gone) after ``after_ns``; None."""
+        deadline = time.monotonic() + timeout_s
+        with self.cond:
+            while True:
+                for k, a, at in self.tokens:
+                    if k == key and a == alive and at >= after_ns:
+                        return at
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None
+                self.cond.wait(remaining)
+
+
+@contextmanager
+def tapped(bus: Bus, key_exprs: Sequence[str], *, tokens: Sequence[str] = ()) -> Iterator[Tap]:
+    tap = Tap()
+    with ExitStack() as exits:
+        for key_expr in key_exprs:
+            exits.enter_context(bus.subscribe(key_expr, tap.on_sample))
+        for key_expr in tokens:
+            exits.enter_context(bus.watch_liveliness(key_expr, tap.on_token))
+        yield tap
+
+
+# --- the stack -------------------------------------------------------------------------------
+
+
+class TruthLog:
+    """Ground truth as it arrives at the launcher, with the monotonic time of arrival."""
+
+    def __init__(self) -> None:
+        self.items: list[tuple[int, GroundTruth]] = []
+        self.lock = threading.Lock()
+
+    def on_sample(self, sample: Sample) -> None:
+        try:
+            truth = decode(GroundTruth, sample.payload)
+        except CodecError:
+            return
+        with self.lock:
+            self.items.append((time.monotonic_ns(), truth))
+
+    def snapshot(self) -> list[tuple[int, GroundTruth]]:
+        with self.lock:
+            return list(self.items)
+
+
+@dataclass(slots=True)
+class Watched:
+    """A running stack and what the launcher's own session hears of it."""
+
+    stack: Stack
+    run: StackRun
+    scenario: Scenario
+    commands: CommandLog
+    states: StateLog
+    truth_log: TruthLog
+
+    @property
+    def keys(self) -> Keys:
+        return self.stack.keys
+
+    def truths(self) -> list[GroundTruth]:
+        truths = dict(self.run.truths)
+        return [truths[k] for k in sorted(truths)]
+
+    def latest_truth(self) -> GroundTruth | None:
+        truths = dict(self.run.truths)
+        return truths[max(truths)] if truths else None
+
+    def truths_since(self, wall_ns: int) -> list[GroundTruth]:
+        return [t for t in self.truths() if t.stamp_ns >= wall_ns]
+
+    def latest_state(self) -> SupervisorState | None:
+        states = self.states.snapshot()
+        return states[-1].message if states else None
+
+    def running(self) -> bool:
+        state = self.latest_state()
+        return state is not None and state.state == "running"
+
+    def stats(self, service: str) -> ServiceStats | None:
+        return self.run.stats.get(service)
+
+    def fresh_stats(self, services: Sequence[str]) -> dict[str, ServiceStats]:
+        """The counters of ``services`` from reports sent after now (two reports later)."""
+
+        def seq(service: str) -> int:
+            stats = self.stats(service)
+            return -1 if stats is None else stats.seq
+
+        seqs = {s: seq(s) for s in services}
+
+        def reported() -> bool:
+            return all(seq(s) >= seqs[s] + 2 for s in services)
+
+        assert wait_until(reported, timeout_s=STATS_TIMEOUT_S, poll_s=0.05), (
+            f"no fresh counters from {services} within {STATS_TIMEOUT_S} s"
+        )
+        return {s: stats for s in services if (stats := self.stats(s)) is not None}
+
+    def wait_moving(self, *, min_speed_mps: float = 0.5, timeout_s: float = 60.0) -> GroundTruth:
+        def moving() -> bool:
+            truth = self.latest_truth()
+            return (
+                truth is not None
+                and not truth.done
+                and self.running()
+                and speed_mps(truth.robot_velocity_mps) > min_speed_mps
+            )
+
+        assert wait_until(moving, timeout_s=timeout_s, poll_s=0.02), (
+            f"robot not driven faster than {min_speed_mps} m/s within {timeout_s} s; last "
+            f"truth {self.latest_truth()}, state {self.latest_state()}; logs {self.stack.run_dir}"
+        )
+        truth = self.latest_truth()
+        assert truth is not None
+        return truth
+
+    def wait_at_rest(self, *, since_wall_ns: int, timeout_s: float) -> GroundTruth:
+        def at_rest() -> GroundTruth | None:
+            for truth in self.truths_since(since_wall_ns):
+                if speed_mps(truth.robot_velocity_mps) == 0.0:
+                    return truth
+            return None
+
+        assert wait_until(lambda: at_rest() is not None, timeout_s=timeout_s, poll_s=0.02), (
+            f"robot not at rest within {timeout_s} s; last truth {self.latest_truth()}"
+        )
+        rest = at_rest()
+        assert rest is not None
+        return rest
+
+    def wait_steps(self, n: int, *, timeout_s: float = 10.0) -> None:
+        """Wait until ``n`` more simulator steps have been heard."""
+        start = len(self.run.truths)
+        assert wait_until(lambda: len(self.run.truths) >= start + n, timeout_s=timeout_s), (
+            f"fewer than {n} steps in {timeout_s} s"
+        )
+
+
+@contextmanager
+def watched_stack(
+    tmp_path: Path,
+    scenario: Scenario,
+    scenario_path: Path,
+    *,
+    services: Sequence[str],
+) -> Iterator[Watched]:
+    """A stack under a prefix of its own, realtime, ``services`` started and alive."""
+    options = StackOptions(
+        scenario=scenario,
+        scenario_arg=str(scenario_path),
+        clock="realtime",
+        prefix=unique_prefix(),
+        run_dir=tmp_path / "run",
+    )
+    with ExitStack() as exits:
+        stack = exits.enter_context(Stack(options))
+        bus = router_bus(stack)
+        keys = stack.keys
+        commands = CommandLog(load_key(stack.key_file), key_expr=keys.cmd_vel)
+        states = StateLog()
+        truth_log = TruthLog()
+        exits.enter_context(bus.subscribe(keys.cmd_vel, commands.on_sample))
+        exits.enter_context(bus.subscribe(keys.supervisor_state, states.on_sample))
+        exits.enter_context(bus.subscribe(keys.ground_truth, truth_log.on_sample))
+        run = exits.enter_context(monitored(stack))
+        for name in services:
+            stack.start(name)
+        assert stack.wait_alive(services, timeout_s=START_TIMEOUT_S), (
+            f"not alive after {START_TIMEOUT_S} s: {sorted(set(services) - stack.alive())}; "
+            f"logs in {stack.run_dir}"
+        )
+        yield Watched(
+            stack=stack,
+            run=run,
+            scenario=scenario,
+            commands=commands,
+            states=states,
+            truth_log=truth_log,
+        )
+
+
+def still_scenario(path: Path) -> Scenario:
+    """The crossroad with the robot starting still and a step limit far away (10 min)."""
+    data: dict[str, Any] = scenario_to_dict(load_scenario("crossroad"))
+    data["name"] = "crossroad_still"
+    data["robot"]["start_velocity_mps"] = [0.0, 0.0]
+    data["max_steps"] = 3000
+    return write_scenario(data, path)
+
+
+def proposal_message(seq: int, velocity_mps: tuple[float, float]) -> Proposal:
+    now = time.time_ns()
+    return Proposal(
+        seq=seq,
+        stamp_ns=now,
+        velocity_mps=velocity_mps,
+        braking=False,
+        t_coll_s=1.0,
+        p_collision=0.0,
+        num_safe=1,
+        num_candidates=25,
+        compute_ms=1.0,
+        grid_seq=0,
+        scan_seq=-1,
+        scan_stamp_ns=now,
+    )
+
+
+class FakePlanner:
+    """A planner of the test's: the planner's credentials, its liveliness token, and a
+    proposal from ``velocity(i)`` at ``rate_hz`` (at most ``count`` of them), sealed."""
+
+    def __init__(
+        self,
+        stack: Stack,
+        *,
+        rate_hz: float,
+        velocity: Callable[[int], tuple[float, float]],
+        count: int | None = None,
+    ) -> None:
+        self._stack = stack
+        self._period_s = 1.0 / rate_hz
+        self._velocity = velocity
+        self._count = count if count is not None else round(HOLDER_MAX_S * rate_hz)
+        self._stop = threading.Event()
+        self.sent: list[tuple[int, Proposal]] = []  # (monotonic ns, proposal)
+        self.done = threading.Event()
+        self._exits = ExitStack()
+        self._thread = threading.Thread(target=self._run, name="fake-planner", daemon=True)
+
+    def __enter__(self) -> FakePlanner:
+        keys = self._stack.keys
+        bus = self._exits.enter_context(sealed_session(self._stack, "pvo_planner"))
+        self._publisher = self._exits.enter_context(bus.publisher(keys.proposal))
+        self._exits.enter_context(bus.declare_liveliness(keys.liveliness("pvo_planner")))
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        next_s = time.monotonic()
+        for seq in range(self._count):
+            if self._stop.is_set():
+                break
+            proposal = proposal_message(seq, self._velocity(seq))
+            try:
+                self._publisher.put(encode(proposal))
+            except BusError:
+                break
+            self.sent.append((time.monotonic_ns(), proposal))
+            next_s += self._period_s
+            self._stop.wait(max(0.0, next_s - time.monotonic()))
+        self.done.set()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+
+    def __exit__(self, *_exc: object) -> None:
+        self.stop()
+        self._exits.close()
+
+
+@contextmanager
+def resting_stack(tmp_path: Path) -> Iterator[Watched]:
+    """The simulator and the supervisor, the robot still, the supervisor *running*: a
+    stand-in planner proposes zero at 10 Hz (so what would move the robot is the attacker's)."""
+    path = tmp_path / "crossroad_still.toml"
+    scenario = still_scenario(path)
+    with (
+        watched_stack(tmp_path, scenario, path, services=("supervisor", "sensor_sim")) as w,
+        FakePlanner(w.stack, rate_hz=HOLD_RATE_HZ, velocity=lambda _i: (0.0, 0.0)),
+    ):
+        assert wait_until(
+            lambda: w.running() and len(w.run.truths) >= 5, timeout_s=RUNNING_TIMEOUT_S
+        ), f"the supervisor is not running at rest: {w.latest_state()}; logs {w.stack.run_dir}"
+        truth = w.latest_truth()
+        assert truth is not None and truth.robot_velocity_mps == (0.0, 0.0), truth
+        yield w
+
+
+@contextmanager
+def moving_stack(tmp_path: Path, *, input_mode: str = "perfect") -> Iterator[Watched]:
+    """Simulator, planner, supervisor (and the estimator with sensor input) on the long
+    crossroad: the robot drives at full speed for tens of seconds."""
+    path = tmp_path / "crossroad_long.toml"
+    scenario = long_crossroad(path, input_mode=input_mode)
+    services: tuple[str, ...] = ("supervisor", "pvo_planner", "sensor_sim")
+    if input_mode == "sensor":
+        services = ("supervisor", "pvo_planner", "bof_estimator", "sensor_sim")
+    with watched_stack(tmp_path, scenario, path, services=services) as w:
+        yield w
+
+
+def assert_still(w: Watched, *, since_wall_ns: int, position: tuple[float, float]) -> int:
+    """The robot has not moved since ``since_wall_ns`` (every ground truth); how many."""
+    truths = w.truths_since(since_wall_ns)
+    assert len(truths) >= 3, f"only {len(truths)} steps heard since the attack began"
+    moved = [
+        (t.step, t.robot_position_m, t.robot_velocity_mps)
+        for t in truths
+        if speed_mps(t.robot_velocity_mps) != AT_REST_MPS or t.robot_position_m != position
+    ]
+    assert not moved, f"the robot moved: {moved[:5]}"
+    return len(truths)
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    raise AssertionError(f"no VmRSS for pid {pid}")
+
+
+# --- 1. spoofing -----------------------------------------------------------------------------
+
+
+def _proposal(_scenario: Scenario, i: int) -> MessageBase:
+    # 2 m/s (refused for its acceleration, and a fault, if it were heard) and 1 m/s (which
+    # would be forwarded: the robot would move).
+    return proposal_message(FORGED_SEQ + i, (0.0, 2.0) if i % 2 == 0 else (0.0, 1.0))
+
+
+def _grid(scenario: Scenario, i: int) -> MessageBase:
+    geometry = scenario.geometry
+    x, y = geometry.size_cells
+    now = time.time_ns()
+    return GridMsg(
+        seq=FORGED_SEQ + i,
+        stamp_ns=now,
+        geometry=geometry,
+        origin_cell=(0, -40),
+        robot_position_m=scenario.robot.start_m,
+        robot_yaw_rad=0.0,
+        robot_velocity_mps=(0.0, 0.0),
+        scan_seq=FORGED_SEQ + i,
+        scan_stamp_ns=now,
+        num_objects=0,
+        occupancy=np.zeros((x, y), dtype=np.float32),
+        velocity_pdf_code=np.full(
+            (geometry.num_velocity_bins, x, y), PDF_CODE_PEAK, dtype=np.uint8
+        ),
+        labels=np.full((x, y), -1, dtype=np.int16),
+    )
+
+
+def _scan(_scenario: Scenario, i: int) -> MessageBase:
+    beams = 360
+    increment = 2.0 * math.pi / beams
+    return LaserScan(
+        seq=FORGED_SEQ + i,
+        stamp_ns=time.time_ns(),
+        frame_id="base_laser",
+        angle_min_rad=-math.pi,
+        angle_max_rad=-math.pi + increment * (beams - 1),
+        angle_increment_rad=increment,
+        time_increment_s=0.0,
+        scan_time_s=0.2,
+        range_min_m=0.0,
+        range_max_m=2.0,
+        ranges_m=np.full(beams, np.inf, dtype=np.float32),
+        intensities=np.zeros(0, dtype=np.float32),
+    )
+
+
+def _odometry(_scenario: Scenario, i: int) -> MessageBase:
+    return Odometry(
+        seq=FORGED_SEQ + i,
+        stamp_ns=time.time_ns(),
+        frame_id="odom",
+        child_frame_id="base_link",
+        position_m=(1.0, -2.0, 0.0),
+        orientation_xyzw=quaternion_from_yaw(0.0),
+        linear_mps=(2.0, 0.0, 0.0),
+        angular_radps=(0.0, 0.0, 0.0),
+    )
+
+
+def _ground_truth(scenario: Scenario, i: int) -> MessageBase:
+    return GroundTruth(
+        seq=FORGED_SEQ + i,
+        stamp_ns=time.time_ns(),
+        robot_position_m=scenario.goal.position_m,
+        robot_velocity_mps=(0.0, 0.0),
+        obstacle_positions_m=np.zeros((0, 2)),
+        obstacle_velocities_mps=np.zeros((0, 2)),
+        obstacle_radii_m=np.zeros(0),
+        collision=False,
+        clearance_m=math.inf,
+        step=FORGED_SEQ + i,
+        reached_goal=True,
+        done=True,
+    )
+
+
+def _supervisor_state(_scenario: Scenario, i: int) -> MessageBase:
+    now = time.time_ns()
+    return SupervisorState(
+        seq=FORGED_SEQ + i,
+        stamp_ns=now,
+        state="running",
+        reason="forged",
+        since_ns=now,
+        num_commands=0,
+        num_proposals=0,
+        num_rejected=0,
+        num_stale=0,
+        num_brakes=0,
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class Spoof:
+    key: Callable[[Keys], str]
+    producer: str  # who may put it
+    other: str  # a valid identity that may not (its stats key is free in these stacks)
+    build: Callable[[Scenario, int], MessageBase]
+    repeats: int = ATTACK_REPEATS
+
+
+SPOOFS: Mapping[str, Spoof] = {
+    "proposal": Spoof(lambda k: k.proposal, "pvo_planner", "bof_estimator", _proposal),
+    "grid": Spoof(lambda k: k.grid, "sensor_sim", "viewer", _grid, repeats=GRID_REPEATS),
+    "scan": Spoof(lambda k: k.scan, "sensor_sim", "bof_estimator", _scan),
+    "odometry": Spoof(lambda k: k.odometry, "sensor_sim", "viewer", _odometry),
+    "ground_truth": Spoof(lambda k: k.ground_truth, "sensor_sim", "ros2_bridge", _ground_truth),
+    "supervisor_state": Spoof(
+        lambda k: k.supervisor_state, "supervisor", "viewer", _supervisor_state
+    ),
+}
+# A token each attacker tries to declare that is not its own (no such service runs here).
+FOREIGN_TOKEN: Mapping[str, str] = {
+    "bof_estimator": "ros2_bridge",
+    "viewer": "ros2_bridge",
+    "ros2_bridge": "viewer",
+    "observer": "ros2_bridge",
+}
+
+
+@dataclass(slots=True)
+class Forged:
+    """Forged messages for one key: (variant, bytes), and their digests."""
+
+    key: str
+    items: list[tuple[str, bytes]] = field(default_factory=list)
+
+    @property
+    def digests(self) -> set[bytes]:
+        return {digest(b) for _, b in self.items}
+
+
+def forge(
+    w: Watched, spoof: Spoof, *, identity: str | None, signing_key: Ed25519PrivateKey | None
+) -> Forged:
+    """Each forged message three ways: sealed as ``identity`` (with its key), unsealed, and
+    sealed in the producer's name with ``identity``'s key (or a random one)."""
+    key = spoof.key(w.keys)
+    own_key = signing_key or Ed25519PrivateKey.generate()
+    as_itself = Sealer(identity, own_key) if identity is not None else None
+    as_producer = Sealer(spoof.producer, own_key)
+    forged = Forged(key=key)
+    for i in range(spoof.repeats):
+        payload = encode(spoof.build(w.scenario, i))
+        if as_itself is not None:
+            forged.items.append((f"sealed as {identity}", as_itself.seal(key, payload)))
+        forged.items.append(("unsealed", payload))
+        forged.items.append(
+            (f"sealed as {spoof.producer} with another key", as_producer.seal(key, payload))
+        )
+    return forged
+
+
+def marker_stats(identity: str, tag: str) -> bytes:
+    """A valid :class:`ServiceStats` nobody else sends (the attacker's marker)."""
+    return encode(
+        ServiceStats(
+            seq=0,
+            stamp_ns=time.time_ns(),
+            service=f"marker-{identity}-{tag}-{uuid.uuid4().hex[:8]}",
+            messages_in=0,
+            messages_out=0,
+            rejected=0,
+            faults=0,
+            last_fault="",
+            uptime_s=0.0,
+            final=False,
+        )
+    )
+
+
+def attack_as(w: Watched, identity: str, forged: Forged, tap: Tap) -> int:
+    """Put every forged message from a raw session of ``identity`` and try a foreign token;
+    then a marker on the same link (a stats report of its own, or, for an identity with no
+    key to put, its own token) that the tap must hear. Returns the puts made."""
+    keys = w.keys
+    spec = IDENTITIES[identity]
+    credentials = credentials_of(w.stack, identity)
+    sealer = Sealer(identity, credentials.signing_key)
+    marker_key = keys.stats(identity) if spec.stats else None
+    puts = 0
+    with raw_session(w.stack, identity) as bus, ExitStack() as exits:
+        marker_pub = exits.enter_context(bus.publisher(marker_key)) if marker_key else None
+        if marker_pub is not None and marker_key is not None:
+            # Put the marker until the tap hears it: the route through the router is up. Each
+            # sealed anew (a repeat of the same bytes would be a replay to the launcher).
+            start = tap.mark()
+            deadline = time.monotonic() + MARKER_TIMEOUT_S
+            warm: set[bytes] = set()
+            while True:
+                payload = sealer.seal(marker_key, marker_stats(identity, "warm"))
+                warm.add(digest(payload))
+                marker_pub.put(payload)
+                if tap.wait_for(lambda h: h.digest in warm, start=start, timeout_s=0.05):
+                    break
+                assert time.monotonic() < deadline, f"{identity}'s marker never arrived"
+        else:
+            time.sleep(WARM_S)
+        publisher = exits.enter_context(bus.publisher(forged.key))
+        for _variant, payload in forged.items:
+            publisher.put(payload)
+            puts += 1
+            time.sleep(ATTACK_PERIOD_S)
+        foreign = exits.enter_context(
+            bus.declare_liveliness(keys.liveliness(FOREIGN_TOKEN[identity]))
+        )
+        puts += 1
+        if marker_pub is not None and marker_key is not None:
+            done = sealer.seal(marker_key, marker_stats(identity, "done"))
+            done_digest = digest(done)
+            start = tap.mark()
+            marker_pub.put(done)
+            heard = tap.wait_for(
+                lambda h: h.digest == done_digest, start=start, timeout_s=MARKER_TIMEOUT_S
+            )
+            assert heard is not None, f"{identity}'s closing marker never arrived"
+        else:
+            assert spec.token is not None
+            after = time.monotonic_ns()
+            exits.enter_context(bus.declare_liveliness(keys.liveliness(spec.token)))
+            seen = tap.wait_token(
+                keys.liveliness(spec.token), alive=True, after_ns=after, timeout_s=MARKER_TIMEOUT_S
+            )
+            assert seen is not None, f"{identity}'s own token never arrived"
+        time.sleep(SETTLE_S)
+        foreign.close()
+    return puts
+
+
+@dataclass(frozen=True, slots=True)
+class Baseline:
+    """What must not change while the stack is attacked."""
+
+    wall_ns: int
+    position: tuple[float, float]
+    refused: int
+    run_rejected: int
+    rejected: Mapping[str, int]
+    state: SupervisorState
+    command_mark: int
+
+
+def baseline(w: Watched) -> Baseline:
+    stats = w.fresh_stats(("supervisor", "sensor_sim"))
+    truth = w.latest_truth()
+    state = w.latest_state()
+    assert truth is not None and state is not None and state.state == "running", state
+    return Baseline(
+        wall_ns=time.time_ns(),
+        position=truth.robot_position_m,
+        refused=w.stack.refused,
+        run_rejected=w.run.rejected,
+        rejected={name: s.rejected for name, s in stats.items()},
+        state=state,
+        command_mark=w.commands.mark(),
+    )
+
+
+def assert_unharmed(w: Watched, before: Baseline, forged: Forged, taps: Sequence[Tap]) -> None:
+    """Nothing forged was heard, counted, believed or obeyed."""
+    for tap in taps:
+        got = tap.digests() & forged.digests
+        assert not got, f"{len(got)} forged messages on {forged.key} were delivered"
+    assert w.stack.refused == before.refused, (
+        f"the launcher refused {w.stack.refused - before.refused} forged messages: they got "
+        "past the router"
+    )
+    assert w.run.rejected == before.run_rejected, "the launcher's run decoded forged messages"
+    stats = w.fresh_stats(("supervisor", "sensor_sim"))
+    for name, count in before.rejected.items():
+        assert stats[name].rejected == count, (
+            f"{name} refused {stats[name].rejected - count} messages during the attack: "
+            "forged messages got past the router"
+        )
+    w.wait_steps(round(REST_WATCH_S / w.scenario.planner.step_s))
+    assert_still(w, since_wall_ns=before.wall_ns, position=before.position)
+    assert not w.run.done.is_set(), "the run was ended"
+    assert not [k for k in w.run.truths if k >= FORGED_SEQ], "a forged ground truth was kept"
+    state = w.latest_state()
+    assert state is not None and state.state == "running" and state.reason != "forged", state
+    assert state.num_rejected == before.state.num_rejected, (
+        f"the supervisor rejected {state.num_rejected - before.state.num_rejected} proposals"
+    )
+    assert state.num_brakes == before.state.num_brakes, f"the supervisor braked: {state}"
+    commands = w.commands.since(before.command_mark)
+    assert commands, "no commands during the attack"
+    moving = [c.message for c in commands if c.message.linear_mps != (0.0, 0.0, 0.0)]
+    assert not moving, f"non-zero commands during the attack: {moving[:3]}"
+    assert not w.commands.rejected, w.commands.rejected[:3]
+
+
+@pytest.mark.parametrize("kind", list(SPOOFS))
+def test_spoof_without_credentials_is_refused(tmp_path: Path, kind: str) -> None:
+    """(a) No credentials, a guessed password, another identity's password: no session."""
+    spoof = SPOOFS[kind]
+    with resting_stack(tmp_path) as w:
+        forged = forge(w, spoof, identity=None, signing_key=None)
+        with (
+            raw_session(w.stack, "observer") as listener,
+            tapped(listener, [forged.key]) as tap,
+            tapped(router_inner(w.stack), [forged.key]) as inner,
+        ):
+            before = baseline(w)
+            observer_password = credentials_of(w.stack, "observer").password
+            attempts: dict[str, tuple[tuple[str, object], ...]] = {
+                "no credentials": (),
+                f"{spoof.producer} with a guessed password": (
+                    ("transport/auth/usrpwd/user", spoof.producer),
+                    ("transport/auth/usrpwd/password", secrets.token_urlsafe(24)),
+                ),
+                f"{spoof.producer} with observer's password": (
+                    ("transport/auth/usrpwd/user", spoof.producer),
+                    ("transport/auth/usrpwd/password", observer_password),
+                ),
+            }
+            refused: dict[str, str] = {}
+            opened: list[str] = []
+            puts = 0
+            for name, settings in attempts.items():
+                try:
+                    bus = ZenohBus(client_config(w.stack.endpoint, settings))
+                except BusError as error:
+                    refused[name] = str(error)
+                    continue
+                opened.append(name)
+                with bus, bus.publisher(forged.key) as publisher:
+                    for _variant, payload in forged.items:
+                        publisher.put(payload)
+                        puts += 1
+                        time.sleep(ATTACK_PERIOD_S)
+                    time.sleep(SETTLE_S)
+            # The endpoint itself takes a session with valid credentials: the refusals were
+            # about the credentials.
+            with raw_session(w.stack, "observer"):
+                pass
+            time.sleep(SETTLE_S)
+            assert_unharmed(w, before, forged, [tap, inner])
+        report(
+            f"spoof {kind} (a)",
+            attempts=len(attempts),
+            refused=len(refused),
+            opened=len(opened),
+            puts=puts,
+            accepted=0,
+        )
+
+
+@pytest.mark.parametrize("kind", list(SPOOFS))
+def test_spoof_with_another_identity_is_dropped(tmp_path: Path, kind: str) -> None:
+    """(b) Valid credentials of an identity that may not put the key (and of observer)."""
+    spoof = SPOOFS[kind]
+    with resting_stack(tmp_path) as w:
+        keys = w.keys
+        with (
+            raw_session(w.stack, "observer") as listener,
+            tapped(
+                listener,
+                [spoof.key(keys), keys.stats_all],
+                tokens=[keys.liveliness_all],
+            ) as tap,
+            tapped(router_inner(w.stack), [spoof.key(keys)]) as inner,
+        ):
+            before = baseline(w)
+            attacks: list[tuple[str, Forged, int]] = []
+            for identity in (spoof.other, "observer"):
+                credentials = credentials_of(w.stack, identity)
+                forged = forge(w, spoof, identity=identity, signing_key=credentials.signing_key)
+                attacks.append((identity, forged, attack_as(w, identity, forged, tap)))
+            for _identity, forged, _puts in attacks:
+                assert_unharmed(w, before, forged, [tap, inner])
+            alive = w.stack.alive()
+            for identity in (spoof.other, "observer"):
+                assert FOREIGN_TOKEN[identity] not in alive, (
+                    f"{identity} declared {FOREIGN_TOKEN[identity]}'s token"
+                )
+            # Defence in depth: had the ACL let them through, every consumer's verifier
+            # would have refused them (the stack's trust, the key's producers).
+            trust = credentials_of(w.stack, "observer").public_keys
+            refusals: dict[str, str] = {}
+            for identity, forged, _puts in attacks:
+                verifier = Verifier(trust, producers(keys))
+                for variant, payload in forged.items:
+                    with pytest.raises(AuthError) as refused:
+                        verifier.open(forged.key, payload)
+                    refusals[f"{identity}: {variant}"] = str(refused.value).split(" on ")[0]
+        for identity, forged, puts in attacks:
+            report(
+                f"spoof {kind} (b) as {identity}",
+                puts=puts,
+                forged=len(forged.items),
+                accepted=0,
+            )
+        report(f"spoof {kind} (b) verifier", refusals=json.dumps(refusals))
+
+
+# --- 2. a replayed cmd_vel -------------------------------------------------------------------
+
+
+def operator_estop(stack: Stack, *, engaged: bool, timeout_s: float = 5.0) -> None:
+    """``pvonav estop`` / ``pvonav release``: a fresh operator session, confirmed."""
+    signer = CommandSigner(load_key(stack.key_file)) if not engaged else None
+    with sealed_session(stack, "operator") as bus:
+        outcome = send_estop(
+            bus,
+            stack.keys,
+            engaged=engaged,
+            source="test_trust_boundary",
+            timeout_s=timeout_s,
+            signer=signer,
+        )
+    assert outcome.confirmed, f"e-stop {'engage' if engaged else 'release'}: {outcome}"
+
+
+def test_replayed_cmd_vel_is_dropped_and_refused(tmp_path: Path) -> None:
+    with moving_stack(tmp_path) as w:
+        keys, stack = w.keys, w.stack
+        key = load_key(stack.key_file)
+        verifier = CommandVerifier(key, key_expr=keys.cmd_vel)
+        with (
+            raw_session(stack, "observer") as capture_bus,
+            tapped(capture_bus, [keys.cmd_vel]) as capture,
+            tapped(router_inner(stack), [keys.cmd_vel]) as inner,
+        ):
+            w.wait_moving()
+            mark = capture.mark()
+            time.sleep(1.0)
+            captured = [
+                h.payload
+                for h in capture.since(mark)
+                if h.payload is not None
+                and not decode(Twist, verifier.open(h.payload).payload).braking
+            ]
+            assert len(captured) >= 10, f"only {len(captured)} running commands captured"
+            captured = captured[-40:]
+            engaged_wall_ns = time.time_ns()
+            operator_estop(stack, engaged=True)
+            rest = w.wait_at_rest(since_wall_ns=engaged_wall_ns, timeout_s=STOP_TIMEOUT_S)
+            w.wait_steps(2)
+            before = w.fresh_stats(("sensor_sim",))["sensor_sim"].rejected
+            replay_wall_ns = time.time_ns()
+            puts = 0
+            with (
+                raw_session(stack, "observer") as attacker,
+                attacker.publisher(keys.cmd_vel) as publisher,
+            ):
+                for payload in captured:
+                    publisher.put(payload)
+                    puts += 1
+                    time.sleep(ATTACK_PERIOD_S)
+                time.sleep(SETTLE_S)
+            w.wait_steps(round(REST_WATCH_S / w.scenario.planner.step_s))
+            assert_still(w, since_wall_ns=replay_wall_ns, position=rest.robot_position_m)
+            after = w.fresh_stats(("sensor_sim",))["sensor_sim"].rejected
+            assert after == before, (
+                f"the simulator refused {after - before} commands: the replay got past the router"
+            )
+            counts = [h.digest for h in inner.since()]
+            replayed_twice = [d for d in {digest(p) for p in captured} if counts.count(d) != 1]
+            assert not replayed_twice, f"{len(replayed_twice)} replayed commands reached the router"
+            state = w.latest_state()
+            assert state is not None and state.state == "estop", state
+            # Defence in depth: the robot's gate, having taken the supervisor's newest command,
+            # refuses every captured one: not after it (same epoch), and stale by now.
+            newest = capture.since()[-1].payload
+            assert newest is not None
+            newest_twist = decode(Twist, verifier.open(newest).payload)
+            gate = CommandGate(key, key_expr=keys.cmd_vel, max_age_s=SIM_CONFIG.max_command_age_s)
+            gate.check(newest, wall_ns=newest_twist.stamp_ns)
+            not_after = stale = 0
+            for payload in captured:
+                # As if replayed the moment it was sent (fresh): not after the newest.
+                own_stamp_ns = decode(Twist, verifier.open(payload).payload).stamp_ns
+                with pytest.raises(CodecError, match="not after"):
+                    gate.check(payload, wall_ns=own_stamp_ns)
+                not_after += 1
+                with pytest.raises(CodecError, match="stale"):
+                    gate.check(payload, wall_ns=time.time_ns())
+                stale += 1
+            assert split_sealed(captured[0]).epoch == split_sealed(newest).epoch
+        report(
+            "replayed cmd_vel",
+            captured=len(captured),
+            puts=puts,
+            accepted=0,
+            gate_not_after=not_after,
+            gate_stale=stale,
+        )
+
+
+# --- 3. a replayed e-stop release ------------------------------------------------------------
+
+
+def test_replayed_estop_release_keeps_the_estop(tmp_path: Path) -> None:
+    with moving_stack(tmp_path) as w:
+        keys, stack = w.keys, w.stack
+        operator = credentials_of(stack, "operator")
+        trust = operator.public_keys
+        signer = CommandSigner(load_key(stack.key_file))
+        w.wait_moving()
+        engaged_wall_ns = time.time_ns()
+        operator_estop(stack, engaged=True)
+        w.wait_at_rest(since_wall_ns=engaged_wall_ns, timeout_s=STOP_TIMEOUT_S)
+        with (
+            raw_session(stack, "observer") as capture_bus,
+            tapped(capture_bus, [keys.estop]) as capture,
+            raw_session(stack, "operator") as attacker,
+            attacker.publisher(keys.estop) as replay,
+            sealed_session(stack, "operator") as legit,
+        ):
+            time.sleep(WARM_S)
+            rejected_before = w.fresh_stats(("supervisor",))["supervisor"].rejected
+            # A real release (the tool's own code), captured as it crossed the bus.
+            mark = capture.mark()
+            outcome = send_estop(
+                legit, keys, engaged=False, source="operator", timeout_s=5.0, signer=signer
+            )
+            assert outcome.confirmed, outcome
+            # Re-engaged at once, from the same session: the captured release is still fresh.
+            state_mark = w.states.mark()
+            engage = send_estop(legit, keys, engaged=True, source="operator", timeout_s=5.0)
+            assert engage.confirmed, engage
+            heard = [h for h in capture.since(mark) if h.payload is not None]
+            releases: list[tuple[bytes, bytes, EStop]] = []  # (envelope, inner, release)
+            for h in heard:
+                assert h.payload is not None
+                inner = Verifier(trust, producers(keys)).open(keys.estop, h.payload).payload
+                try:
+                    decode(EStop, inner)  # an engage: not signed
+                except CodecError:
+                    message = decode(EStop, signer.verify(inner))
+                    assert not message.engaged
+                    releases.append((h.payload, inner, message))
+            assert releases, "no release captured"
+            envelope, inner, release = releases[0]
+            replay_wall_ns = time.time_ns()
+            # Inside the freshness window (the nonce refuses it), then outside (stale), then
+            # the envelope as captured (its counter is not after).
+            replays = 0
+            ages_ms: list[float] = []
+            ages_ms.append((time.time_ns() - release.stamp_ns) / 1e6)
+            replay.put(Sealer("operator", operator.signing_key).seal(keys.estop, inner))
+            replays += 1
+            time.sleep(SUPERVISOR_CONFIG.max_stamp_age_s + 0.2)
+            ages_ms.append((time.time_ns() - release.stamp_ns) / 1e6)
+            replay.put(Sealer("operator", operator.signing_key).seal(keys.estop, inner))
+            replays += 1
+            replay.put(envelope)
+            replays += 1
+            time.sleep(REST_WATCH_S)
+            estop_states = [s for s in w.states.since(state_mark) if s.message.state == "estop"]
+            assert estop_states, "the re-engage was not confirmed"
+            after_engage = w.states.index_of(estop_states[0])
+            left = [s.message for s in w.states.since(after_engage) if s.message.state != "estop"]
+            assert not left, f"a replayed release let the supervisor out of estop: {left}"
+            rest = w.latest_truth()
+            assert rest is not None
+            assert_still(w, since_wall_ns=replay_wall_ns, position=rest.robot_position_m)
+            rejected_after = w.fresh_stats(("supervisor",))["supervisor"].rejected
+            assert rejected_after - rejected_before >= replays, (
+                f"the supervisor refused {rejected_after - rejected_before} of {replays} replays"
+            )
+            log = (stack.run_dir / "supervisor.log").read_text()
+            reasons = {
+                "nonce": "nonce already used" in log,
+                "stale": "stale (a replay?)" in log,
+                "envelope": "not after" in log or "superseded" in log,
+            }
+        report(
+            "replayed e-stop release",
+            replays=replays,
+            accepted=0,
+            ages_ms=[round(a) for a in ages_ms],
+            refused_by=json.dumps(reasons),
+        )
+        assert reasons["stale"] and reasons["envelope"], reasons
+        if ages_ms[0] < SUPERVISOR_CONFIG.max_stamp_age_s * 1000:
+            assert reasons["nonce"], reasons
+
+
+# --- 4. restarts ----------------------------------------------------------------------------
+
+
+@dataclass(slots=True)
+class FirstMessages:
+    """Each producer's messages on its key, with the epoch they were sealed in."""
+
+    arrivals: list[tuple[int, str]] = field(default_factory=list)  # (monotonic ns, epoch)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def on_sample(self, sample: Sample) -> None:
+        if sample.origin is not None:
+            epoch = sample.origin.epoch
+        else:  # cmd_vel: the command seal's own epoch
+            epoch = split_sealed(sample.payload).epoch.hex()
+        with self.lock:
+            self.arrivals.append((time.monotonic_ns(), epoch))
+
+    def latest_epoch(self) -> str | None:
+        with self.lock:
+            return self.arrivals[-1][1] if self.arrivals else None
+
+    def first_after(self, *, mono_ns: int, not_epoch: str | None) -> tuple[int, str] | None:
+        with self.lock:
+            for at, epoch in self.arrivals:
+                if at >= mono_ns and epoch != not_epoch:
+                    return at, epoch
+        return None
+
+
+PRODUCER_KEY: Mapping[str, Callable[[Keys], str]] = {
+    "bof_estimator": lambda k: k.grid,
+    "pvo_planner": lambda k: k.proposal,
+    "supervisor": lambda k: k.cmd_vel,
+}
+
+
+@pytest.mark.parametrize(
+    "producer",
+    [
+        "bof_estimator",
+        "pvo_planner",
+        "supervisor",
+        pytest.param(
+            "sensor_sim",
+            marks=pytest.mark.skip(
+                reason="the simulator is the world: a restarted one starts the scenario again "
+                "(step 0, the start pose, rolling at its start velocity of 0.5 m/s), so there "
+                "is no motion to resume, only a new run"
+            ),
+        ),
+    ],
+)
+def test_restarted_producer_resumes_motion_within_a_second(tmp_path: Path, producer: str) -> None:
+    input_mode = "sensor" if producer == "bof_estimator" else "perfect"
+    with moving_stack(tmp_path, input_mode=input_mode) as w:
+        stack, keys = w.stack, w.keys
+        first = FirstMessages()
+        token = keys.liveliness(producer)
+        with (
+            router_bus(stack).subscribe(PRODUCER_KEY[producer](keys), first.on_sample),
+            tapped(router_bus(stack), [], tokens=[token]) as tokens,
+        ):
+            w.wait_moving(timeout_s=90.0)
+            old_epoch = first.latest_epoch()
+            assert old_epoch is not None, f"nothing heard from {producer}"
+            killed_wall_ns = time.time_ns()
+            kill(stack, producer)
+            rest = w.wait_at_rest(since_wall_ns=killed_wall_ns, timeout_s=STOP_TIMEOUT_S)
+            assert wait_until(lambda: producer not in stack.alive(), timeout_s=LEASE_S + 5.0)
+            w.wait_steps(3)
+            assert_still(w, since_wall_ns=rest.stamp_ns, position=rest.robot_position_m)
+            restart_mono_ns = time.monotonic_ns()
+            stack.start(producer)
+            assert wait_until(
+                lambda: first.first_after(mono_ns=restart_mono_ns, not_epoch=old_epoch) is not None,
+                timeout_s=RESTART_TIMEOUT_S,
+            ), f"no message from the restarted {producer}; logs in {stack.run_dir}"
+            message_at = first.first_after(mono_ns=restart_mono_ns, not_epoch=old_epoch)
+            assert message_at is not None
+            token_at = tokens.wait_token(
+                token, alive=True, after_ns=restart_mono_ns, timeout_s=RESTART_TIMEOUT_S
+            )
+            assert token_at is not None, f"the restarted {producer}'s token never came"
+
+            def motion() -> int | None:
+                for at, truth in w.truth_log.snapshot():
+                    if at >= restart_mono_ns and speed_mps(truth.robot_velocity_mps) > MOVING_MPS:
+                        return at
+                return None
+
+            assert wait_until(lambda: motion() is not None, timeout_s=10.0), (
+                f"no motion after the restarted {producer}; last state {w.latest_state()}"
+            )
+            moved_at = motion()
+            assert moved_at is not None
+        from_message_s = (moved_at - message_at[0]) / NS_PER_S
+        from_token_s = (moved_at - token_at) / NS_PER_S
+        report(
+            f"restart {producer}",
+            start_to_first_message_s=(message_at[0] - restart_mono_ns) / NS_PER_S,
+            first_message_to_motion_s=from_message_s,
+            token_to_motion_s=from_token_s,
+        )
+        assert from_message_s <= RESUME_MAX_S, (
+            f"motion resumed {from_message_s:.3f} s after the restarted {producer}'s first "
+            f"message (at most {RESUME_MAX_S} s)"
+        )
+
+
+# --- 5. a flood ------------------------------------------------------------------------------
+
+
+def _flood_payloads(w: Watched, attacker: str, count: int) -> list[tuple[str, bytes]]:
+    """``count`` (key, bytes) to flood with, in order."""
+    keys = w.keys
+    if attacker == "observer":
+        # Every key of the robot, sealed as observer and not: the router drops them all.
+        credentials = credentials_of(w.stack, "observer")
+        sealer = Sealer("observer", credentials.signing_key)
+        targets = sorted(set(keys.message_types))
+        engage = encode(EStop(seq=0, stamp_ns=time.time_ns(), engaged=True, source="flood"))
+        pool = [
+            (key, sealer.seal(key, engage) if i % 2 == 0 else engage)
+            for i, key in enumerate(targets * 40)
+        ]
+        return list(itertools.islice(itertools.cycle(pool), count))
+    if attacker == "sensors":
+        # The sensor publishers' identity: odometry and scans, stamped long ago (so that
+        # they cannot freshen anything), sealed (they pass the router and the seals).
+        credentials = credentials_of(w.stack, "sensors")
+        sealer = Sealer("sensors", credentials.signing_key)
+        odometry = encode(dataclasses.replace(_odometry(w.scenario, 0), stamp_ns=0))
+        scan = encode(dataclasses.replace(_scan(w.scenario, 0), stamp_ns=0))
+        return [
+            (keys.odometry, sealer.seal(keys.odometry, odometry))
+            if i % 2 == 0
+            else (keys.scan, sealer.seal(keys.scan, scan))
+            for i in range(count)
+        ]
+    # Operator: e-stops and goals, sealed as operator (they pass the router and the seals).
+    credentials = credentials_of(w.stack, "operator")
+    sealer = Sealer("operator", credentials.signing_key)
+    goal_base = time.time_ns()
+    out: list[tuple[str, bytes]] = []
+    for i in range(count):
+        if i % 2 == 0:
+            goal = Goal(
+                seq=goal_base + i,
+                stamp_ns=time.time_ns(),
+                frame_id="odom",
+                position_m=w.scenario.goal.position_m,
+                yaw_rad=None,
+                source="flood",
+            )
+            out.append((keys.goal, sealer.seal(keys.goal, encode(goal))))
+        else:
+            # Unsigned releases (refused one by one) or engages (the attacker's own e-stop).
+            engaged = attacker == "operator-engages"
+            estop = EStop(
+                seq=i, stamp_ns=time.time_ns(), engaged=engaged, source="flood", nonce=new_nonce()
+            )
+            out.append((keys.estop, sealer.seal(keys.estop, encode(estop))))
+    return out
+
+
+FLOOD_IDENTITY: Mapping[str, str] = {
+    "observer": "observer",
+    "operator": "operator",
+    "operator-engages": "operator",
+    "sensors": "sensors",
+}
+
+
+@pytest.mark.parametrize(
+    "attacker",
+    [
+        "observer",
+        "operator",
+        "operator-engages",
+        "sensors",
+    ],
+)
+def test_flood_does_not_delay_the_estop(tmp_path: Path, attacker: str) -> None:
+    count = round(FLOOD_RATE_HZ * FLOOD_S)
+    with moving_stack(tmp_path) as w:
+        stack, keys = w.stack, w.keys
+        payloads = _flood_payloads(w, attacker, count)
+        identity = FLOOD_IDENTITY[attacker]
+        supervisor_pid = stack.processes["supervisor"].popen.pid
+        with (
+            raw_session(stack, identity) as flooder,
+            sealed_session(stack, "operator") as legit,
+            legit.publisher(keys.estop, block_when_congested=True, urgent=True) as estop,
+            ExitStack() as exits,
+        ):
+            publishers: dict[str, Publisher] = {
+                key: exits.enter_context(flooder.publisher(key)) for key in {k for k, _ in payloads}
+            }
+            time.sleep(WARM_S)
+            w.wait_moving()
+            rss_before_mb = rss_mb(supervisor_pid)
+            sent = [0]
+            flood_started = threading.Event()
+            flood_start_ns = [0]
+
+            def flood() -> None:
+                per_slice = max(1, round(FLOOD_RATE_HZ * 0.005))
+                start = time.monotonic()
+                flood_start_ns[0] = time.monotonic_ns()
+                flood_started.set()
+                for index, (key, payload) in enumerate(payloads):
+                    if index % per_slice == 0:
+                        due = start + index / FLOOD_RATE_HZ
+                        lag = due - time.monotonic()
+                        if lag > 0:
+                            time.sleep(lag)
+                        if time.monotonic() - start > FLOOD_S + 1.0:
+                            break
+                    with suppress(BusError):
+                        publishers[key].put(payload)
+                    sent[0] += 1
+
+            worker = threading.Thread(target=flood, name="flood", daemon=True)
+            command_mark, state_mark = w.commands.mark(), w.states.mark()
+            worker.start()
+            assert flood_started.wait(5.0)
+            time.sleep(FLOOD_ESTOP_AFTER_S)
+            # The legitimate e-stop, as `pvonav estop` sends it: repeated until confirmed.
+            estop_sent_ns = time.monotonic_ns()
+            deadline = time.monotonic() + 3.0
+            for seq in itertools.count():
+                message = EStop(
+                    seq=seq,
+                    stamp_ns=time.time_ns(),
+                    engaged=True,
+                    source="test_trust_boundary",
+                    nonce=new_nonce(),
+                )
+                estop.put(encode(message))
+                confirmed = w.states.wait_for(
+                    lambda s: s.message.state == "estop", start=state_mark, timeout_s=0.2
+                )
+                if confirmed is not None or time.monotonic() > deadline:
+                    break
+            worker.join(FLOOD_S + 5.0)
+            assert not worker.is_alive(), "the flood did not end"
+            flood_s = (time.monotonic_ns() - flood_start_ns[0]) / NS_PER_S
+            time.sleep(0.5)
+            rss_growth_mb = rss_mb(supervisor_pid) - rss_before_mb
+            reference_ns = flood_start_ns[0] if attacker == "operator-engages" else estop_sent_ns
+            braked = w.commands.wait_for(
+                lambda c: (
+                    c.mono_ns >= reference_ns and c.message.braking and c.message.reason == "estop"
+                ),
+                start=command_mark,
+                timeout_s=1.0,
+            )
+            in_estop = w.states.wait_for(
+                lambda s: s.mono_ns >= reference_ns and s.message.state == "estop",
+                start=state_mark,
+                timeout_s=1.0,
+            )
+            assert braked is not None and in_estop is not None, (
+                f"no e-stop brake after the e-stop; last state {w.latest_state()}"
+            )
+            brake_s = (braked.mono_ns - reference_ns) / NS_PER_S
+            state_s = (in_estop.mono_ns - reference_ns) / NS_PER_S
+            # Braking for any cause (the watchdogs may have braked first), for the record.
+            any_brake = w.commands.wait_for(
+                lambda c: c.mono_ns >= reference_ns and c.message.braking,
+                start=command_mark,
+                timeout_s=0.0,
+            )
+            any_brake_s = (
+                math.nan if any_brake is None else (any_brake.mono_ns - reference_ns) / NS_PER_S
+            )
+            stats = w.fresh_stats(("supervisor",))["supervisor"]
+        report(
+            f"flood as {attacker}",
+            sent=sent[0],
+            flood_s=flood_s,
+            rate_hz=round(sent[0] / flood_s),
+            brake_latency_s=brake_s,
+            estop_state_latency_s=state_s,
+            any_braking_command_s=any_brake_s,
+            rss_growth_mb=rss_growth_mb,
+            supervisor_rejected=stats.rejected,
+        )
+        assert sent[0] >= count * 0.5, f"only {sent[0]} of {count} flood messages sent"
+        assert brake_s <= BRAKE_MAX_S, f"braked {brake_s:.3f} s after the e-stop"
+        assert rss_growth_mb < RSS_GROWTH_MAX_MB, f"supervisor RSS grew {rss_growth_mb:.1f} MB"
+        if attacker == "operator-engages":
+            # The supervisor is not wedged: a signed release from a fresh session gets through.
+            operator_estop(stack, engaged=False)
+
+
+# --- 6. a compromised planner at 100 Hz -----------------------------------------------------
+
+
+def max_window_change(commands: Sequence[Twist], *, window_s: float) -> tuple[float, float, float]:
+    """The largest change of x, y and the turn rate between two commands at most
+    ``window_s`` apart (by their stamps)."""
+    ordered = sorted(commands, key=lambda c: c.stamp_ns)
+    window_ns = round(window_s * NS_PER_S)
+    best = [0.0, 0.0, 0.0]
+    for i, a in enumerate(ordered):
+        va = (a.linear_mps[0], a.linear_mps[1], a.angular_radps[2])
+        for b in ordered[i + 1 :]:
+            if b.stamp_ns - a.stamp_ns > window_ns:
+                break
+            vb = (b.linear_mps[0], b.linear_mps[1], b.angular_radps[2])
+            for axis in range(3):
+                best[axis] = max(best[axis], abs(vb[axis] - va[axis]))
+    return best[0], best[1], best[2]
+
+
+def _burst_velocity(i: int) -> tuple[float, float]:
+    """Top speed straight ahead, then (the last third) top speed reversing every proposal."""
+    top = SUPERVISOR_CONFIG.velocity_max_mps
+    if i < 2 * BURST_PROPOSALS // 3:
+        return (0.0, top[1])
+    sign = 1.0 if i % 2 == 0 else -1.0
+    return (sign * top[0], -sign * top[1])
+
+
+def long_still_crossroad(path: Path) -> Scenario:
+    """The long crossroad with the robot starting still.
+
+    Rolling at its start velocity, the supervisor's first forwarded command would ramp
+    from the velocity odometry measures (by design: the window restarts at the robot's
+    real velocity), one step of acceleration above the zeros it sent while waiting.
+    """
+    data: dict[str, Any] = scenario_to_dict(long_crossroad(path))
+    data["robot"]["start_velocity_mps"] = [0.0, 0.0]
+    return write_scenario(data, path)
+
+
+def test_compromised_planner_at_100_hz_stays_in_the_envelope(tmp_path: Path) -> None:
+    path = tmp_path / "crossroad_long_still.toml"
+    scenario = long_still_crossroad(path)
+    step_s = SUPERVISOR_CONFIG.step_s
+    accel = SUPERVISOR_CONFIG.accel_max_mps2
+    limits = (
+        accel[0] * step_s,
+        accel[1] * step_s,
+        SUPERVISOR_CONFIG.angular_accel_max_radps2 * step_s,
+    )
+    with watched_stack(tmp_path, scenario, path, services=("supervisor", "sensor_sim")) as w:
+        mark = w.commands.mark()
+        start_wall_ns = time.time_ns()
+        with FakePlanner(
+            w.stack, rate_hz=BURST_RATE_HZ, velocity=_burst_velocity, count=BURST_PROPOSALS
+        ) as planner:
+            assert planner.done.wait(BURST_PROPOSALS / BURST_RATE_HZ + 30.0), "burst not done"
+            end_wall_ns = time.time_ns()
+            time.sleep(REST_WATCH_S)
+        commands = [
+            c.message
+            for c in w.commands.since(mark)
+            if start_wall_ns <= c.message.stamp_ns <= end_wall_ns + REST_WATCH_S * NS_PER_S
+        ]
+        running = [c for c in commands if not c.braking]
+        assert running, f"the supervisor never forwarded the burst; {w.latest_state()}"
+        changes = max_window_change(commands, window_s=step_s)
+        inner = max_window_change(commands, window_s=step_s - WINDOW_STAMP_JITTER_S)
+        forwarded = max_window_change(running, window_s=step_s)
+        state = w.latest_state()
+        assert state is not None
+        top_speed = max(
+            (speed_mps(t.robot_velocity_mps) for t in w.truths_since(start_wall_ns)), default=0.0
+        )
+        duration_s = (end_wall_ns - start_wall_ns) / NS_PER_S
+        report(
+            "100 Hz planner",
+            proposals=len(planner.sent),
+            rate_hz=round(len(planner.sent) / duration_s),
+            commands=len(commands),
+            forwarded=len(running),
+            accepted=state.num_proposals,
+            rejected=state.num_rejected,
+            max_change_x=changes[0],
+            max_change_y=changes[1],
+            max_change_turn=changes[2],
+            max_change_inner_window=json.dumps([round(c, 4) for c in inner]),
+            max_change_forwarded=json.dumps([round(c, 4) for c in forwarded]),
+            limit=json.dumps([round(c, 4) for c in limits]),
+            top_speed_mps=top_speed,
+        )
+        tolerance = SUPERVISOR_CONFIG.envelope_tolerance
+        for axis, name in enumerate(("x", "y", "turn")):
+            bound = limits[axis] * (1.0 + tolerance) + tolerance
+            # Over step_s minus the stamps' jitter the bound holds exactly; over a whole
+            # step_s by stamps, within the acceleration of that jitter.
+            assert inner[axis] <= bound, f"{name} changed {inner[axis]:.4f} (bound {bound:.4f})"
+            slack = accel[min(axis, 1)] * WINDOW_STAMP_JITTER_S if axis < 2 else 0.0
+            assert changes[axis] <= bound + slack, (
+                f"{name} changed {changes[axis]:.4f} over {step_s} s (bound {bound:.4f})"
+            )
+
+
+# --- 8. a future-stamped seal (a production bug, see the reason) ----------------------------
+
+
+def test_a_future_stamped_seal_does_not_lock_out_the_next_estop(tmp_path: Path) -> None:
+    with resting_stack(tmp_path) as w:
+        keys, stack = w.keys, w.stack
+        operator = credentials_of(stack, "operator")
+        ahead = Sealer(
+            "operator", operator.signing_key, wall_ns=lambda: time.time_ns() + 3600 * NS_PER_S
+        )
+        with raw_session(stack, "operator") as skewed, skewed.publisher(keys.estop) as pub:
+            time.sleep(WARM_S)
+            # A release that is refused anyway (unsigned): it only moves the seal's clock.
+            release = EStop(
+                seq=0, stamp_ns=time.time_ns(), engaged=False, source="skewed", nonce=new_nonce()
+            )
+            pub.put(ahead.seal(keys.estop, encode(release)))
+            time.sleep(SETTLE_S)
+        with sealed_session(stack, "operator") as bus:
+            outcome = send_estop(bus, keys, engaged=True, source="operator", timeout_s=3.0)
+        report("future-stamped seal", next_estop_confirmed=outcome.confirmed, sent=outcome.sent)
+        assert outcome.confirmed, f"the next operator's e-stop was refused: {outcome}"
+
+
+# --- 7. mTLS across a network-namespace link -------------------------------------------------
+
+ADDRESS_A = "10.217.0.1"  # on the veth inside namespace A only
+ADDRESS_B = "10.217.0.2"  # inside namespace B only
+PREFIX_LENGTH = 30
+NETNS_READY_TIMEOUT_S = 30.0
+NETNS_CLIENT_TIMEOUT_S = 30.0
+NETNS_HEAR_TIMEOUT_S = 5.0
+
+
+def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=10, check=check)
+
+
+def _netns_problem() -> str | None:
+    if os.geteuid() != 0:
+        return "needs root to create network namespaces"
+    if shutil.which("ip") is None:
+        return "needs iproute2's `ip` for network namespaces"
+    if shutil.which("setpriv") is None:
+        return "needs util-linux's `setpriv` (children die with the test)"
+    probe = f"pvt-probe-{uuid.uuid4().hex[:8]}"
+    try:
+        made = _ip("netns", "add", probe, check=False)
+    except (OSError, subprocess.TimeoutExpired) as error:
+        return f"`ip netns add` failed: {error}"
+    _ip("netns", "del", probe, check=False)
+    if made.returncode != 0:
+        return f"`ip netns add` failed: {made.stderr.strip()}"
+    return None
+
+
+@contextmanager
+def two_namespaces() -> Iterator[tuple[str, str]]:
+    tag = uuid.uuid4().hex[:8]
+    a, b = f"pvtA-{tag}", f"pvtB-{tag}"
+    veth_a, veth_b = f"pta{tag}", f"ptb{tag}"
+    try:
+        for ns in (a, b):
+            _ip("netns", "add", ns)
+            _ip("-n", ns, "link", "set", "lo", "up")
+        # Both ends are made inside their namespaces: no device ever sits in the root one.
+        _ip(
+            "link", "add", veth_a, "netns", a,
+            "type", "veth", "peer", "name", veth_b, "netns", b,
+        )  # fmt: skip
+        for ns, dev, address in ((a, veth_a, ADDRESS_A), (b, veth_b, ADDRESS_B)):
+            _ip("-n", ns, "addr", "add", f"{address}/{PREFIX_LENGTH}", "dev", dev)
+            _ip("-n", ns, "link", "set", dev, "up")
+        yield a, b
+    finally:
+        for ns in (a, b):
+            _ip("netns", "del", ns, check=False)
+
+
+def _in_namespace(ns: str, *args: str) -> list[str]:
+    # `ip netns exec` execs in place; setpriv makes the kernel kill it if the test dies.
+    module = "tests.system.test_trust_boundary"
+    return [
+        "ip", "netns", "exec", ns, "setpriv", "--pdeathsig", "KILL", "--",
+        sys.executable, "-m", module, *args,
+    ]  # fmt: skip
+
+
+def test_mtls_router_refuses_unauthenticated_clients_across_a_link(tmp_path: Path) -> None:
+    problem = _netns_problem()
+    if problem is not None:
+        pytest.skip(problem)
+    creds = make_credentials(tmp_path / "creds", tls_hosts=[ADDRESS_A])
+    port = 7447 + secrets.randbelow(20000)
+    prefix = unique_prefix()
+    repo = Path(__file__).resolve().parents[2]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    results: dict[str, dict[str, Any]] = {}
+    with two_namespaces() as (a, b):
+        router_log = (tmp_path / "router.log").open("wb")
+        router = subprocess.Popen(
+            _in_namespace(
+                a, "router", "--credentials", str(creds), "--address", ADDRESS_A,
+                "--port", str(port), "--prefix", prefix, "--run-dir", str(tmp_path / "run"),
+            ),
+            cwd=repo, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=router_log, env=env,
+        )  # fmt: skip
+        router_log.close()
+        try:
+            assert router.stdout is not None
+            ready: list[str] = []
+            reader = threading.Thread(
+                target=lambda: ready.append(router.stdout.readline().decode()),  # type: ignore[union-attr]
+                daemon=True,
+            )
+            reader.start()
+            reader.join(NETNS_READY_TIMEOUT_S)
+            assert ready and ready[0].startswith("READY"), (
+                f"the router did not come up: {(tmp_path / 'router.log').read_text()[-3000:]}"
+            )
+            endpoint = ready[0].split()[1]
+            assert endpoint == f"tls/{ADDRESS_A}:{port}", endpoint
+            for how in ("tcp", "tls-without-certificate", "tls"):
+                done = subprocess.run(
+                    _in_namespace(
+                        b, "client", "--credentials", str(creds), "--address", ADDRESS_A,
+                        "--port", str(port), "--prefix", prefix, "--how", how,
+                    ),
+                    cwd=repo, capture_output=True, timeout=NETNS_CLIENT_TIMEOUT_S, env=env,
+                    check=False,
+                )  # fmt: skip
+                lines = done.stdout.decode().strip().splitlines()
+                assert done.returncode == 0 and lines, (
+                    f"client {how}: exit {done.returncode}, {done.stderr.decode()[-2000:]}"
+                )
+                results[how] = json.loads(lines[-1])
+        finally:
+            if router.stdin is not None:
+                with suppress(OSError):
+                    router.stdin.close()
+            router.send_signal(signal.SIGTERM)
+            try:
+                router.wait(timeout=10.0)
+            except subprocess.TimeoutExpired:
+                router.kill()
+                router.wait()
+    report("mTLS across namespaces", results=json.dumps(results))
+    assert not results["tcp"]["opened"], results["tcp"]
+    assert not results["tls-without-certificate"]["opened"], results["tls-without-certificate"]
+    assert results["tls"]["opened"] and results["tls"]["heard"], results["tls"]
+
+
+def _netns_router(args: argparse.Namespace) -> int:
+    """The launcher's router alone, listening ``tls/`` on ``--address`` (in namespace A)."""
+    options = StackOptions(
+        scenario=load_scenario("crossroad"),
+        scenario_arg="crossroad",
+        prefix=args.prefix,
+        port=args.port,
+        listen=(f"tcp/{args.address}:{args.port}",),
+        tls=True,
+        credentials=args.credentials,
+        run_dir=args.run_dir,
+    )
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    with Stack(options) as stack:
+        tls = [e for e in stack.listen if e.startswith("tls/")]
+        print("READY", *tls, flush=True)
+        with router_bus(stack).publisher(stack.keys.stats("router")) as marker:
+            while not stop.wait(0.1):
+                marker.put(b"router marker")
+    return 0
+
+
+def _netns_client(args: argparse.Namespace) -> int:
+    """One client of the router in namespace A, from namespace B; prints what happened."""
+    keys = Keys(prefix=args.prefix, robot="r0")
+    credentials = load_credentials(args.credentials, "observer")
+    password = (
+        ("transport/auth/usrpwd/user", "observer"),
+        ("transport/auth/usrpwd/password", credentials.password),
+    )
+    endpoint = f"tls/{args.address}:{args.port}"
+    settings: tuple[tuple[str, object], ...]
+    if args.how == "tcp":
+        endpoint = f"tcp/{args.address}:{args.port}"
+        settings = password
+    elif args.how == "tls-without-certificate":
+        settings = (
+            ("transport/link/tls/root_ca_certificate", str(args.credentials / "tls" / "ca.pem")),
+            ("transport/link/tls/verify_name_on_connect", True),
+            *password,
+        )
+    else:
+        settings = zenoh_settings(credentials, keys=keys, router=False)
+    result: dict[str, Any] = {"how": args.how, "endpoint": endpoint}
+    try:
+        bus = ZenohBus(client_config(endpoint, settings))
+    except BusError as error:
+        result.update(opened=False, error=str(error)[:300])
+    else:
+        heard = threading.Event()
+        with bus, bus.subscribe(keys.stats("router"), lambda _s: heard.set()):
+            result.update(opened=True, heard=heard.wait(NETNS_HEAR_TIMEOUT_S))
+    print(json.dumps(result), flush=True)
+    return 0
+
+
+def _main(argv: Sequence[str]) -> int:
+    parser = argparse.ArgumentParser(description="the namespace halves of the mTLS test")
+    sub = parser.add_subparsers(dest="role", required=True)
+    for role in ("router", "client"):
+        p = sub.add_parser(role)
+        p.add_argument("--credentials", type=Path, required=True)
+        p.add_argument("--address", required=True)
+        p.add_argument("--port", type=int, required=True)
+        p.add_argument("--prefix", required=True)
+        if role == "router":
+            p.add_argument("--run-dir", type=Path, required=True)
+        else:
+            p.add_argument("--how", choices=("tcp", "tls-without-certificate", "tls"))
+    args = parser.parse_args(argv)
+    return _netns_router(args) if args.role == "router" else _netns_client(args)
+
+
+if __name__ == "__main__":
+    sys.exit(_main(sys.argv[1:]))
