@@ -21,7 +21,7 @@ HOST`` runs one host's part of it::
     port = 7447                 # optional: that loopback port (--port overrides; 0: a free one)
 
     [hosts.laptop]
-    connect = ["tcp/192.168.1.10:7447"]  # ... which joins a router there (ours or rmw_zenohd)
+    connect = ["tcp/192.168.1.10:7447"]  # ... which joins the robot's router there (--tls: tls/)
 
     [services.supervisor]       # a service's full name, or planner / estimator
     host = "robot"              # optional when there is one host
@@ -144,7 +144,7 @@ class HostSpec:
     Attributes:
         name: what ``--only`` calls it.
         listen: endpoints where this host's router also listens, for the other hosts.
-        connect: routers this host's router joins (another host's, or one such as rmw_zenohd).
+        connect: routers this host's router joins (another host's part of the stack).
         port: the loopback port of this host's router, for its own services and tools
             (None: ``pvonav up --port``'s default, 7447; 0: a free one).
     """
