@@ -149,7 +149,7 @@ def test_goal_not_heard_or_superseded_exits_1(
 
     nowhere = f"tcp/127.0.0.1:{free_port()}"
     assert run_tool(["goal", "1", "2", *flags(nowhere, keys)]) == 1
-    assert "cannot reach a Zenoh router at " + nowhere in capsys.readouterr().err
+    assert "cannot join a Zenoh router at " + nowhere in capsys.readouterr().err
 
 
 def test_goal_no_wait_publishes_and_returns(

@@ -197,9 +197,11 @@ def test_tools_say_when_nothing_is_reachable(
 ) -> None:
     nowhere = f"tcp/127.0.0.1:{free_port()}"
     assert run_tool(["list", "--duration-s", "0.2", *flags(nowhere, keys)]) == 1
-    assert "cannot reach a Zenoh router at " + nowhere in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "cannot join a Zenoh router at " + nowhere in err
+    assert "without credentials" in err  # and it says what it joined as
     assert run_tool(["estop", "--timeout-s", "0.2", *flags(nowhere, keys)]) == 1
-    assert "cannot reach" in capsys.readouterr().err
+    assert "cannot join a Zenoh router at " + nowhere in capsys.readouterr().err
 
 
 # --- echo ------------------------------------------------------------------------------------

@@ -1,10 +1,19 @@
 """Helpers for the system tests: the services as real processes over real Zenoh.
 
 Every stack here binds 127.0.0.1 only (the launcher's router session on a
-free port, the services' peers on ``tcp/127.0.0.1:0``), multicast scouting
+free port, the services its clients), multicast scouting
 off, under a key prefix of its own, with its logs in the test's temporary
 folder; every wait is bounded by a deadline and every session is closed by
 a ``with`` block whatever the test does.
+
+Every session joins a stack's router with credentials (:mod:`shared.trust`):
+the test's own sessions too. :func:`identity_bus` opens one as an identity of
+the running stack, sealing what it puts and checking what it hears, as that
+identity's service would; :func:`raw_identity_bus` opens one that puts bytes as
+they are (the test seals them itself with :func:`identity_sealer`, or not at
+all), for input that a :class:`~shared.secure_bus.SecureBus` would never send.
+The launcher's own session (``stack.bus``) is the router identity, whose puts
+every consumer refuses: tests never publish through it, unless to show that.
 
 What the tests observe, each on the launcher's own router session:
 
@@ -17,9 +26,11 @@ What the tests observe, each on the launcher's own router session:
 
 from __future__ import annotations
 
+import hashlib
 import math
 import re
 import signal
+import struct
 import threading
 import time
 import uuid
@@ -37,10 +48,12 @@ from services.launcher.stack import Stack, StackOptions, StackRun, monitored
 from services.sensor_sim.config import SensorSimConfig
 from services.supervisor.config import SupervisorConfig
 from shared.auth import AuthError, load_key
-from shared.bus import Publisher, Sample
+from shared.bus import Bus, Publisher, Sample, ZenohBus
 from shared.clock import NS_PER_S
 from shared.command_gate import CommandVerifier
 from shared.config import load_config_file, toml_text
+from shared.envelope import MAGIC, Sealer, Verifier
+from shared.keys import Keys
 from shared.messages import (
     CodecError,
     GroundTruth,
@@ -51,6 +64,9 @@ from shared.messages import (
     encode,
 )
 from shared.scenario import Scenario, load_scenario, scenario_to_dict
+from shared.secure_bus import RefusedCallback, SecureBus
+from shared.trust import Credentials, load_credentials, producers, zenoh_settings
+from shared.zenoh_config import ZenohOptions, build_zenoh_config
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"
@@ -105,6 +121,202 @@ def wait_until(predicate: Callable[[], bool], *, timeout_s: float, poll_s: float
 
 def speed_mps(velocity_mps: Sequence[float]) -> float:
     return math.hypot(velocity_mps[0], velocity_mps[1])
+
+
+# --- sessions as an identity of a running stack -----------------------------------------------
+
+
+def identity_credentials(stack: Stack, identity: str) -> Credentials:
+    """``identity``'s credentials from the stack's credentials folder."""
+    return load_credentials(stack.credentials_dir, identity)
+
+
+def session_options(folder: Path, identity: str, *, keys: Keys, endpoint: str) -> ZenohOptions:
+    """A client of the router at ``endpoint`` proving ``identity`` of the credentials
+    ``folder`` (user and password)."""
+    credentials = load_credentials(folder, identity)
+    return ZenohOptions(
+        mode="client",
+        connect=(endpoint,),
+        listen=(),
+        settings=zenoh_settings(credentials, keys=keys, router=False),
+    )
+
+
+@contextmanager
+def raw_session(folder: Path, identity: str, *, keys: Keys, endpoint: str) -> Iterator[ZenohBus]:
+    """An authenticated session as ``identity`` that puts bytes as given (no seal)."""
+    options = session_options(folder, identity, keys=keys, endpoint=endpoint)
+    with ZenohBus(build_zenoh_config(options)) as bus:
+        yield bus
+
+
+@contextmanager
+def secure_session(
+    folder: Path,
+    identity: str,
+    *,
+    keys: Keys,
+    endpoint: str,
+    on_refused: RefusedCallback | None = None,
+) -> Iterator[SecureBus]:
+    """An authenticated session as ``identity`` that seals what it puts and checks what
+    it hears (for a stack the test did not start itself: ``pvonav up``'s folder is
+    :func:`shared.trust.stack_credentials_dir` of its port)."""
+    credentials = load_credentials(folder, identity)
+    with (
+        raw_session(folder, identity, keys=keys, endpoint=endpoint) as inner,
+        SecureBus(inner, credentials, keys, on_refused=on_refused) as bus,
+    ):
+        yield bus
+
+
+def identity_options(stack: Stack, identity: str) -> ZenohOptions:
+    """A client of the stack's router proving ``identity``."""
+    return session_options(
+        stack.credentials_dir, identity, keys=stack.keys, endpoint=stack.endpoint
+    )
+
+
+@contextmanager
+def raw_identity_bus(stack: Stack, identity: str) -> Iterator[ZenohBus]:
+    """An authenticated session as ``identity`` of a running stack that puts bytes as
+    given (no seal).
+
+    The router lets it put only ``identity``'s keys; consumers refuse what it
+    puts unless the test sealed it (:func:`identity_sealer`).
+    """
+    with raw_session(
+        stack.credentials_dir, identity, keys=stack.keys, endpoint=stack.endpoint
+    ) as bus:
+        yield bus
+
+
+@contextmanager
+def identity_bus(
+    stack: Stack, identity: str, *, on_refused: RefusedCallback | None = None
+) -> Iterator[SecureBus]:
+    """A session as ``identity`` of a running stack that seals what it puts and checks
+    what it hears.
+
+    Its epoch is new: on every key it puts, it supersedes a running service of
+    the same identity for every consumer (as that service's restart would).
+    Inject as an identity that is not running, or expect that.
+    """
+    with secure_session(
+        stack.credentials_dir,
+        identity,
+        keys=stack.keys,
+        endpoint=stack.endpoint,
+        on_refused=on_refused,
+    ) as bus:
+        yield bus
+
+
+def identity_sealer(stack: Stack, identity: str) -> Sealer:
+    """A sealer as ``identity``, with a fresh epoch (a new session of it)."""
+    return Sealer(identity, identity_credentials(stack, identity).signing_key)
+
+
+def seal_in_session(
+    credentials: Credentials, key: str, payload: bytes, *, epoch: bytes, counter: int
+) -> bytes:
+    """``payload`` sealed for ``key`` as ``credentials.identity`` in the session ``epoch``
+    with ``counter``, stamped now: the wire format of :mod:`shared.envelope`'s doc, built
+    here (a :class:`~shared.envelope.Sealer` numbers its own session from 0)."""
+    identity = credentials.identity.encode()
+    header = struct.pack(">Qq", counter, time.time_ns())
+    digest = hashlib.sha256(payload).digest()
+    signed = b"".join((MAGIC, key.encode(), b"\0", identity, epoch, header, digest))
+    signature = credentials.signing_key.sign(signed)
+    return b"".join((MAGIC, bytes((len(identity),)), identity, epoch, header, signature, payload))
+
+
+class SessionTap:
+    """Puts messages *in* a running producer's own session on one key.
+
+    It follows the producer's messages as the router hears them (identity,
+    epoch, counter: :mod:`shared.envelope`) and seals the test's with the same
+    identity and epoch and the counters after the producer's, as the wire
+    format documented there says. To every consumer they are that producer's
+    next messages, a fault of its own (a stale burst, a braking proposal);
+    the producer's own next ones with those counters are then refused as
+    replays. An impostor's new session would instead supersede the producer's
+    for good (its restart, to every consumer).
+    """
+
+    def __init__(self, stack: Stack, identity: str, key: str) -> None:
+        self._credentials = identity_credentials(stack, identity)
+        self._identity = identity
+        self._key = key
+        self._verifier = Verifier(self._credentials.public_keys, producers(stack.keys))
+        self._cond = threading.Condition()
+        self._epoch: bytes | None = None
+        self._counter = -1
+        self._heard: list[bytes] = []  # the producer's payloads, in order
+        self._declaration = router_session(stack).subscribe(key, self._on_sample)
+
+    def _on_sample(self, sample: Sample) -> None:
+        try:
+            opened = self._verifier.open(sample.key, sample.payload)
+        except AuthError:
+            return
+        if opened.origin.identity != self._identity:
+            return
+        epoch = bytes.fromhex(opened.origin.epoch)
+        with self._cond:
+            if epoch != self._epoch:  # the producer (re)started: a new session to follow
+                self._epoch, self._counter = epoch, opened.counter
+            else:
+                self._counter = max(self._counter, opened.counter)
+            self._heard.append(opened.payload)
+            self._cond.notify_all()
+
+    def next_payload(self, *, timeout_s: float) -> bytes | None:
+        """The payload of the producer's next message (heard after this call)."""
+        with self._cond:
+            mark = len(self._heard)
+            self._cond.wait_for(lambda: len(self._heard) > mark, timeout=timeout_s)
+            return self._heard[mark] if len(self._heard) > mark else None
+
+    def seal(self, payload: bytes, *, skip: int = 0) -> bytes:
+        """``payload`` sealed as the producer's next message (``skip`` counters left out:
+        room for one of its own in flight, which then comes before or is refused)."""
+        with self._cond:
+            if self._epoch is None:
+                raise AssertionError(f"no message of {self._identity} heard on {self._key} yet")
+            epoch = self._epoch
+            self._counter += 1 + skip
+            counter = self._counter
+        return seal_in_session(self._credentials, self._key, payload, epoch=epoch, counter=counter)
+
+    def close(self) -> None:
+        self._declaration.close()
+
+    def __enter__(self) -> SessionTap:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+
+def router_session(stack: Stack) -> Bus:
+    """The launcher's router session without its seal checks: what the router hears."""
+    assert isinstance(stack.bus, SecureBus)
+    return stack.bus.inner
+
+
+def warm_route(stack: Stack, publisher: Publisher, *, timeout_s: float = 5.0) -> None:
+    """Put ``b"warm-up"`` on a raw publisher until the router hears one: a new session's
+    first samples may go before its route does. Consumers refuse the warm-ups (unsealed)."""
+    with router_session(stack).subscriber(publisher.key, capacity=1024) as probe:
+
+        def heard() -> bool:
+            publisher.put(b"warm-up")
+            sample = probe.recv(0.01)
+            return sample is not None and sample.payload == b"warm-up"
+
+        assert wait_until(heard, timeout_s=timeout_s), f"no route for {publisher.key}"
 
 
 # --- scenarios -----------------------------------------------------------------------------

@@ -1,8 +1,9 @@
 """Bad input on every key a service subscribes to: refused, counted, logged sparingly, and safe.
 
-The test is a process on the bus (its own Zenoh client session connected to
-the stack's router) publishing what no correct publisher sends, on each key
-some service subscribes to:
+The test is a process on the bus (its own Zenoh client sessions connected to
+the stack's router, each authenticated as an identity that may put the keys
+it injects on, one that does not run in that stack) publishing what no
+correct publisher sends, on each key some service subscribes to:
 
 =================  ====================================
 key                subscribers
@@ -24,6 +25,15 @@ tampered, stale and replayed commands. Each must leave every service running
 grows by at least the number sent), and be logged once per kind per interval,
 not per message.
 
+The bad payloads go sealed by the key's legitimate producer (the test seals
+them itself on a raw authenticated session), so that what refuses them is
+the consumer's decoder. The envelope's own refusals, per key: unsealed, sealed
+by an identity that may not put the key (the key's consumer, the launcher's
+router identity), a forged or tampered signature, sealed for another robot's
+key, truncated, a replay within a session, one of a session superseded by a
+restart, one of a session older than the newest. And no session opens
+without valid credentials, nor puts outside its identity's keys.
+
 Two stacks, one per class, each stopped before the next starts:
 
 * ``TestIdleConsumers``: estimator, planner and supervisor, no simulator, so
@@ -42,7 +52,8 @@ import math
 import re
 import time
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -50,8 +61,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from shared.auth import load_key
-from shared.bus import Publisher, ZenohBus
+from services.launcher.stack import Stack
+from shared.auth import CommandSigner, load_key, new_nonce
+from shared.bus import BusError, Publisher, Sample, ZenohBus
 from shared.codec import (
     INT64_MAX,
     INT64_MIN,
@@ -65,6 +77,7 @@ from shared.codec import (
     StrField,
 )
 from shared.command_gate import MAGIC, CommandSealer
+from shared.envelope import Sealer
 from shared.geometry import GridGeometry
 from shared.keys import Keys
 from shared.messages import (
@@ -83,15 +96,22 @@ from shared.messages import (
     quaternion_from_yaw,
 )
 from shared.scenario import load_scenario, scenario_to_dict
+from shared.secure_bus import SecureBus
 from shared.service import REJECT_LOG_INTERVAL_S
+from shared.trust import producers
 from shared.zenoh_config import ZenohOptions, build_zenoh_config
 
 from .conftest import (
     Observed,
+    identity_credentials,
+    identity_sealer,
     observed_stack,
+    raw_identity_bus,
+    router_session,
     sim_config_file,
     speed_mps,
     wait_until,
+    warm_route,
     write_scenario,
 )
 
@@ -339,53 +359,135 @@ def assert_logged_sparingly(
     assert refusal_lines(obs, service, key=key), f"{service} never logged a refusal on {key}"
 
 
+# Who the test injects each key as: a producer the key allows (the router drops what a
+# session puts outside its identity's keys), and, per stack, one that is not running there,
+# so that the test's session epoch supersedes no real service's on that key. The idle stack
+# runs the planner, which proposes only on a valid grid (one test): a test that needs its own
+# proposals accepted starts a new planner session first (``Attacker.restart``). No simulator
+# runs there: its identity brings the scans, the odometry and the grids.
+IDLE_AS: Mapping[str, str] = {
+    "scan": "sensor_sim",
+    "odometry": "sensor_sim",
+    "grid": "sensor_sim",
+    "proposal": "pvo_planner",
+    "estop": "operator",
+}
+# The robot's stack runs the simulator (scans, odometry, grids: sensor_sim) and the planner:
+# decoder-bad proposals, which only a pvo_planner seal would carry to the supervisor's
+# decoder, would supersede the real planner there; while driving they come unsealed instead.
+ROBOT_AS: Mapping[str, str] = {
+    "scan": "sensors",
+    "odometry": "sensors",
+    "grid": "bof_estimator",
+    "proposal": "pvo_planner",
+    "estop": "operator",
+    "cmd_vel": "supervisor",
+}
+# Identities one service holds: a new session of one supersedes the old for good (its
+# restart, to every consumer). The tools' and sensor drivers' (operator, sensors, ...) may
+# be held by several processes at once, whose sessions the verifier treats as it sees fit.
+ONE_SESSION = frozenset({"sensor_sim", "bof_estimator", "pvo_planner", "supervisor", "ros2_bridge"})
+# A trusted identity that may not put the key: mostly the key's own consumer (the estimator
+# checks scans with public keys only, so it cannot forge them).
+FOREIGN: Mapping[str, str] = {
+    "scan": "bof_estimator",
+    "odometry": "pvo_planner",
+    "grid": "pvo_planner",
+    "proposal": "supervisor",
+    "estop": "supervisor",
+}
+
+
 @dataclass(slots=True)
 class Attacker:
-    """The test's own session on the bus: a warmed-up publisher per key."""
+    """The test's own sessions on the bus, one per identity it injects as (each a client of
+    the stack's router with that identity's credentials), with a warmed-up publisher per key.
 
-    bus: ZenohBus
+    :meth:`send` seals each payload as the key's producer (``cmd_vel``: as it is, the
+    supervisor's command key seals it), so that what judges it is the consumer's decoder;
+    :meth:`send_raw` puts the bytes as they are (an envelope the test built, or none).
+    """
+
+    stack: Stack
+    identities: dict[str, str]  # key -> identity
     publishers: dict[str, Publisher]
+    sealers: dict[str, Sealer]  # identity -> its session's sealer
+
+    def identity(self, key: str) -> str:
+        return self.identities[key]
+
+    def sealer(self, key: str) -> Sealer:
+        return self.sealers[self.identities[key]]
+
+    def restart(self, identity: str) -> Sealer:
+        """A new session epoch for ``identity``: consumers take it as a restart of it."""
+        self.sealers[identity] = identity_sealer(self.stack, identity)
+        return self.sealers[identity]
+
+    def seal(self, key: str, payload: bytes) -> bytes:
+        if key == self.stack.keys.cmd_vel:
+            return payload
+        return self.sealer(key).seal(key, payload)
 
     def send(self, key: str, payloads: Sequence[bytes], *, pace_s: float) -> None:
+        """Seal (when it is put: the stamp is fresh) and put each payload."""
+        self._put(key, payloads, pace_s=pace_s, seal=True)
+
+    def send_raw(self, key: str, payloads: Sequence[bytes], *, pace_s: float) -> None:
+        self._put(key, payloads, pace_s=pace_s, seal=False)
+
+    def _put(self, key: str, payloads: Sequence[bytes], *, pace_s: float, seal: bool) -> None:
         publisher = self.publishers[key]
         for payload in payloads:
-            publisher.put(payload)
+            publisher.put(self.seal(key, payload) if seal else payload)
             if pace_s:
                 time.sleep(pace_s)
 
 
-@pytest.fixture(scope="class")
-def attacker_factory() -> Iterator[list[ZenohBus]]:
-    opened: list[ZenohBus] = []
-    try:
-        yield opened
-    finally:
-        for bus in opened:
-            bus.close()
-
-
-def open_attacker(obs: Observed, keys: Sequence[str], opened: list[ZenohBus]) -> Attacker:
-    """A client of the stack's router with a publisher per key, each put on a route that
-    exists (warm-up samples until the router session hears one: a new publisher's first
-    samples may go before the route does)."""
+def open_attacker(obs: Observed, identities: Mapping[str, str], exits: ExitStack) -> Attacker:
+    """A session per identity of ``identities`` (name -> identity), each with a publisher per
+    key, each put on a route that exists (unsealed warm-ups, refused by every consumer,
+    until the router hears one)."""
     stack = obs.stack
-    assert stack.bus is not None
-    client = ZenohOptions(mode="client", connect=(stack.endpoint,), listen=())
-    bus = ZenohBus(build_zenoh_config(client))
-    opened.append(bus)
-    publishers = {}
-    for key in keys:
-        publisher = bus.publisher(key, block_when_congested=True)
-        with stack.bus.subscriber(key, capacity=1024) as probe:
-
-            def heard(p: Publisher = publisher, s: Any = probe) -> bool:
-                p.put(b"warm-up")
-                sample = s.recv(0.01)
-                return sample is not None and sample.payload == b"warm-up"
-
-            assert wait_until(heard, timeout_s=5.0), f"no route for {key}"
+    sessions: dict[str, ZenohBus] = {}
+    publishers: dict[str, Publisher] = {}
+    by_key: dict[str, str] = {}
+    for name, identity in identities.items():
+        if identity not in sessions:
+            sessions[identity] = exits.enter_context(raw_identity_bus(stack, identity))
+        key = _key(stack.keys, name)
+        publisher = sessions[identity].publisher(key, block_when_congested=True)
+        warm_route(stack, publisher)
         publishers[key] = publisher
-    return Attacker(bus=bus, publishers=publishers)
+        by_key[key] = identity
+    sealers = {identity: identity_sealer(stack, identity) for identity in sessions}
+    return Attacker(stack=stack, identities=by_key, publishers=publishers, sealers=sealers)
+
+
+@dataclass(slots=True)
+class Tally:
+    """What a verifier on the launcher's session, on the consumers' rules, made of a key."""
+
+    opened: int = 0
+    refused: int = 0
+
+
+@contextmanager
+def envelope_tally(obs: Observed, key: str) -> Iterator[Tally]:
+    """Count, from now on, the samples on ``key`` that a verifier of its own (one
+    subscription of the router identity, as a consumer keeps one) opens and refuses."""
+    tally = Tally()
+
+    def on_refused(_key: str, _error: Exception) -> None:
+        tally.refused += 1
+
+    def on_sample(_sample: Sample) -> None:
+        tally.opened += 1
+
+    router = identity_credentials(obs.stack, "router")
+    verifying = SecureBus(router_session(obs.stack), router, obs.stack.keys, on_refused=on_refused)
+    with verifying.subscribe(key, on_sample):  # not closed itself: it is the launcher's session
+        yield tally
 
 
 def crossroad_file(path: Path, *, input_mode: str) -> Path:
@@ -406,18 +508,17 @@ class Idle:
 
 
 @pytest.fixture(scope="class")
-def idle(
-    tmp_path_factory: pytest.TempPathFactory, attacker_factory: list[ZenohBus]
-) -> Iterator[Idle]:
+def idle(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Idle]:
     folder = tmp_path_factory.mktemp("bad_input_idle")
     path = crossroad_file(folder / "crossroad_sensor.toml", input_mode="sensor")
     scenario = load_scenario(path)
-    with observed_stack(
-        scenario, path, run_dir=folder / "run", without=frozenset({"sensor_sim"})
-    ) as obs:
-        keys = obs.stack.keys
-        names = [keys.scan, keys.odometry, keys.grid, keys.proposal, keys.estop]
-        attacker = open_attacker(obs, names, attacker_factory)
+    with (
+        observed_stack(
+            scenario, path, run_dir=folder / "run", without=frozenset({"sensor_sim"})
+        ) as obs,
+        ExitStack() as exits,
+    ):
+        attacker = open_attacker(obs, IDLE_AS, exits)
         yield Idle(obs=obs, attacker=attacker, geometry=scenario.geometry)
 
 
@@ -442,14 +543,21 @@ class TestIdleConsumers:
         if name != "estop":  # EStop has no number to spoil
             assert {"NaN", "infinity", "wrong shape"} <= kinds
 
+        # Sealed by the key's producer, in a session of its own: the envelope lets each
+        # through (the launcher's verifier, on the same rules, opens every one), so what
+        # refuses them is the consumer's decoder.
+        idle.attacker.restart(idle.attacker.identity(key))
         baseline = fresh_stats(obs, services)
         marks = log_mark(obs, services)
         states = obs.states.mark()
         started = time.monotonic()
         pace = PACE_S if name in ("grid", "scan") else 0.002  # the others: callbacks
-        idle.attacker.send(key, [b.payload for b in bads], pace_s=pace)
-        grown = wait_rejected(obs, baseline, at_least=dict.fromkeys(services, len(bads)))
-        elapsed_s = time.monotonic() - started
+        with envelope_tally(obs, key) as tally:
+            idle.attacker.send(key, [b.payload for b in bads], pace_s=pace)
+            grown = wait_rejected(obs, baseline, at_least=dict.fromkeys(services, len(bads)))
+            elapsed_s = time.monotonic() - started
+            assert wait_until(lambda: tally.opened >= len(bads), timeout_s=STATS_TIMEOUT_S)
+            assert tally.refused == 0, "the envelope refused the test's own sealed input"
 
         for service in services:
             assert grown[service] >= len(bads), (
@@ -463,6 +571,159 @@ class TestIdleConsumers:
         if name == "estop":  # each of them asked to engage it, none was a valid EStop
             after = obs.states.wait_for(lambda r: True, start=states, timeout_s=3.0)
             assert after is not None and after.message.state != "estop", after
+
+    @pytest.mark.parametrize("name", sorted(SUBSCRIBERS))
+    def test_unsealed_foreign_forged_or_replayed_input_is_refused_by_the_envelope(
+        self, idle: Idle, name: str
+    ) -> None:
+        obs, attacker, services = idle.obs, idle.attacker, SUBSCRIBERS[name]
+        stack = obs.stack
+        key = _key(stack.keys, name)
+        legit, foreign = attacker.identity(key), FOREIGN[name]
+        allowed = producers(stack.keys)[key]
+        assert legit in allowed and foreign not in allowed and "router" not in allowed
+        # Valid in every way but the envelope: a consumer that let one through would act on
+        # it. The replays carry a payload only the decoder refuses, so that the ones the
+        # envelope must let through still change nothing.
+        message = valid_message(name, seq=2, geometry=idle.geometry)
+        valid = encode(message)
+        spoiled = _pack({**msgpack.unpackb(valid, raw=False), "extra_m": 1.0})
+        refused(type(message), [Bad("unknown field", spoiled)])
+        if name == "estop":
+            # An engage acts before its seal is checked (it only stops the robot; the
+            # router's access control chose who may put it): what the seal guards is the
+            # release, signed with the command key, which is then valid in every way but
+            # its envelope.
+            signer = CommandSigner(load_key(stack.key_file))
+            release = EStop(seq=2, stamp_ns=time.time_ns(), engaged=False,
+                            source="bad-input test", nonce=new_nonce())  # fmt: skip
+            valid, spoiled = signer.sign(encode(release)), signer.sign(spoiled)
+        foreign_key = identity_credentials(stack, foreign).signing_key
+        elsewhere = _key(Keys(prefix=stack.keys.prefix, robot="elsewhere"), name)
+        copies = 3
+        earlier = Sealer(legit, identity_credentials(stack, legit).signing_key)
+        early = earlier.seal(key, spoiled)  # a session of the legit producer, sent late
+        sealer = attacker.restart(legit)
+        first, captured = sealer.seal(key, spoiled), sealer.seal(key, spoiled)
+        tampered = bytearray(sealer.seal(key, valid))
+        tampered[-1] ^= 0x01
+        cases: list[tuple[str, list[bytes]]] = [
+            ("not sealed", [valid] * copies),
+            (
+                f"identity {foreign!r} may not publish on {key}",
+                [Sealer(foreign, foreign_key).seal(key, valid) for _ in range(copies)],
+            ),
+            (
+                f"signature of {legit!r} does not verify",  # another identity's key
+                [Sealer(legit, foreign_key).seal(key, valid) for _ in range(copies)],
+            ),
+            ("signature of", [sealer.seal(elsewhere, valid)] * copies),  # another robot's
+            ("signature of", [bytes(tampered)]),  # changed after sealing
+            ("sealed message truncated", [sealer.seal(key, valid)[:40]] * copies),
+            ("", [first]),  # the envelope lets it through: the decoder refuses it
+            ("not after", [first] * copies),  # the same message again
+        ]
+        pace = PACE_S if name in ("grid", "scan") else 0.002
+        baseline = fresh_stats(obs, services)
+        marks = log_mark(obs, services)
+        started = time.monotonic()
+        with envelope_tally(obs, key) as tally:
+            for _, payloads in cases:
+                attacker.send_raw(key, payloads, pace_s=pace)
+            if legit in ONE_SESSION:
+                # The producer restarts: its new session's first message goes through; then
+                # one of the session it replaced, and one of a session older than the newest.
+                attacker.restart(legit)
+                attacker.send(key, [spoiled], pace_s=pace)
+                cases.append(("", [spoiled]))
+                attacker.send_raw(key, [captured], pace_s=pace)
+                cases.append(("was superseded", [captured]))
+                attacker.send_raw(key, [early], pace_s=pace)
+                cases.append(("new epoch", [early]))
+            # The launcher's own session: the router identity may publish nothing.
+            assert stack.bus is not None
+            with stack.bus.publisher(key) as as_router:
+                for _ in range(copies):
+                    as_router.put(valid)
+            cases.append((f"identity 'router' may not publish on {key}", [valid] * copies))
+            sent = sum(len(payloads) for _, payloads in cases)
+            through = sum(len(payloads) for why, payloads in cases if not why)
+            grown = wait_rejected(obs, baseline, at_least=dict.fromkeys(services, sent))
+            elapsed_s = time.monotonic() - started
+            # The launcher's verifier, on the same rules, opened exactly the ones it must.
+            assert wait_until(lambda: tally.refused >= sent - through, timeout_s=3.0)
+            assert (tally.opened, tally.refused) == (through, sent - through)
+        for service in services:
+            assert grown[service] >= sent, (
+                f"{service} counted {grown[service]} of {sent} badly sealed {name} messages"
+            )
+            # Each reason, as the services group them for their log (the text before the
+            # first ':'), logged once at least (the first of a kind may be older than this).
+            errors = refusal_lines(obs, service, key=key)
+            for reasons in (
+                ("not sealed",),
+                (f"identity {foreign!r} may not publish",),
+                ("identity 'router' may not publish",),
+                (f"signature of {legit!r} does not verify",),
+                ("sealed message truncated",),
+                ("not after", "was superseded", "new epoch"),  # one kind: the stream's order
+            ):
+                assert any(r in e for e in errors for r in reasons), (service, reasons, errors)
+            assert_logged_sparingly(
+                obs, service, key=key, since_line=marks[service], sent=sent, elapsed_s=elapsed_s
+            )
+        assert_all_running(obs, ("bof_estimator", "pvo_planner", "supervisor"))
+        if name == "estop":  # none of them engaged it
+            after = obs.states.wait_for(lambda r: True, start=obs.states.mark(), timeout_s=3.0)
+            assert after is not None and after.message.state != "estop", after
+
+    def test_no_session_joins_without_credentials_or_puts_outside_its_identity(
+        self, idle: Idle
+    ) -> None:
+        obs, attacker = idle.obs, idle.attacker
+        stack, keys = obs.stack, obs.stack.keys
+        # No credentials, a wrong password, an unknown user: the router refuses the session.
+        plain = ZenohOptions(mode="client", connect=(stack.endpoint,), listen=())
+        for settings in (
+            (),
+            (("transport/auth/usrpwd/user", "operator"), ("transport/auth/usrpwd/password", "x")),
+            (("transport/auth/usrpwd/user", "intruder"), ("transport/auth/usrpwd/password", "x")),
+        ):
+            with pytest.raises(BusError):
+                ZenohBus(build_zenoh_config(replace(plain, settings=settings))).close()
+        # Authenticated sessions putting what their identity may not: the router drops it,
+        # even sealed with the right producer's key (a stolen signing key alone is no use).
+        marker = b"marker after the refused puts"
+        with (
+            raw_identity_bus(stack, "observer") as observer,
+            raw_identity_bus(stack, "operator") as operator,
+            router_session(stack).subscriber(keys.all, capacity=4096) as heard,
+        ):
+            dropped: set[bytes] = set()
+            for name in sorted(SUBSCRIBERS):
+                key = _key(keys, name)
+                signer = identity_sealer(stack, attacker.identity(key))
+                payload = signer.seal(
+                    key, encode(valid_message(name, seq=3, geometry=idle.geometry))
+                )
+                for session in (observer, operator) if name != "estop" else (observer,):
+                    with session.publisher(key) as publisher:
+                        for _ in range(3):
+                            publisher.put(payload)
+                dropped.add(payload)
+            with observer.publisher(keys.cmd_vel) as publisher:
+                publisher.put(b"a command from an observer")
+            dropped.add(b"a command from an observer")
+            attacker.send_raw(keys.estop, [marker], pace_s=0.0)
+            deadline = time.monotonic() + 5.0
+            seen: list[bytes] = []
+            while marker not in seen and time.monotonic() < deadline:
+                sample = heard.recv(0.05)
+                if sample is not None:
+                    seen.append(sample.payload)
+            assert marker in seen, "the router did not hear the operator's marker"
+            assert not dropped & set(seen), "the router let a session put outside its identity"
+        assert_all_running(obs, ("bof_estimator", "pvo_planner", "supervisor"))
 
     def test_a_flood_of_garbage_is_counted_but_logged_a_few_times(self, idle: Idle) -> None:
         obs = idle.obs
@@ -553,6 +814,9 @@ class TestIdleConsumers:
         obs, attacker = idle.obs, idle.attacker
         keys = obs.stack.keys
         seq = 10**7
+        # A session of its own: the real planner (which proposed on the grid test's grid)
+        # supersedes an older one of the test's, and a new one starts a new seq baseline.
+        attacker.restart(attacker.identity(keys.proposal))
         baseline = fresh_stats(obs, ("supervisor",))
         attacker.send(
             keys.proposal,
@@ -616,22 +880,22 @@ class Robot:
 
 
 @pytest.fixture(scope="class")
-def robot(
-    tmp_path_factory: pytest.TempPathFactory, attacker_factory: list[ZenohBus]
-) -> Iterator[Robot]:
+def robot(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Robot]:
     folder = tmp_path_factory.mktemp("bad_input_robot")
     path = crossroad_file(folder / "crossroad.toml", input_mode="perfect")
     scenario = load_scenario(path)
     # The simulator steps with the planner alone: without a supervisor no command comes,
     # and the dead-man holds the robot.
     config = sim_config_file(folder / "sensor_sim.toml", required_services=["pvo_planner"])
-    with observed_stack(
-        scenario, path, run_dir=folder / "run", services=("sensor_sim", "pvo_planner"),
-        extra_args={"sensor_sim": ("--config", str(config))},
-    ) as obs:  # fmt: skip
+    with (
+        observed_stack(
+            scenario, path, run_dir=folder / "run", services=("sensor_sim", "pvo_planner"),
+            extra_args={"sensor_sim": ("--config", str(config))},
+        ) as obs,
+        ExitStack() as exits,
+    ):  # fmt: skip
         keys = obs.stack.keys
-        names = [keys.scan, keys.odometry, keys.grid, keys.proposal, keys.estop, keys.cmd_vel]
-        attacker = open_attacker(obs, names, attacker_factory)
+        attacker = open_attacker(obs, ROBOT_AS, exits)
         key = load_key(obs.stack.key_file)
         signer = CommandSealer(key, key_expr=keys.cmd_vel)
         yield Robot(obs=obs, attacker=attacker, geometry=scenario.geometry, signer=signer, key=key)
@@ -713,11 +977,18 @@ class TestTheRobot:
         marks = log_mark(obs, ("sensor_sim",))
         started = time.monotonic()
         sent = 0
-        for burst in range(8):  # 1.6 s, 8 simulator steps: every kind, then the forgeries
-            bads = bad_commands(signer, key=robot.key, replay_seq=1, with_payloads=burst == 0)
-            attacker.send(keys.cmd_vel, [b.payload for b in bads], pace_s=0.001)
-            sent += len(bads)
-            time.sleep(0.2)
+        # And correctly sealed 2 m/s commands, fresh and in order, put by a session whose
+        # identity may not put cmd_vel: the router drops them (the robot never hears them).
+        with (
+            raw_identity_bus(obs.stack, "operator") as operator,
+            operator.publisher(keys.cmd_vel) as not_the_supervisor,
+        ):
+            for burst in range(8):  # 1.6 s, 8 simulator steps: every kind, then the forgeries
+                bads = bad_commands(signer, key=robot.key, replay_seq=1, with_payloads=burst == 0)
+                attacker.send_raw(keys.cmd_vel, [b.payload for b in bads], pace_s=0.001)
+                sent += len(bads)
+                not_the_supervisor.put(signer.seal(_twist(2 * 10**6 + burst, vy_mps=2.0)))
+                time.sleep(0.2)
         last_sent_ns = time.time_ns()
         assert wait_until(lambda: len(obs.truths_since(last_sent_ns)) >= 2, timeout_s=5.0)
 
@@ -743,11 +1014,22 @@ class TestTheRobot:
         baseline = fresh_stats(obs, ("supervisor", "sensor_sim"))
         to_supervisor = 0
         for name in ("scan", "odometry", "grid", "proposal", "estop"):
-            bads = bad_payloads(valid_message(name, seq=10**6, geometry=SMALL_GRID))
-            attacker.send(_key(keys, name), [b.payload for b in bads], pace_s=0.0)
+            key = _key(keys, name)
+            bads = [
+                b.payload for b in bad_payloads(valid_message(name, seq=10**6, geometry=SMALL_GRID))
+            ]
+            if name == "proposal":
+                # Only a pvo_planner seal takes a proposal to the supervisor's decoder, and a
+                # new pvo_planner session would supersede the real planner's (its restart):
+                # these are refused by the envelope, unsealed or sealed by another identity.
+                foreign = identity_sealer(stack, FOREIGN[name])
+                bads += [foreign.seal(key, b) for b in bads]
+                attacker.send_raw(key, bads, pace_s=0.0)
+            else:  # sealed by a producer of the key that is not running here
+                attacker.send(key, bads, pace_s=0.0)
             to_supervisor += len(bads)
         commands = bad_commands(robot.signer, key=robot.key, replay_seq=1)
-        attacker.send(keys.cmd_vel, [b.payload for b in commands], pace_s=0.0)
+        attacker.send_raw(keys.cmd_vel, [b.payload for b in commands], pace_s=0.0)
 
         grown = wait_rejected(
             obs, baseline, at_least={"supervisor": to_supervisor, "sensor_sim": len(commands)}

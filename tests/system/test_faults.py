@@ -41,11 +41,21 @@ from pathlib import Path
 
 import pytest
 
-from shared.auth import CommandSigner, load_key, new_nonce
+from services.launcher.stack import Stack, StackOptions
+from shared.auth import AuthError, CommandSigner, load_key, new_nonce
 from shared.bus import Publisher, Sample
 from shared.clock import NS_PER_S
-from shared.keys import Keys
-from shared.messages import EStop, GroundTruth, Odometry, Twist, encode, quaternion_from_yaw
+from shared.command_gate import CommandSealer, CommandVerifier
+from shared.messages import (
+    EStop,
+    GroundTruth,
+    Odometry,
+    Proposal,
+    Twist,
+    decode,
+    encode,
+    quaternion_from_yaw,
+)
 from shared.scenario import Scenario
 
 from .conftest import (
@@ -57,12 +67,16 @@ from .conftest import (
     TICK_S,
     Observed,
     Received,
+    SessionTap,
     fault_lines,
+    identity_bus,
+    identity_sealer,
     kill,
     log_time_ns,
     long_crossroad,
     observed_stack,
     publish_proposal,
+    raw_identity_bus,
     sim_config_file,
     speed_mps,
     unique_prefix,
@@ -370,8 +384,11 @@ def test_planner_killed_brakes_and_restart_needs_fresh_proposals(
 def test_estop_latches_and_release_needs_fresh_proposals(moving_stack: SharedStack) -> None:
     """Fault 9: e-stop engaged while moving, held while proposals keep coming, released."""
     obs = moving_stack.ready()
-    assert obs.stack.bus is not None
-    with obs.stack.bus.publisher(obs.stack.keys.estop) as estop:
+    # The operator's session (as `pvonav estop` and `release` join): its e-stops sealed.
+    with (
+        identity_bus(obs.stack, "operator") as operator,
+        operator.publisher(obs.stack.keys.estop) as estop,
+    ):
 
         def engage() -> None:
             message = EStop(seq=0, stamp_ns=time.time_ns(), engaged=True, source="test_faults")
@@ -469,20 +486,35 @@ def test_an_estop_gets_through_a_flood(moving_stack: SharedStack) -> None:
         )
     )
     engage = encode(EStop(seq=0, stamp_ns=time.time_ns(), engaged=True, source="flood"))
+    keys = obs.stack.keys
+    # Each message sealed by a producer its key allows (odometry: a sensor driver's, the
+    # simulator's own being another; e-stops: the operator's), before the flood: it goes
+    # out as fast as one client puts them, not as fast as the test signs.
+    as_sensors, as_operator = (
+        identity_sealer(obs.stack, "sensors"),
+        identity_sealer(obs.stack, "operator"),
+    )
+    pairs = [
+        (as_sensors.seal(keys.odometry, odometry), as_operator.seal(keys.estop, engage))
+        for _ in range(FLOOD_MESSAGES // 2)
+    ]
     rss_before_mb = _rss_mb(supervisor_pid)
     flooded = threading.Event()
     sent = [0]
-    keys = obs.stack.keys
     with (
-        obs.stack.bus.publisher(keys.odometry) as odom_pub,
-        obs.stack.bus.publisher(keys.estop) as estop_pub,
+        raw_identity_bus(obs.stack, "sensors") as sensors,
+        raw_identity_bus(obs.stack, "operator") as operator,
+        sensors.publisher(keys.odometry) as odom_pub,
+        operator.publisher(keys.estop) as estop_pub,
     ):
 
         def flood() -> None:
             deadline = time.monotonic() + FLOOD_MAX_S
-            while sent[0] < FLOOD_MESSAGES and time.monotonic() < deadline:
-                odom_pub.put(odometry)
-                estop_pub.put(engage)
+            for sealed_odometry, sealed_engage in pairs:
+                if time.monotonic() >= deadline:
+                    break
+                odom_pub.put(sealed_odometry)
+                estop_pub.put(sealed_engage)
                 sent[0] += 2
             flooded.set()
 
@@ -523,7 +555,10 @@ def test_an_estop_gets_through_a_flood(moving_stack: SharedStack) -> None:
     # Released (fresh, signed, repeated as `pvonav release` does while the flood's backlog
     # drains): motion resumes on fresh proposals, as after any e-stop.
     signer = CommandSigner(load_key(obs.stack.key_file))
-    with obs.stack.bus.publisher(keys.estop) as estop_pub:
+    with (
+        identity_bus(obs.stack, "operator") as releasing,
+        releasing.publisher(keys.estop) as estop_pub,
+    ):
         release_until_out_of_estop(obs, estop_pub, signer)
 
 
@@ -554,22 +589,60 @@ def release_until_out_of_estop(obs: Observed, estop: Publisher, signer: CommandS
     )
 
 
+class _TappedPublisher:
+    """A raw publisher whose payloads go out sealed in a tapped producer's session."""
+
+    def __init__(self, inner: Publisher, tap: SessionTap) -> None:
+        self._inner = inner
+        self._tap = tap
+        self.skip = 0  # counters to leave out before the next one (then none)
+
+    @property
+    def key(self) -> str:
+        return self._inner.key
+
+    def put(self, payload: bytes) -> None:
+        self._inner.put(self._tap.seal(payload, skip=self.skip))
+        self.skip = 0
+
+    def close(self) -> None:
+        self._inner.close()
+
+    def __enter__(self) -> _TappedPublisher:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+
 def test_stale_proposal_burst_is_refused_and_brakes(moving_stack: SharedStack) -> None:
-    """Fault 6: a burst of proposals stamped 1 s ago (a stall, then delivered together)."""
+    """Fault 6: a burst of proposals stamped 1 s ago (a stall, then delivered together).
+
+    The burst is the planner's own (in its session: ``SessionTap``), as a stall would
+    deliver it; its next few proposals, whose counters the burst took, are replays then.
+    """
     obs = moving_stack.ready()
-    assert obs.stack.bus is not None
     burst = 5
-    with obs.stack.bus.publisher(obs.stack.keys.proposal) as publisher:
+    keys = obs.stack.keys
+    with (
+        SessionTap(obs.stack, "pvo_planner", keys.proposal) as planner,
+        raw_identity_bus(obs.stack, "pvo_planner") as session,
+        session.publisher(keys.proposal) as raw,
+    ):
         burst_seqs: list[int] = []
         rejected_before: list[int] = []
+        publisher = _TappedPublisher(raw, planner)
 
         def count_rejections() -> None:
+            # Right after one of the planner's: the burst takes the counters after it.
+            assert planner.next_payload(timeout_s=2.0) is not None, "no planner proposal"
             rejected_before.append(obs.states.snapshot()[-1].message.num_rejected)
 
         def deliver_burst() -> None:
             # Sequence numbers ahead of the planner's, so only the stamp is wrong.
             base = max(p.message.seq for p in obs.proposals.snapshot()) + 1000
             stamp_ns = time.time_ns() - NS_PER_S
+            publisher.skip = 1  # room for the planner's next, in flight: before, or refused
             for i in range(burst):
                 publish_proposal(
                     publisher, seq=base + i, stamp_ns=stamp_ns, velocity_mps=(1.0, 1.0)
@@ -593,21 +666,26 @@ def test_stale_proposal_burst_is_refused_and_brakes(moving_stack: SharedStack) -
 
 
 def test_no_safe_velocity_brakes_at_once(moving_stack: SharedStack) -> None:
-    """Fault 7: a proposal marked braking (the planner found no safe velocity)."""
+    """Fault 7: a proposal marked braking (the planner found no safe velocity), in the
+    planner's own session (``SessionTap``): the planner itself says so."""
     obs = moving_stack.ready()
-    assert obs.stack.bus is not None
-    with obs.stack.bus.publisher(obs.stack.keys.proposal) as publisher:
+    keys = obs.stack.keys
+    with (
+        SessionTap(obs.stack, "pvo_planner", keys.proposal) as planner,
+        raw_identity_bus(obs.stack, "pvo_planner") as session,
+        session.publisher(keys.proposal) as raw,
+    ):
+        publisher = _TappedPublisher(raw, planner)
         latest_seq: list[int] = []
         sent_wall_ns: list[int] = []
 
         def after_a_planner_proposal() -> None:
-            # Right after a planner proposal, with the next seq: the planner's own next
-            # one (the same seq) is then refused as a repeat, and the ones after count.
-            latest = obs.proposals.wait_for(
-                lambda _: True, start=obs.proposals.mark(), timeout_s=2.0
-            )
+            # Right after a planner proposal, with the next seq and the next counter: the
+            # planner's own next one (the same counter, the same seq) is then refused as a
+            # replay, and the ones after count.
+            latest = planner.next_payload(timeout_s=2.0)
             assert latest is not None, "no planner proposal"
-            latest_seq.append(latest.message.seq)
+            latest_seq.append(decode(Proposal, latest).seq)
 
         def propose_braking() -> None:
             sent_wall_ns.append(time.time_ns())
@@ -734,11 +812,18 @@ class _Relay:
 
 
 @contextmanager
-def scan_cutting_relay(obs: Observed, *, sim_keys: Keys) -> Iterator[_Relay]:
-    """Forward the simulator's topics (under ``sim_keys``) to the stack's, and its commands
-    back; once ``cut`` is set, scans are no longer forwarded and everything else still is."""
-    bus, keys = obs.stack.bus, obs.stack.keys
-    assert bus is not None
+def scan_cutting_relay(obs: Observed, *, sim_stack: Stack) -> Iterator[_Relay]:
+    """Forward the simulator's topics from its own stack (``sim_stack``: a router, keys and
+    credentials of its own) to the observed stack's, and the supervisor's commands back;
+    once ``cut`` is set, scans are no longer forwarded and everything else still is.
+
+    On the stack's side the relay is the simulator (its identity, which runs nowhere
+    there): what it forwards it has checked (the simulator's seals, on ``sim_stack``'s
+    router session) and seals again. The commands it forwards only when the supervisor's
+    seal holds (the stack's command key, its key), sealed again for the simulator's key
+    with ``sim_stack``'s command key; their ``seq`` and stamps are the supervisor's."""
+    keys, sim_keys = obs.stack.keys, sim_stack.keys
+    assert obs.stack.bus is not None and sim_stack.bus is not None
     relay = _Relay(cut=threading.Event(), forwarded_after_cut={}, lock=threading.Lock())
     routes = {
         sim_keys.scan: keys.scan,
@@ -746,9 +831,15 @@ def scan_cutting_relay(obs: Observed, *, sim_keys: Keys) -> Iterator[_Relay]:
         sim_keys.grid: keys.grid,
         sim_keys.ground_truth: keys.ground_truth,
     }
+    supervisor_seal = CommandVerifier(load_key(obs.stack.key_file), key_expr=keys.cmd_vel)
+    sim_seal = CommandSealer(load_key(sim_stack.key_file), key_expr=sim_keys.cmd_vel)
     with ExitStack() as exits:
-        publishers = {src: exits.enter_context(bus.publisher(dst)) for src, dst in routes.items()}
-        commands = exits.enter_context(bus.publisher(sim_keys.cmd_vel))
+        as_sim = exits.enter_context(identity_bus(obs.stack, "sensor_sim"))
+        publishers = {
+            src: exits.enter_context(as_sim.publisher(dst, block_when_congested=dst == keys.grid))
+            for src, dst in routes.items()
+        }
+        commands = exits.enter_context(sim_stack.bus.publisher(sim_keys.cmd_vel))
 
         def forward(sample: Sample) -> None:
             key, payload = sample.key, sample.payload
@@ -759,53 +850,61 @@ def scan_cutting_relay(obs: Observed, *, sim_keys: Keys) -> Iterator[_Relay]:
                     relay.forwarded_after_cut[key] = relay.forwarded_after_cut.get(key, 0) + 1
             publishers[key].put(payload)
 
+        def forward_command(sample: Sample) -> None:
+            try:
+                opened = supervisor_seal.open(sample.payload)
+            except AuthError:
+                return
+            commands.put(sim_seal.seal(opened.payload))
+
         for src in routes:
-            exits.enter_context(bus.subscribe(src, forward))
-        # Signed by the supervisor with the stack's key, which the simulator holds too.
-        exits.enter_context(bus.subscribe(keys.cmd_vel, lambda s: commands.put(s.payload)))
+            exits.enter_context(sim_stack.bus.subscribe(src, forward))
+        exits.enter_context(obs.stack.bus.subscribe(keys.cmd_vel, forward_command))
         yield relay
 
 
 def test_scans_stop_brakes(tmp_path: Path) -> None:
     """Fault 4: the scans stop while odometry, grid and ground truth keep coming.
 
-    The simulator cannot be told to stop scanning, so it runs under a key
-    prefix of its own and the test relays its topics to the stack's (and the
-    commands back), then stops relaying the scans only. The relay stands in
-    for the simulator's liveliness on the stack's side and for the planner's
-    and supervisor's on the simulator's (it declares them only once those are
-    alive).
+    The simulator cannot be told to stop scanning, so it runs in a stack of its own (its
+    own router, key prefix and credentials) and the test relays its topics to the
+    stack's (and the commands back), then stops relaying the scans only. The relay stands
+    in for the simulator's liveliness on the stack's side (as the simulator's identity)
+    and for the planner's and supervisor's on the simulator's (it declares them only once
+    those are alive).
     """
     path = tmp_path / "crossroad_long.toml"
     scenario = long_crossroad(path)
-    sim_keys = Keys(prefix=unique_prefix(), robot="r0")
     with observed_stack(
         scenario,
         path,
         run_dir=tmp_path / "run",
         services=("supervisor", "pvo_planner"),
-        extra_args={"sensor_sim": ("--prefix", sim_keys.prefix)},
     ) as obs:
         stack = obs.stack
-        bus = stack.bus
-        assert bus is not None
-        sim_alive = threading.Event()
-
-        def on_token(key: str, alive: bool) -> None:
-            if key == sim_keys.liveliness("sensor_sim") and alive:
-                sim_alive.set()
-
+        sim_options = StackOptions(
+            scenario=scenario,
+            scenario_arg=str(path),
+            clock=stack.options.clock,
+            prefix=unique_prefix(),
+            run_dir=tmp_path / "sim_run",
+        )
         with ExitStack() as exits:
-            relay = exits.enter_context(scan_cutting_relay(obs, sim_keys=sim_keys))
-            exits.enter_context(bus.watch_liveliness(sim_keys.liveliness_all, on_token))
-            stack.start("sensor_sim")
-            assert sim_alive.wait(60.0), f"the simulator did not come up; see {stack.run_dir}"
+            sim_stack = exits.enter_context(Stack(sim_options))
+            assert sim_stack.bus is not None
+            relay = exits.enter_context(scan_cutting_relay(obs, sim_stack=sim_stack))
+            # The simulator waits for the planner and the supervisor: alive, on the stack.
             for token in (
-                stack.keys.liveliness("sensor_sim"),
-                sim_keys.liveliness("pvo_planner"),
-                sim_keys.liveliness("supervisor"),
+                sim_stack.keys.liveliness("pvo_planner"),
+                sim_stack.keys.liveliness("supervisor"),
             ):
-                exits.enter_context(bus.declare_liveliness(token))
+                exits.enter_context(sim_stack.bus.declare_liveliness(token))
+            sim_stack.start("sensor_sim")
+            assert sim_stack.wait_alive(["sensor_sim"], timeout_s=60.0), (
+                f"the simulator did not come up; see {sim_stack.run_dir}"
+            )
+            as_sim = exits.enter_context(identity_bus(stack, "sensor_sim"))
+            exits.enter_context(as_sim.declare_liveliness(stack.keys.liveliness("sensor_sim")))
 
             cause = "scan_stale"
             braked = inject_expecting_braking(
@@ -818,6 +917,7 @@ def test_scans_stop_brakes(tmp_path: Path) -> None:
             expect_stop_logged(obs, braked, cause=cause)
             with relay.lock:
                 after = dict(relay.forwarded_after_cut)
+            sim_keys = sim_stack.keys
             for key in (sim_keys.odometry, sim_keys.grid, sim_keys.ground_truth):
                 assert after.get(key, 0) >= 2, f"only the scans were to stop; relayed {after}"
 

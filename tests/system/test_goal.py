@@ -7,7 +7,8 @@ north, so that the run cannot end at it while the test is under way; its
 router listens on a free loopback port under a key prefix of its own. As
 soon as the stack is ready the test sends the robot to a point beside its
 start, behind it and off the corridor's axis, with ``pvonav goal`` as a user
-types it, and listens on the router for ``nav/status`` and the ground truth.
+types it (the tool finds the run's credentials by itself), and listens on the
+router for ``nav/status`` and the ground truth, as the ``observer`` identity.
 
 The simulator follows ``nav/goal`` too: its ``reached_goal``/``done`` refer to
 the latest goal, so the run ends there and ``pvonav up`` exits 0.
@@ -30,13 +31,20 @@ from typing import Any
 
 import pytest
 
-from shared.bus import Sample, ZenohBus
+from shared.bus import Sample
 from shared.keys import Keys
 from shared.messages import Goal, GroundTruth, NavStatus, decode
 from shared.scenario import Scenario, load_scenario, scenario_to_dict
-from shared.zenoh_config import ZenohOptions, build_zenoh_config
+from shared.trust import stack_credentials_dir
 
-from .conftest import REPO, START_TIMEOUT_S, unique_prefix, wait_until, write_scenario
+from .conftest import (
+    REPO,
+    START_TIMEOUT_S,
+    secure_session,
+    unique_prefix,
+    wait_until,
+    write_scenario,
+)
 
 pytestmark = pytest.mark.system
 
@@ -146,9 +154,11 @@ def test_goal_redirects_the_running_stack(tmp_path: Path) -> None:
         assert ready and launcher.poll() is None, (
             f"stack not ready in {START_TIMEOUT_S} s: {launcher_log.read_text()[-3000:]}"
         )
-        client = ZenohOptions(mode="client", connect=(endpoint,), listen=())
+        # `pvonav up` made this run's credentials where this machine's tools find them;
+        # the test listens as they do (observer), and checks what it hears.
+        folder = stack_credentials_dir(port)
         with (
-            ZenohBus(build_zenoh_config(client)) as bus,
+            secure_session(folder, "observer", keys=keys, endpoint=endpoint) as bus,
             bus.subscribe(keys.nav_status, heard.on(NavStatus, heard.statuses)),
             bus.subscribe(keys.goal, heard.on(Goal, heard.goals)),
             bus.subscribe(keys.ground_truth, heard.on(GroundTruth, heard.truths)),

@@ -1,7 +1,8 @@
 """The estimator under a scan flood: it keeps the latest scan, never a queue.
 
 One ``bof_estimator`` process runs alone (started by the launcher's
-``Stack``); the test is its sensor: it publishes realistic 360-beam scans of
+``Stack``); the test is its sensor (a session as the ``sensors`` identity,
+sealing what it puts): it publishes realistic 360-beam scans of
 the crossroad world, with their odometry, far faster than the scenario's
 rate, for a bounded time, and listens to the grids that come back.
 
@@ -37,6 +38,8 @@ from shared.bus import Publisher, Sample
 from shared.clock import NS_PER_S, Pacer, SystemClock
 from shared.messages import CodecError, GridMsg, Odometry, decode, encode, quaternion_from_yaw
 from shared.scenario import Scenario, load_scenario, with_overrides
+
+from .conftest import identity_bus
 
 pytestmark = pytest.mark.system
 
@@ -140,8 +143,11 @@ def test_estimator_keeps_the_latest_scan_under_a_scan_flood(tmp_path: Path) -> N
         keys = stack.keys
         with (
             stack.bus.subscribe(keys.grid, log.on_grid),
-            stack.bus.publisher(keys.scan) as scan_pub,
-            stack.bus.publisher(keys.odometry) as odometry_pub,
+            # The test is the robot's sensor driver: it joins as the identity real sensor
+            # publishers have, and seals what it publishes.
+            identity_bus(stack, "sensors") as sensors,
+            sensors.publisher(keys.scan) as scan_pub,
+            sensors.publisher(keys.odometry) as odometry_pub,
         ):
             sensor = Sensor(scenario, scan_pub=scan_pub, odometry_pub=odometry_pub)
             estimator = stack.start("bof_estimator")

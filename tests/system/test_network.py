@@ -5,9 +5,15 @@ for two machines. Namespace A holds the robot's side: a Zenoh router
 process (listening on A's loopback and on its end of the veth), the
 simulator, the supervisor and a monitor (a client of the router that prints
 what it hears as JSON lines: this file, run as a script). Namespace B holds
-the planner alone, a peer of the router across the veth. Every non-loopback
+the planner alone, a client of the router across the veth. Every non-loopback
 address lives on the veth, inside the namespaces; deleting the namespaces at
 the end deletes the veth with them.
+
+Both hosts share one credentials folder (``make_credentials``, as ``pvonav
+keys`` makes one to copy to each machine): the router authenticates every
+session and applies its access control, each service joins as a client with
+its own identity and seals what it publishes, and the monitor listens as the
+``observer`` identity, checking each seal.
 
 The run (realtime clock, perfect input, the crossroad without its discs so
 the planner never brakes by itself): once the robot drives, B's end of the
@@ -46,13 +52,15 @@ import pytest
 
 # The monitor runs this file as a script: only light imports here (no torch), so that it
 # is listening within a second; the test's own heavy imports are in the fixture.
-from shared.auth import AuthError, load_key, new_key_file
+from shared.auth import AuthError, load_key
 from shared.bus import BusError, Sample, ZenohBus
 from shared.command_gate import CommandVerifier
 from shared.keys import Keys
 from shared.messages import CodecError, GroundTruth, Proposal, SupervisorState, Twist, decode
 from shared.scenario import load_scenario, scenario_to_dict
+from shared.secure_bus import SecureBus
 from shared.service import StopSignals
+from shared.trust import load_credentials, make_credentials, zenoh_settings
 from shared.zenoh_config import ZenohOptions, build_zenoh_config
 
 pytestmark = pytest.mark.system
@@ -194,14 +202,24 @@ class Processes:
 
 
 def _service(
-    name: str, *, keys: Keys, connect: str | None, listen: str, extra: Sequence[str] = ()
+    name: str,
+    *,
+    keys: Keys,
+    credentials: Path,
+    connect: str | None = None,
+    listen: Sequence[str] = (),
+    extra: Sequence[str] = (),
 ) -> list[str]:
+    """``python -m services.<name>`` with the shared credentials: the router (``connect``
+    None) listening on ``listen``, any other a client of the router at ``connect``."""
     argv = [
         sys.executable, "-m", f"services.{name}", "--robot", keys.robot, "--prefix", keys.prefix,
-        "--listen", listen,
+        "--credentials", str(credentials),
     ]  # fmt: skip
+    for endpoint in listen:
+        argv += ["--listen", endpoint]
     if connect is not None:
-        argv += ["--connect", connect, "--mode", "peer"]
+        argv += ["--connect", connect, "--mode", "client"]
     config = DEPLOY_SERVICES / f"{name}.toml"
     if config.is_file():
         argv += ["--config", str(config)]
@@ -303,8 +321,9 @@ def cut_run(tmp_path_factory: pytest.TempPathFactory) -> CutRun:
     scenario_path = tmp_path / "crossroad_without_discs.toml"
     scenario_path.write_text(toml_text(data))
     step_s = load_scenario(scenario_path).planner.step_s
-    key_file = tmp_path / "command.key"
-    new_key_file(key_file)
+    # One folder for both hosts, as `pvonav keys` makes one to copy to each machine.
+    credentials = make_credentials(tmp_path / "credentials")
+    key_file = credentials / "command.key"
     keys = Keys(prefix=f"t{uuid.uuid4().hex[:8]}", robot="r0")
     local_port, veth_port = free_port(), free_port()
     local = f"tcp/127.0.0.1:{local_port}"  # A's loopback
@@ -316,9 +335,7 @@ def cut_run(tmp_path_factory: pytest.TempPathFactory) -> CutRun:
             processes.start(
                 "router",
                 ns=hosts.a,
-                argv=_service(
-                    "router", keys=keys, connect=None, listen=local, extra=["--listen", remote]
-                ),
+                argv=_service("router", keys=keys, credentials=credentials, listen=[local, remote]),
             )
             monitor = processes.start(
                 "monitor",
@@ -326,6 +343,7 @@ def cut_run(tmp_path_factory: pytest.TempPathFactory) -> CutRun:
                 argv=[
                     sys.executable, __file__, "--connect", local, "--prefix", keys.prefix,
                     "--robot", keys.robot, "--command-key-file", str(key_file),
+                    "--credentials", str(credentials),
                 ],
                 stdout_pipe=True,
             )  # fmt: skip
@@ -345,14 +363,14 @@ def cut_run(tmp_path_factory: pytest.TempPathFactory) -> CutRun:
             ]  # fmt: skip
             for name, extra in (("supervisor", supervisor_extra), ("sensor_sim", sensor_sim_extra)):
                 argv = _service(
-                    name, keys=keys, connect=local, listen="tcp/127.0.0.1:0", extra=extra
+                    name, keys=keys, credentials=credentials, connect=local, extra=extra
                 )
                 processes.start(name, ns=hosts.a, argv=argv)
             planner_argv = _service(
                 "pvo_planner",
                 keys=keys,
+                credentials=credentials,
                 connect=remote,
-                listen=f"tcp/{ADDRESS_B}:0",
                 extra=["--scenario", str(scenario_path)],
             )
             processes.start("pvo_planner", ns=hosts.b, argv=planner_argv)
@@ -476,9 +494,11 @@ def _monitor(argv: Sequence[str]) -> int:
     parser.add_argument("--prefix", required=True)
     parser.add_argument("--robot", required=True)
     parser.add_argument("--command-key-file", type=Path, required=True)
+    parser.add_argument("--credentials", type=Path, required=True)
     parser.add_argument("--connect-timeout-s", type=float, default=10.0)
     args = parser.parse_args(argv)
     keys = Keys(prefix=args.prefix, robot=args.robot)
+    credentials = load_credentials(args.credentials, "observer")
     verifier = CommandVerifier(load_key(args.command_key_file), key_expr=keys.cmd_vel)
     lock = threading.Lock()
 
@@ -515,13 +535,23 @@ def _monitor(argv: Sequence[str]) -> int:
         s = decode(SupervisorState, sample.payload)
         emit("state", arrived_ns, state=s.state, reason=s.reason)
 
+    def on_refused(key: str, error: Exception) -> None:  # a seal that does not verify
+        emit("refused", time.monotonic_ns(), key=key, error=str(error))
+
     stop = threading.Event()
-    options = ZenohOptions(mode="client", connect=(args.connect,))
+    options = ZenohOptions(
+        mode="client",
+        connect=(args.connect,),
+        listen=(),
+        settings=zenoh_settings(credentials, keys=keys, router=False),
+    )
     # A client fails at once without a router, and the router starts beside us: retry.
     deadline = time.monotonic() + args.connect_timeout_s
     while True:
         try:
-            bus = ZenohBus(build_zenoh_config(options))
+            bus = SecureBus(
+                ZenohBus(build_zenoh_config(options)), credentials, keys, on_refused=on_refused
+            )
             break
         except BusError:
             if time.monotonic() > deadline:

@@ -3,10 +3,15 @@
 Two network namespaces joined by a veth pair stand for two machines, as in
 ``test_network``. The deployment is the one the README gives for machines
 apart ("Across machines"): namespace A is the robot's computer, with the
-Zenoh router, the simulator and the supervisor (peers of the router, meshed on
-A's loopback) and a monitor (a peer too, so that it hears A's traffic while
-the router is down; this file run as a module); namespace B holds the planner,
-a **client** of A's router, so everything it sends and gets crosses the link.
+Zenoh router, the simulator, the supervisor and a monitor (this file run as a
+module), each a client of the router; namespace B holds the planner, a
+**client** of A's router, so everything it sends and gets crosses the link.
+Both hosts share one credentials folder (``make_credentials``, as ``pvonav
+keys`` makes one to copy to each machine): the router authenticates every
+session and applies its access control, each service seals what it
+publishes, and the monitor listens as the ``observer`` identity, checking
+each seal. With credentials every session is a client of the router (a peer
+would bypass its access control), so nothing crosses while it is down.
 The realtime clock, perfect input, the crossroad with a long south corridor
 (``conftest.long_crossroad``): the robot drives at full speed far from
 anything when each fault comes.
@@ -23,10 +28,14 @@ anything when each fault comes.
    late, proposals on time) the supervisor refuses proposals planned on a scan
    older than its grid deadline (``invalid_proposal:input_too_old``).
 2. **A router restart.** SIGKILL the router while the robot drives, start it
-   again on the same endpoints: the supervisor brakes within its deadline, the
-   sessions reconnect by themselves, and motion resumes only on proposals
-   made after the router came back. A second run does the same with the
-   planner a *peer* listening on B's veth (``test_network``'s mesh), where
+   again on the same endpoints (the same credentials folder): every link goes
+   with it, so the supervisor's brake is read from its log (within its
+   deadline, though no command reaches the robot), the simulator's dead-man
+   stops the robot (its log, then the first ground truths after the restart),
+   the sessions reconnect by themselves, and motion resumes only on proposals
+   made after the router came back. Two runs do the same with every process
+   ``--insecure`` and the planner a *peer* listening on B's veth
+   (``test_network``'s old mesh, which only exists without credentials), where
    the peers reach each other without the router: what the supervisor does
    there is recorded, and ``--require router`` makes it a fault.
 3. **A jump of B's wall clock.** A namespace has no CLOCK_REALTIME of its own
@@ -36,7 +45,10 @@ anything when each fault comes.
    process, Zenoh's threads in it included, sees its wall clock jump, the
    monotonic clock does not (``FAKETIME_DONT_FAKE_MONOTONIC``). 5 s forward,
    back, 5 s backward, back: the supervisor brakes within its deadline when
-   the stamps lose their meaning and resumes only on fresh proposals.
+   the stamps lose their meaning and resumes only on fresh proposals. Ahead,
+   the planner finds every grid stale and the supervisor every seal of the
+   planner's stamped too far ahead; behind, the planner's envelope refuses
+   every grid as sealed too far ahead of its clock: proposals stop either way.
 
 Every figure measured is printed (``-s`` shows them) and asserted against the
 deadline ``deploy/services/supervisor.toml`` gives plus ``BRAKE_SLACK_S``.
@@ -70,11 +82,13 @@ import pytest
 # is listening within a second; the heavy ones (the conftest's) are in the fixtures.
 from services.supervisor.config import SupervisorConfig, load_config
 from shared.auth import AuthError, load_key, new_key_file
-from shared.bus import Sample, ZenohBus
+from shared.bus import Bus, BusError, Sample, ZenohBus
 from shared.command_gate import CommandVerifier
 from shared.keys import Keys
 from shared.messages import CodecError, GroundTruth, Proposal, SupervisorState, Twist, decode
+from shared.secure_bus import SecureBus
 from shared.service import StopSignals
+from shared.trust import load_credentials, make_credentials, zenoh_settings
 from shared.zenoh_config import ZenohOptions, build_zenoh_config
 
 from .test_network import (
@@ -114,6 +128,7 @@ FAULT_SPEED_MPS = 2.0  # each fault finds the robot this fast (its top speed: 2.
 DRIVE_WINDOW_S = 4.0  # driven under moderate latency, watched for brakes
 MIN_MEAN_SPEED_MPS = 1.0  # over that window: it drives, not creeps
 RESUME_DEADLINE_S = 10.0  # reconnection (client retries, peers' 1 s) and three fresh proposals
+MONITOR_CONNECT_TIMEOUT_S = 10.0  # a client fails at once without a router: the monitor retries
 MESH_OUTAGE_S = 2.0  # how long the router stays down in the mesh that does not brake
 CLOCK_JUMP_S = 5.0
 # libfaketime re-reads its offset file once the (real) second changes: the jump lands
@@ -121,6 +136,8 @@ CLOCK_JUMP_S = 5.0
 FAKETIME_REREAD_S = 1.0
 # Between the monitor's and the supervisor's arrival of one sample, both in namespace A.
 ARRIVAL_SKEW_S = 0.05
+# What a consumer logs of a message sealed further ahead of its clock than it allows.
+AHEAD_OF_ITS_CLOCK = "ahead of this clock"
 
 
 def _report(name: str, figures: dict[str, object]) -> None:
@@ -136,14 +153,16 @@ def _argv(
     *,
     keys: Keys,
     mode: str,
+    trust: Sequence[str],
     connect: Sequence[str] = (),
     listen: Sequence[str] = (),
     extra: Sequence[str] = (),
 ) -> list[str]:
-    """``python -m services.<name>`` with its deploy config and the Zenoh endpoints."""
+    """``python -m services.<name>`` with its deploy config, ``trust`` (``--credentials DIR``
+    or ``--insecure``) and the Zenoh endpoints."""
     argv = [
         sys.executable, "-m", f"services.{name}", "--robot", keys.robot, "--prefix", keys.prefix,
-        "--mode", mode,
+        "--mode", mode, *trust,
     ]  # fmt: skip
     for endpoint in connect:
         argv += ["--connect", endpoint]
@@ -219,17 +238,26 @@ class Wiring:
 
     Attributes:
         planner_mode: ``client`` (the README's machines apart) or ``peer`` (listening on
-            B's veth: ``test_network``'s mesh, where A's peers reach it directly).
+            B's veth: ``test_network``'s old mesh, where A's peers reach it directly;
+            ``insecure`` only).
         relay: the planner's link goes through ``relay.py`` (the router then listens on
             A's loopback only).
         require: the supervisor's ``--require`` services.
         planner_env: ``NAME=VALUE`` settings for the planner's process alone.
+        insecure: every process ``--insecure`` (no credentials, no seals), A's peers meshed
+            on A's loopback and the monitor one of them: the only way a peer mesh exists,
+            since a service with credentials joins the router as a client.
     """
 
     planner_mode: str = "client"
     relay: bool = False
     require: tuple[str, ...] = ("sensor_sim", "pvo_planner")
     planner_env: tuple[str, ...] = ()
+    insecure: bool = False
+
+    def __post_init__(self) -> None:
+        if self.planner_mode == "peer" and not self.insecure:
+            raise ValueError("a peer bypasses the router's access control: insecure only")
 
 
 @dataclass(slots=True)
@@ -315,8 +343,17 @@ def two_host_stack(tmp_path: Path, wiring: Wiring) -> Iterator[TwoHostStack]:
 
     scenario_path = tmp_path / "crossroad_long.toml"
     scenario = long_crossroad(scenario_path)
-    key_file = tmp_path / "command.key"
-    new_key_file(key_file)
+    if wiring.insecure:
+        key_file = tmp_path / "command.key"
+        new_key_file(key_file)
+        trust = ["--insecure"]
+        monitor_trust: list[str] = []
+    else:
+        # One folder for both hosts, as `pvonav keys` makes one to copy to each machine.
+        credentials = make_credentials(tmp_path / "credentials")
+        key_file = credentials / "command.key"
+        trust = ["--credentials", str(credentials)]
+        monitor_trust = trust
     keys = Keys(prefix=f"t{uuid.uuid4().hex[:8]}", robot="r0")
     local = f"tcp/127.0.0.1:{free_port()}"  # A's loopback
     remote = f"tcp/{ADDRESS_A}:{free_port()}"  # A's end of the veth
@@ -325,7 +362,9 @@ def two_host_stack(tmp_path: Path, wiring: Wiring) -> Iterator[TwoHostStack]:
     with two_hosts() as hosts:
         try:
             router_listen = [local] if wiring.relay else [local, remote]
-            router_argv = _argv("router", keys=keys, mode="router", listen=router_listen)
+            router_argv = _argv(
+                "router", keys=keys, mode="router", trust=trust, listen=router_listen
+            )
             stack = TwoHostStack(
                 hosts=hosts,
                 processes=processes,
@@ -343,7 +382,7 @@ def two_host_stack(tmp_path: Path, wiring: Wiring) -> Iterator[TwoHostStack]:
                 argv=[
                     sys.executable, "-m", "tests.system.test_network_faults",
                     "--connect", local, "--prefix", keys.prefix, "--robot", keys.robot,
-                    "--command-key-file", str(key_file),
+                    "--command-key-file", str(key_file), *monitor_trust,
                 ],
                 stdout_pipe=True,
             )  # fmt: skip
@@ -374,16 +413,22 @@ def two_host_stack(tmp_path: Path, wiring: Wiring) -> Iterator[TwoHostStack]:
                 "--command-key-file", str(key_file),
             ]  # fmt: skip
             for name, extra in (("supervisor", supervisor_extra), ("sensor_sim", sensor_sim_extra)):
-                argv = _argv(
-                    name, keys=keys, mode="peer", connect=[local], listen=["tcp/127.0.0.1:0"],
-                    extra=extra,
-                )  # fmt: skip
+                if wiring.insecure:  # peers, meshed on A's loopback
+                    argv = _argv(
+                        name, keys=keys, mode="peer", trust=trust, connect=[local],
+                        listen=["tcp/127.0.0.1:0"], extra=extra,
+                    )  # fmt: skip
+                else:
+                    argv = _argv(
+                        name, keys=keys, mode="client", trust=trust, connect=[local], extra=extra
+                    )
                 processes.start(name, ns=hosts.a, argv=argv)
             planner_listen = [f"tcp/{ADDRESS_B}:0"] if wiring.planner_mode == "peer" else []
             planner_argv = _argv(
                 "pvo_planner",
                 keys=keys,
                 mode=wiring.planner_mode,
+                trust=trust,
                 connect=[planner_connect],
                 listen=planner_listen,
                 extra=["--scenario", str(scenario_path)],
@@ -735,52 +780,116 @@ def _alive(service: str, *, alive: bool) -> Callable[[dict[str, Any]], bool]:
 
 
 def test_router_restart_with_the_planner_a_client_brakes_then_resumes(tmp_path: Path) -> None:
-    """The README's machines apart: the planner, a client, reaches A only through the router."""
+    """The README's machines apart, every session a client of the router: its loss is every
+    link's at once, so nothing is heard until it is back. The supervisor brakes within its
+    deadline all the same (its log: its commands reach nobody), the simulator's dead-man
+    stops the robot (its log), and once the router is back on the same endpoints, with the
+    same credentials, the sessions reconnect by themselves: the robot is found at rest,
+    held there, and motion resumes only on proposals made after the router came back."""
+    from .conftest import SIM_CONFIG, fault_lines, log_time_ns, supervisor_stops, wait_until
+
     with two_host_stack(tmp_path, Wiring(planner_mode="client")) as stack:
-        config = stack.supervisor_config
+        config, heard, log_dir = stack.supervisor_config, stack.heard, stack.processes.log_dir
         stack.wait_driving()
-        episode = run_episode(
-            stack,
-            inject=stack.kill_router,
-            remove=lambda: _restart_router(stack),
-            brake_timeout_s=5.0,
+        truths = heard.between("truth", 0, time.monotonic_ns())
+        killed_ns = stack.kill_router()
+        killed_wall_ns = stack.wall_at(killed_ns)
+
+        def stops() -> list[dict[str, str]]:
+            lines = supervisor_stops(log_dir / "supervisor.log")
+            return [line for line in lines if int(line["wall_ns"]) >= killed_wall_ns]
+
+        def deadman() -> list[dict[str, str | None]]:
+            lines = fault_lines(log_dir / "sensor_sim.log", cause="deadman")
+            # logging's asctime has ms: a line of the kill's millisecond counts
+            return [f for f in lines if log_time_ns(str(f["time"])) >= killed_wall_ns - 10**6]
+
+        wait_until(lambda: bool(stops() and deadman()), timeout_s=REST_DEADLINE_S, poll_s=0.05)
+        stop_lines, deadman_lines = stops(), deadman()
+        restarted_ns = _restart_router(stack)
+        at_rest = heard.wait_for(
+            lambda e: _is_truth(e) and _speed(e) <= AT_REST_MPS,
+            after_ns=restarted_ns,
+            timeout_s=RESUME_DEADLINE_S,
         )
-        back = stack.heard.wait_for(
-            _alive("pvo_planner", alive=True), after_ns=episode.end_ns, timeout_s=0.0
+        resumed = heard.wait_for(_forwarding, after_ns=restarted_ns, timeout_s=RESUME_DEADLINE_S)
+        driving = None if resumed is None else stack.driving_again(resumed["t_ns"])
+        back = heard.wait_for(
+            _alive("pvo_planner", alive=True), after_ns=restarted_ns, timeout_s=0.0
         )
-        first_proposal = stack.heard.wait_for(
-            lambda e: e["kind"] == "proposal", after_ns=episode.end_ns, timeout_s=0.0
+        first_proposal = heard.wait_for(
+            lambda e: e["kind"] == "proposal", after_ns=restarted_ns, timeout_s=0.0
         )
-    lost = stack.heard.wait_for(
-        _alive("pvo_planner", alive=False), after_ns=episode.start_ns, timeout_s=0.0
-    )
+        end_ns = time.monotonic_ns() if resumed is None else resumed["t_ns"]
+        # (one sent as the router died may still land: in flight at the kill)
+        heard_down = heard.between("cmd", killed_ns + round(ARRIVAL_SKEW_S * 1e9), restarted_ns)
+        held_commands = heard.between("cmd", restarted_ns, end_ns - 1)
+        held_truths = heard.between("truth", restarted_ns, end_ns - 1)
+        logs = stack.logs()
+
+    def since_kill_s(wall_ns: int) -> float:
+        return round((wall_ns - killed_wall_ns) / 1e9, 3)
+
+    first_stop = stop_lines[0] if stop_lines else None
+    first_deadman = deadman_lines[0] if deadman_lines else None
+    deadman_wall_ns = None if first_deadman is None else log_time_ns(str(first_deadman["time"]))
     figures = {
-        **episode.figures(),
-        "planner_liveliness_lost_after_kill_s": None
-        if lost is None
-        else round((lost["t_ns"] - episode.start_ns) / 1e9, 3),
+        "speed_at_fault_mps": round(_speed(truths[-1]), 2) if truths else None,
+        "supervisor_stop_after_kill_s": None
+        if first_stop is None
+        else since_kill_s(int(first_stop["wall_ns"])),
+        "supervisor_stop_causes": [line["cause"] for line in stop_lines],
+        "deadman_after_kill_s": None if deadman_wall_ns is None else since_kill_s(deadman_wall_ns),
         "planner_back_after_restart_s": None
         if back is None
-        else round((back["t_ns"] - episode.end_ns) / 1e9, 3),
+        else round((back["t_ns"] - restarted_ns) / 1e9, 3),
         "first_proposal_after_restart_s": None
         if first_proposal is None
-        else round((first_proposal["t_ns"] - episode.end_ns) / 1e9, 3),
+        else round((first_proposal["t_ns"] - restarted_ns) / 1e9, 3),
+        "resume_after_restart_s": None
+        if resumed is None
+        else round((resumed["t_ns"] - restarted_ns) / 1e9, 3),
     }
-    _report("router restart, planner a client", figures)
-    check_brake(
-        stack,
-        episode,
-        reasons=("liveliness_lost:pvo_planner", "proposal_timeout"),
-        deadline_after_fault_s=config.proposal_timeout_s,
+    _report("router restart, every session a client", figures)
+    # The supervisor's own decision, within its deadline, on the loss of its inputs.
+    assert first_stop is not None, f"the supervisor logged no stop after the kill\n{logs}"
+    assert first_stop["state"] == "braking", stop_lines
+    assert (
+        int(first_stop["wall_ns"]) - killed_wall_ns
+        <= (config.proposal_timeout_s + BRAKE_SLACK_S) * 1e9
+    ), figures
+    # No command reached anyone meanwhile: the robot stopped by itself, in time.
+    assert not heard_down, heard_down[:3]
+    assert deadman_wall_ns is not None, f"no 'fault deadman' in sensor_sim.log\n{logs}"
+    deadman_s = (deadman_wall_ns - killed_wall_ns) / 1e9
+    assert deadman_s <= SIM_CONFIG.deadman_timeout_s + stack.step_s + BRAKE_SLACK_S, figures
+    # Back: at rest, held there by braking commands, until fresh proposals.
+    assert at_rest is not None, f"the robot was not found at rest after the restart\n{logs}"
+    assert all(e["braking"] for e in held_commands), held_commands[:3]
+    moving = [e for e in held_truths if e["t_ns"] >= at_rest["t_ns"] and _speed(e) > AT_REST_MPS]
+    assert not moving, moving[:3]
+    episode = Episode(
+        start_ns=killed_ns,
+        speed_mps=_speed(truths[-1]) if truths else 0.0,
+        brake=None,
+        last_proposal=None,
+        at_rest=at_rest,
+        held=None,
+        end_ns=restarted_ns,
+        end_wall_ns=stack.wall_at(restarted_ns),
+        resumed=resumed,
+        driving=driving,
     )
     check_resume(stack, episode, fresh_after_wall_ns=episode.end_wall_ns)
 
 
 def test_router_loss_in_a_peer_mesh_is_not_a_fault_today(tmp_path: Path) -> None:
-    """``test_network``'s wiring: the planner a peer listening on B's veth, so A's peers
-    reach it directly. The router goes, every input stays fresh over the direct links,
-    and the supervisor, which does not require the router, keeps forwarding."""
-    with two_host_stack(tmp_path, Wiring(planner_mode="peer")) as stack:
+    """``test_network``'s old wiring, every process ``--insecure``: the planner a peer
+    listening on B's veth, so A's peers reach it directly. The router goes, every input
+    stays fresh over the direct links, and the supervisor, which does not require the
+    router, keeps forwarding. (With credentials there is no such mesh: every session is a
+    client of the router, whose loss is then every link's.)"""
+    with two_host_stack(tmp_path, Wiring(planner_mode="peer", insecure=True)) as stack:
         config = stack.supervisor_config
         stack.wait_driving()
         killed_ns = stack.kill_router()
@@ -827,7 +936,9 @@ def test_router_loss_in_a_peer_mesh_is_not_a_fault_today(tmp_path: Path) -> None
 def test_router_loss_in_a_peer_mesh_brakes_when_the_router_is_required(tmp_path: Path) -> None:
     """The same mesh with the supervisor started ``--require router``: the router's
     liveliness is then an input like the planner's, its loss a fault."""
-    wiring = Wiring(planner_mode="peer", require=("sensor_sim", "pvo_planner", "router"))
+    wiring = Wiring(
+        planner_mode="peer", require=("sensor_sim", "pvo_planner", "router"), insecure=True
+    )
     with two_host_stack(tmp_path, wiring) as stack:
         stack.wait_driving()
         episode = run_episode(
@@ -911,8 +1022,6 @@ def test_a_jump_of_the_planner_hosts_wall_clock_brakes_then_resumes(tmp_path: Pa
             inject=lambda: _set_clock_offset(offset_file, -round(CLOCK_JUMP_S)),
             remove=lambda: _set_clock_offset(offset_file, 0),
             brake_timeout_s=FAKETIME_REREAD_S + 5.0,
-            # The planner goes on planning; its proposals come, stamped 5 s ago, refused.
-            hold=skewed,
         )
         first_skewed = stack.heard.wait_for(skewed, after_ns=behind.start_ns, timeout_s=0.0)
         states = stack.heard.between("state", ahead.start_ns, time.monotonic_ns())
@@ -931,6 +1040,7 @@ def test_a_jump_of_the_planner_hosts_wall_clock_brakes_then_resumes(tmp_path: Pa
         },
         "supervisor_reasons": sorted({s["reason"] for s in states}),
         "planner_refused_stale_grids": "stale grid" in planner_log,
+        "planner_refused_grids_from_ahead": AHEAD_OF_ITS_CLOCK in planner_log,
     }
     _report("clock jump on the planner's host", figures)
 
@@ -943,17 +1053,21 @@ def test_a_jump_of_the_planner_hosts_wall_clock_brakes_then_resumes(tmp_path: Pa
     )
     assert "stale grid" in planner_log, "the planner did not say why it stopped proposing"
     check_resume(stack, ahead, fresh_after_wall_ns=ahead.end_wall_ns)
-    # 5 s behind: proposals keep coming, each 5 s old by the supervisor's clock: refused.
+    # 5 s behind: every grid is sealed 5 s ahead of the planner's clock, and its envelope
+    # refuses them (a seal stamped far ahead would lock its producer out); proposals stop,
+    # but for one planned on a grid it had already, 5 s old by the supervisor's clock and
+    # refused at once.
     check_brake(
         stack,
         behind,
-        reasons=("invalid_proposal:stamp_too_old",),
+        reasons=("invalid_proposal:stamp_too_old", "proposal_timeout"),
         deadline_after_fault_s=FAKETIME_REREAD_S + config.proposal_timeout_s,
     )
-    assert behind.held is not None and first_skewed is not None
+    assert AHEAD_OF_ITS_CLOCK in planner_log, "the planner did not say why it stopped proposing"
     assert behind.brake is not None
-    refused_s = (behind.brake["t_ns"] - first_skewed["t_ns"]) / 1e9
-    assert refused_s <= config.command_period_s + BRAKE_SLACK_S, figures
+    if first_skewed is not None:
+        refused_s = (behind.brake["t_ns"] - first_skewed["t_ns"]) / 1e9
+        assert refused_s <= config.command_period_s + BRAKE_SLACK_S, figures
     check_resume(stack, behind, fresh_after_wall_ns=behind.end_wall_ns)
 
 
@@ -966,6 +1080,9 @@ def _monitor(argv: Sequence[str]) -> int:
     parser.add_argument("--prefix", required=True)
     parser.add_argument("--robot", required=True)
     parser.add_argument("--command-key-file", type=Path, required=True)
+    parser.add_argument(
+        "--credentials", type=Path, help="listen as the observer identity (else a plain peer)"
+    )
     args = parser.parse_args(argv)
     keys = Keys(prefix=args.prefix, robot=args.robot)
     verifier = CommandVerifier(load_key(args.command_key_file), key_expr=keys.cmd_vel)
@@ -1010,13 +1127,13 @@ def _monitor(argv: Sequence[str]) -> int:
     def on_alive(key: str, alive: bool) -> None:
         emit("alive", service=keys.service_of(key), alive=alive)
 
+    def on_refused(key: str, error: Exception) -> None:  # a seal that does not verify
+        emit("refused", key=key, error=str(error))
+
     stop = threading.Event()
-    # A peer, meshed with A's other peers: it hears them while the router is down, and it
-    # waits for a router that is not up yet instead of failing.
-    options = ZenohOptions(mode="peer", connect=(args.connect,), listen=("tcp/127.0.0.1:0",))
     with (
         StopSignals(stop),
-        ZenohBus(build_zenoh_config(options)) as bus,
+        _monitor_bus(args.connect, keys, args.credentials, on_refused=on_refused) as bus,
         bus.subscribe(keys.cmd_vel, on_command),
         bus.subscribe(keys.ground_truth, on_truth),
         bus.subscribe(keys.proposal, on_proposal),
@@ -1026,6 +1143,39 @@ def _monitor(argv: Sequence[str]) -> int:
         emit("ready")
         stop.wait()
     return 0
+
+
+def _monitor_bus(
+    connect: str,
+    keys: Keys,
+    credentials: Path | None,
+    *,
+    on_refused: Callable[[str, Exception], None],
+) -> Bus:
+    """With ``credentials``: a client of the router as the observer, checking every seal
+    (retried while the router, started beside it, is not up yet). Without: a peer meshed
+    with A's other peers (an insecure stack), which hears them while the router is down and
+    waits for a router that is not up yet instead of failing."""
+    if credentials is None:
+        options = ZenohOptions(mode="peer", connect=(connect,), listen=("tcp/127.0.0.1:0",))
+        return ZenohBus(build_zenoh_config(options))
+    found = load_credentials(credentials, "observer")
+    options = ZenohOptions(
+        mode="client",
+        connect=(connect,),
+        listen=(),
+        settings=zenoh_settings(found, keys=keys, router=False),
+    )
+    deadline = time.monotonic() + MONITOR_CONNECT_TIMEOUT_S
+    while True:
+        try:
+            inner = ZenohBus(build_zenoh_config(options))
+        except BusError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)
+            continue
+        return SecureBus(inner, found, keys, on_refused=on_refused)
 
 
 if __name__ == "__main__":

@@ -29,9 +29,11 @@ from mcap.reader import NonSeekingReader, make_reader
 
 from services.launcher.recorder import iter_recording, read_metadata
 from services.launcher.stack import Stack, StackOptions, monitored
+from shared.auth import load_key
 from shared.bus import Sample
+from shared.command_gate import HEADER_BYTES, CommandVerifier
 from shared.keys import Keys
-from shared.messages import GroundTruth, Proposal, decode
+from shared.messages import GroundTruth, Proposal, Twist, decode
 from shared.scenario import Scenario, load_scenario
 
 pytestmark = pytest.mark.system
@@ -111,6 +113,7 @@ class Recorded:
     full_returncode: int
     killed_returncode: int
     seen_proposals: dict[int, Proposal]
+    command_key: bytes  # the run's (its credentials folder is gone with it)
 
 
 @pytest.fixture(scope="module")
@@ -126,6 +129,7 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Recorded]:
     )
     full, killed = tmp / "full.mcap", tmp / "killed.mcap"
     with Stack(options) as stack, monitored(stack) as run:
+        command_key = load_key(stack.key_file)
         recorders = []
         try:
             for out in (full, killed):
@@ -170,6 +174,7 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Recorded]:
         full_returncode=full_rc,
         killed_returncode=killed_rc,
         seen_proposals=seen,
+        command_key=command_key,
     )
 
 
@@ -194,7 +199,14 @@ def test_sigint_finalises_the_file(recorded: Recorded) -> None:
             assert key in topics, key
             assert summary.statistics.channel_message_counts[topics[key].id] > 0, key
         assert summary.schemas[topics[k.scan].schema_id].name == "LaserScan"
-        assert topics[k.cmd_vel].metadata["payload_prefix_bytes"] == "32"
+        # cmd_vel as the supervisor sealed it (PVC2: magic, epoch, tag), then the Twist.
+        assert topics[k.cmd_vel].metadata["payload_prefix_bytes"] == str(HEADER_BYTES)
+    verifier = CommandVerifier(recorded.command_key, key_expr=recorded.keys.cmd_vel)
+    commands = list(iter_recording(recorded.full, keys=[recorded.keys.cmd_vel]))
+    assert commands
+    for m in commands:
+        sealed = verifier.open(m.payload)  # the seal kept intact
+        assert decode(Twist, m.payload[HEADER_BYTES:]) == decode(Twist, sealed.payload)
     assert read_metadata(recorded.full)["scenario"] == str(recorded.scenario_path)
     # Everything the launcher saw, the recorder wrote.
     assert _proposals_in(recorded.full, recorded.keys).keys() == recorded.seen_proposals.keys()

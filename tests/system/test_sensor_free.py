@@ -13,17 +13,18 @@ import signal
 import subprocess
 import sys
 import threading
+from contextlib import ExitStack
 from pathlib import Path
 from typing import IO
 
 import pytest
 
 from services.launcher.stack import free_port
-from shared.bus import BusError, Sample, ZenohBus
+from shared.bus import BusError, Sample
 from shared.keys import Keys
-from shared.zenoh_config import ZenohOptions, build_zenoh_config
+from shared.trust import stack_credentials_dir
 
-from .conftest import REPO, unique_prefix, wait_until
+from .conftest import REPO, secure_session, unique_prefix, wait_until
 
 pytestmark = pytest.mark.system
 
@@ -61,19 +62,27 @@ class Lines:
             return "\n".join(self.lines)
 
 
-def wait_for_stats(endpoint: str, keys: Keys, services: set[str], *, timeout_s: float) -> bool:
+def wait_for_stats(
+    folder: Path, endpoint: str, keys: Keys, services: set[str], *, timeout_s: float
+) -> bool:
     """Whether every one of ``services`` reported its counters within ``timeout_s`` (heard
-    on a client of the launcher's router, as the launcher hears them)."""
+    on a client of the launcher's router with the run's credentials, as an observer tool
+    hears them: sealed by the service itself)."""
     heard: set[str] = set()
 
     def on_stats(sample: Sample) -> None:
-        heard.add(sample.key.rsplit("/", 1)[-1])  # <prefix>/<robot>/stats/<service>
+        # <prefix>/<robot>/stats/<service>, sealed by that service's own identity
+        if sample.origin is not None and sample.key == keys.stats(sample.origin.identity):
+            heard.add(sample.origin.identity)
 
-    try:
-        bus = ZenohBus(build_zenoh_config(ZenohOptions(mode="client", connect=(endpoint,))))
-    except BusError:
-        return False
-    with bus, bus.subscribe(keys.stats_all, on_stats):
+    with ExitStack() as exits:
+        try:
+            bus = exits.enter_context(
+                secure_session(folder, "observer", keys=keys, endpoint=endpoint)
+            )
+        except BusError:
+            return False
+        exits.enter_context(bus.subscribe(keys.stats_all, on_stats))
         return wait_until(lambda: services <= heard, timeout_s=timeout_s, poll_s=0.05)
 
 
@@ -104,7 +113,11 @@ def test_up_without_the_simulator_runs_until_sigterm_and_exits_0_with_a_summary(
         assert launcher.poll() is None, "the launcher ended by itself"
         services = {"supervisor", "pvo_planner", "bof_estimator"}
         endpoint = f"tcp/127.0.0.1:{port}"
-        assert wait_for_stats(endpoint, keys, services, timeout_s=STATS_TIMEOUT_S), stderr.text()
+        folder = stack_credentials_dir(port)  # this run's, where the tools find them
+        assert folder.is_dir(), f"no credentials in {folder}"
+        assert wait_for_stats(folder, endpoint, keys, services, timeout_s=STATS_TIMEOUT_S), (
+            stderr.text()
+        )
         launcher.send_signal(signal.SIGTERM)
         code = launcher.wait(timeout=STOP_TIMEOUT_S)
     finally:
@@ -113,6 +126,7 @@ def test_up_without_the_simulator_runs_until_sigterm_and_exits_0_with_a_summary(
             launcher.wait()
     err = stderr.text()
     assert code == 0, err
+    assert not stack_credentials_dir(port).exists(), "the run's credentials outlived it"
     assert "Traceback" not in err
     assert "running until Ctrl-C or SIGTERM" in err
     summary = json.loads(stdout.text().splitlines()[-1])

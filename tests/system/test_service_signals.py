@@ -1,4 +1,5 @@
-"""Every service exits 0 within 2 s of SIGINT or SIGTERM, with its session closed."""
+"""Every service exits 0 within 2 s of SIGINT or SIGTERM, with its session closed; a
+service refuses a bad configuration, or none of credentials, with status 2."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import pytest
 
 from services.launcher.stack import Stack, StackOptions, free_port
 from shared.scenario import load_scenario, with_overrides
+from shared.trust import make_credentials
 
 pytestmark = pytest.mark.system
 
@@ -53,10 +55,11 @@ def test_services_exit_cleanly_within_two_seconds_of_a_signal(first: int, tmp_pa
 
 def test_router_exits_cleanly_on_sigterm(tmp_path: Path) -> None:
     port = free_port()
+    credentials = make_credentials(tmp_path / "credentials")
     log = (tmp_path / "router.log").open("wb")
     popen = subprocess.Popen(
         [sys.executable, "-m", "services.router", "--listen", f"tcp/127.0.0.1:{port}",
-         "--prefix", f"sig{uuid.uuid4().hex[:8]}"],
+         "--prefix", f"sig{uuid.uuid4().hex[:8]}", "--credentials", str(credentials)],
         stdout=log,
         stderr=subprocess.STDOUT,
     )  # fmt: skip
@@ -78,11 +81,12 @@ def test_router_exits_cleanly_on_sigterm(tmp_path: Path) -> None:
 def test_a_service_refuses_a_bad_config_with_status_2(tmp_path: Path) -> None:
     bad = tmp_path / "supervisor.toml"
     bad.write_text("command_rate_hz = -5\n")
-    key = tmp_path / "k"
-    key.write_text("00" * 32)
+    credentials = make_credentials(tmp_path / "credentials")
     done = subprocess.run(
         [sys.executable, "-m", "services.supervisor", "--config", str(bad),
-         "--command-key-file", str(key), "--connect", f"tcp/127.0.0.1:{free_port()}"],
+         "--credentials", str(credentials),
+         "--command-key-file", str(credentials / "command.key"),
+         "--connect", f"tcp/127.0.0.1:{free_port()}"],
         capture_output=True,
         text=True,
         timeout=60,
@@ -90,3 +94,35 @@ def test_a_service_refuses_a_bad_config_with_status_2(tmp_path: Path) -> None:
     )  # fmt: skip
     assert done.returncode == 2, done.stderr
     assert "supervisor.toml" in done.stderr and "command_rate_hz" in done.stderr
+
+
+def test_a_service_with_credentials_refuses_to_be_a_peer_with_status_2(tmp_path: Path) -> None:
+    """A peer would reach the others directly, past the router's access control."""
+    credentials = make_credentials(tmp_path / "credentials")
+    done = subprocess.run(
+        [sys.executable, "-m", "services.supervisor", "--credentials", str(credentials),
+         "--command-key-file", str(credentials / "command.key"),
+         "--mode", "peer", "--connect", f"tcp/127.0.0.1:{free_port()}"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )  # fmt: skip
+    assert done.returncode == 2, done.stderr
+    assert "joins the router as a client" in done.stderr, done.stderr
+
+
+def test_a_service_without_credentials_refuses_to_start_with_status_2(tmp_path: Path) -> None:
+    """No --credentials and no --insecure: it says how to get them and never joins a bus."""
+    key = tmp_path / "k"
+    key.write_text("00" * 32)
+    done = subprocess.run(
+        [sys.executable, "-m", "services.supervisor", "--command-key-file", str(key),
+         "--connect", f"tcp/127.0.0.1:{free_port()}"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )  # fmt: skip
+    assert done.returncode == 2, done.stderr
+    assert "no credentials" in done.stderr and "--credentials DIR" in done.stderr, done.stderr

@@ -29,12 +29,18 @@ import pytest
 
 from services.launcher.tools import TOOL_COMMANDS
 from shared.auth import load_key, new_key_file
-from shared.bus import Sample, ZenohBus
+from shared.bus import Sample
 from shared.command_gate import MAGIC, CommandSealer
 from shared.messages import CodecError, Odometry, Twist, decode, encode
-from shared.zenoh_config import ZenohOptions, build_zenoh_config
 
-from .conftest import Observed, long_crossroad, observed_stack, speed_mps, wait_until
+from .conftest import (
+    Observed,
+    long_crossroad,
+    observed_stack,
+    raw_identity_bus,
+    speed_mps,
+    wait_until,
+)
 
 pytestmark = pytest.mark.system
 
@@ -230,8 +236,9 @@ def test_the_example_publisher_is_a_robot_the_stack_drives(tmp_path: Path) -> No
                 # stale or replayed command may move it.
                 assert wait_until(lambda: odometry.speeds()[-1:] == [0.0], timeout_s=10.0)
                 signer = CommandSealer(load_key(stack.key_file), key_expr=stack.keys.cmd_vel)
-                client = ZenohOptions(mode="client", connect=(stack.endpoint,), listen=())
-                with ZenohBus(build_zenoh_config(client)) as attacker, attacker.publisher(
+                # The test's own "supervisor" (the real one is not started yet): a session
+                # the router lets put cmd_vel, with the commands sealed by the test.
+                with raw_identity_bus(stack, "supervisor") as attacker, attacker.publisher(
                     stack.keys.cmd_vel, block_when_congested=True
                 ) as pub:  # fmt: skip
                     # A valid "stand still" first (seq 5 on), until the driver says it took

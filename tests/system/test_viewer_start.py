@@ -3,8 +3,13 @@
 It prints the URL to open at once, serves Foxglove clients already, says it
 waits for the stack, joins it when its router comes up, streams (the robot's
 pose, the navigation status, its log line and the goal marker), and exits 0 on
-Ctrl-C. The WebSocket subprotocols are checked on the way: foxglove-sdk
-accepts ``foxglove.sdk.v1`` only, so a client offering it (alone or beside
+Ctrl-C. The stack is the launcher's router (``Stack``) with fresh credentials
+where a local ``pvonav up`` keeps them: the viewer, given none, finds them
+when it joins (the folder does not exist when it starts), and what it shows
+comes sealed from sessions of the identities that may put each key.
+
+The WebSocket subprotocols are checked on the way: foxglove-sdk accepts
+``foxglove.sdk.v1`` only, so a client offering it (alone or beside
 ``foxglove.websocket.v1``, as Lichtblick 1.22.1 and later do) is served and
 one offering ``foxglove.websocket.v1`` alone is refused with HTTP 400 (the
 documented limit: see :mod:`services.viewer.node`).
@@ -24,19 +29,20 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from uuid import uuid4
 
 import pytest
 
-from services.launcher.stack import free_port
+from services.launcher.stack import Stack, StackOptions, free_port
 from services.viewer.node import SUBPROTOCOL, foxglove_available
-from shared.bus import ZenohBus
 from shared.keys import Keys
 from shared.messages import Goal, NavStatus, Odometry, encode, quaternion_from_yaw
-from shared.zenoh_config import ZenohOptions, build_zenoh_config
+from shared.scenario import load_scenario
+from shared.trust import stack_credentials_dir
 
+from .conftest import identity_bus
 from .test_viewer import OP_BINARY, OP_TEXT, FoxgloveWsClient
 
 pytestmark = [
@@ -213,36 +219,48 @@ def test_view_started_before_the_stack_waits_for_it_then_streams(tmp_path: Path)
             if alive and key == keys.liveliness("viewer"):
                 joined.set()
 
-        def publish(router: ZenohBus) -> None:
-            # Again and again: a publisher's first messages may go before its route is known.
-            pubs = {key: router.publisher(key) for key, _ in _messages(keys)}
-            try:
+        def publish(stack: Stack) -> None:
+            # Each key from a session of an identity that may put it, sealed. Again and
+            # again: a publisher's first messages may go before its route is known.
+            producers = {keys.odometry: "sensors", keys.nav_status: "pvo_planner",
+                         keys.goal: "operator"}  # fmt: skip
+            with ExitStack() as exits:
+                pubs = {}
+                for key, _ in _messages(keys):
+                    bus = exits.enter_context(identity_bus(stack, producers[key]))
+                    pubs[key] = exits.enter_context(bus.publisher(key))
                 while not publishing.wait(0.1):
                     for key, payload in _messages(keys):
                         pubs[key].put(payload)
-            finally:
-                for pub in pubs.values():
-                    pub.close()
 
         client = FoxgloveWsClient(port, timeout_s=DEADLINE_S)
-        router_config = ZenohOptions(mode="router", listen=(endpoint,), connect=())
+        # The stack comes up as `pvonav up` does: fresh credentials where this machine's
+        # tools (and the viewer, at each attempt to join) find them, then its router.
+        options = StackOptions(
+            scenario=load_scenario("crossroad"),
+            scenario_arg="crossroad",
+            prefix=keys.prefix,
+            robot=keys.robot,
+            port=router_port,
+            run_dir=tmp_path / "stack",
+        )
         try:
-            with (
-                ZenohBus(build_zenoh_config(router_config)) as router,
-                router.watch_liveliness(keys.liveliness_all, on_token),
-            ):
-                assert joined.wait(DEADLINE_S), log.read_text()
-                _wait_for_text(log, f"joined the stack at {endpoint}", process=viewer)
-                publisher = threading.Thread(target=publish, args=(router,), name="publish")
-                publisher.start()
-                try:
-                    seen = _receive(
-                        client,
-                        {"/pvonav/pose", "/pvonav/nav_status", "/pvonav/log", "/pvonav/goal"},
-                    )
-                finally:
-                    publishing.set()
-                    publisher.join(timeout=5)
+            with Stack(options) as stack:
+                assert stack.bus is not None
+                assert stack.credentials_dir == stack_credentials_dir(router_port)
+                with stack.bus.watch_liveliness(keys.liveliness_all, on_token):
+                    assert joined.wait(DEADLINE_S), log.read_text()
+                    _wait_for_text(log, f"joined the stack at {endpoint}", process=viewer)
+                    publisher = threading.Thread(target=publish, args=(stack,), name="publish")
+                    publisher.start()
+                    try:
+                        seen = _receive(
+                            client,
+                            {"/pvonav/pose", "/pvonav/nav_status", "/pvonav/log", "/pvonav/goal"},
+                        )
+                    finally:
+                        publishing.set()
+                        publisher.join(timeout=5)
         finally:
             client.close()
         status = json.loads(seen["/pvonav/nav_status"])
