@@ -118,6 +118,10 @@ class GoalInbox:
             return goal
 
 
+_COMMANDS_BY_STEP_KEPT = 64
+"""Answers kept per simulator step, waiting for lockstep to take them."""
+
+
 class CommandInbox:
     """Sealed velocity commands from the supervisor, checked and kept for the loop.
 
@@ -154,6 +158,10 @@ class CommandInbox:
             self._latest = command
             if twist.scan_seq >= 0:
                 self._by_step[twist.scan_seq] = command
+                # Bounded: in realtime nothing takes the answers by step (dicts keep
+                # insertion order, so the first is the oldest).
+                while len(self._by_step) > _COMMANDS_BY_STEP_KEPT:
+                    del self._by_step[next(iter(self._by_step))]
             self._cond.notify_all()
 
     def wait_for_step(self, step: int, *, timeout_s: float) -> ReceivedCommand | None:
