@@ -16,7 +16,12 @@ an int is never a float), floats as float64, strings as UTF-8 str, small
 fixed-size tuples (a 2- or 3-vector, a quaternion) as msgpack arrays of
 exactly that length, and every ndarray as a map
 ``{"dtype": "<f4", "shape": [..], "data": <bin>}``: raw little-endian bytes,
-never lists, never pickle.
+never lists, never pickle. Three compact forms, each lossless, serve the grid:
+probabilities as uint16 multiples of ``2**-15`` when they are such
+(:class:`UnitArrayField`), ints in the narrowest dtype that holds them
+(:class:`NarrowIntArrayField`), and per-cell code vectors as the cells that
+differ from a fill value when that is much smaller than the dense array
+(:class:`SparseCellArrayField`).
 """
 
 from __future__ import annotations
@@ -36,6 +41,8 @@ __all__ = [
     "INT64_MAX",
     "INT64_MIN",
     "MAX_STRING_CHARS",
+    "UNIT_CODE_ONE",
+    "UNIT_CODE_STEP",
     "ArrayField",
     "BoolField",
     "CodecError",
@@ -45,10 +52,14 @@ __all__ = [
     "GeometryField",
     "IntField",
     "IntTupleField",
+    "NarrowIntArrayField",
     "OptionalArrayField",
     "OptionalFloatField",
+    "SparseCellArrayField",
     "StrField",
+    "UnitArrayField",
     "pack_map",
+    "scatter_columns",
     "unpack_map",
 ]
 
@@ -378,6 +389,255 @@ class OptionalArrayField:
 
     def unpack(self, raw: object, *, name: str) -> object:
         return None if raw is None else self.inner.unpack(raw, name=name)
+
+
+# --- compact array forms ------------------------------------------------------------
+#
+# Each keeps its value exactly: a message decodes to what it was built from. What
+# may be lost (rounding, dropping) is the producer's to do before building it.
+
+UNIT_CODE_ONE = 1 << 15
+"""A :class:`UnitArrayField` value ``c * UNIT_CODE_STEP`` travels as the uint16 ``c``."""
+UNIT_CODE_STEP = 1.0 / UNIT_CODE_ONE
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class UnitArrayField:
+    """A float32 array of values in ``[0, 1]`` (probabilities).
+
+    On the wire an array map of dtype ``"<u2"`` holding ``value / UNIT_CODE_STEP``
+    when every value is a multiple of ``UNIT_CODE_STEP = 2**-15`` (exact in
+    float32; 0, 0.5 and 1 are), otherwise of dtype ``"<f4"``: either way the
+    values come back bit for bit. Decoding takes either form.
+    """
+
+    ndim: int
+
+    def _inner(self, dtype: str) -> ArrayField:
+        return ArrayField(dtype=dtype, ndim=self.ndim, lo=0.0, hi=1.0)
+
+    def check(self, value: object, *, name: str) -> npt.NDArray[Any]:
+        return self._inner("<f4").check(value, name=name)
+
+    def pack(self, value: npt.NDArray[np.float32]) -> object:
+        scaled = value * np.float32(UNIT_CODE_ONE)  # exact: a power of two
+        if np.array_equal(scaled, np.rint(scaled)):
+            return self._inner("<u2").pack(scaled.astype("<u2"))
+        return self._inner("<f4").pack(value)
+
+    def unpack(self, raw: object, *, name: str) -> object:
+        if isinstance(raw, dict) and raw.get("dtype") == "<u2":
+            codes = self._inner("<u2").unpack(raw, name=name)
+            assert isinstance(codes, np.ndarray)
+            # Exact; a code above UNIT_CODE_ONE becomes a value above 1, which check refuses.
+            values = codes.astype(np.float32) * np.float32(UNIT_CODE_STEP)
+            values.flags.writeable = False  # fresh: check need not copy it
+            return values
+        return self._inner("<f4").unpack(raw, name=name)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class NarrowIntArrayField:
+    """An int array held as ``dtype``, sent as the first of ``wire_dtypes`` that holds it.
+
+    ``wire_dtypes`` go narrowest first and end with ``dtype``; decoding takes any
+    of them and widens to ``dtype``.
+    """
+
+    dtype: str
+    ndim: int
+    wire_dtypes: tuple[str, ...]
+
+    def check(self, value: object, *, name: str) -> npt.NDArray[Any]:
+        return ArrayField(dtype=self.dtype, ndim=self.ndim).check(value, name=name)
+
+    def pack(self, value: npt.NDArray[np.integer[Any]]) -> object:
+        lo, hi = (int(value.min()), int(value.max())) if value.size else (0, 0)
+        for wire in self.wire_dtypes:
+            info = np.iinfo(np.dtype(wire))
+            if info.min <= lo and hi <= info.max:
+                return ArrayField(dtype=wire, ndim=self.ndim).pack(value.astype(wire))
+        raise CodecError(f"values in [{lo}, {hi}] fit none of {self.wire_dtypes}")
+
+    def unpack(self, raw: object, *, name: str) -> object:
+        dtype = raw.get("dtype") if isinstance(raw, dict) else None
+        if isinstance(raw, dict) and dtype not in self.wire_dtypes:
+            raise CodecError(f"{name}: dtype {dtype!r}, expected one of {list(self.wire_dtypes)}")
+        wire = dtype if isinstance(dtype, str) else self.dtype
+        return ArrayField(dtype=wire, ndim=self.ndim).unpack(raw, name=name)
+
+
+def scatter_columns(
+    values: npt.NDArray[Any], cells: npt.NDArray[np.integer[Any]], *, num_columns: int, fill: Any
+) -> npt.NDArray[Any]:
+    """``[R, num_columns]`` array of ``fill`` whose column ``cells[j]`` is ``values[:, j]``.
+
+    Args:
+        values: ``(ndarray[R, M])``.
+        cells: ``(ndarray[M], int)`` distinct, each in ``[0, num_columns)``.
+    """
+    rows, m = values.shape
+    if m > 0.4 * num_columns:
+        # One gather through a column map: cost by the output, whatever M.
+        extended = np.empty((rows, m + 1), dtype=values.dtype)  # [R, M + 1]
+        extended[:, :m] = values
+        extended[:, m] = fill
+        source = np.full(num_columns, m, dtype=np.intp)  # [C]
+        source[cells] = np.arange(m)
+        return np.take(extended, source, axis=1)
+    # Row by row: numpy's two-dimensional fancy assignment is several times slower.
+    out = np.full((rows, num_columns), fill, dtype=values.dtype)
+    index = cells.astype(np.intp)
+    for row in range(rows):
+        out[row, index] = values[row]
+    return out
+
+
+_SPARSE_KEYS = frozenset({"shape", "cells", "codes"})
+_CELL_INDEX_DTYPES = ("<u2", "<u4")
+_DENSE_CODES = ArrayField(dtype="|u1", ndim=3)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SparseCellArrayField:
+    """A uint8 array ``[N, X, Y]``: one vector of ``N`` codes per cell, often most all ``fill``.
+
+    Two wire forms, told apart by their keys, both decoding to the same array:
+
+    * dense: the array map of an :class:`ArrayField` of dtype ``"|u1"``, rank 3
+      (zero-copy to decode);
+    * sparse: a map ``{"shape": [N, X, Y], "cells": <array [M] of "<u2" (when
+      X * Y <= 2**16) or "<u4">, "codes": <array [N, M] of "|u1">}``: the flat
+      indices ``ix * Y + iy``, strictly increasing, of the cells whose vector
+      is not all ``fill``, and those vectors (``codes[:, j]`` is cell
+      ``cells[j]``'s, the array's own layout); every other cell decodes to all
+      ``fill``.
+
+    :meth:`pack` sends the sparse form when it takes at most ``max_sparse_share``
+    of the dense form's bytes (``M * (N + index bytes) <= max_sparse_share * N * X * Y``),
+    else the dense one: sparse saves bytes (copies, hashing, the network) but
+    costs a gather to encode and a scatter to decode, which only a large saving
+    repays. The array may have at most ``max_elements`` elements (a few sparse
+    bytes must not make gigabytes); ``pack`` refuses a larger one as the
+    receiver would.
+    """
+
+    fill: int
+    max_elements: int
+    max_sparse_share: float
+
+    def check(self, value: object, *, name: str) -> npt.NDArray[Any]:
+        return _DENSE_CODES.check(value, name=name)
+
+    def _refuse_size(self, value: npt.NDArray[np.uint8]) -> None:
+        if value.size > self.max_elements:
+            n, x, y = value.shape
+            raise CodecError(
+                f"{n} x {x} x {y} codes over the {self.max_elements}-element limit of the receiver"
+            )
+
+    def _sent(self, value: npt.NDArray[np.uint8]) -> npt.NDArray[np.bool_]:
+        """``[X * Y]`` whether each cell's vector is not all ``fill``."""
+        n, x, y = value.shape
+        if n == 0:  # an empty vector is all fill
+            return np.zeros(x * y, dtype=bool)
+        sent: npt.NDArray[np.bool_] = value.reshape(n, x * y).min(axis=0) != self.fill
+        return sent
+
+    def pack(self, value: npt.NDArray[np.uint8]) -> object:
+        self._refuse_size(value)
+        n, x, y = value.shape
+        sent = self._sent(value)
+        index_bytes = 2 if x * y <= 1 << 16 else 4
+        if np.count_nonzero(sent) * (n + index_bytes) <= self.max_sparse_share * value.size:
+            return self._pack_sparse(value, np.flatnonzero(sent))
+        return _DENSE_CODES.pack(value)
+
+    def pack_dense(self, value: npt.NDArray[np.uint8]) -> object:
+        """The dense form, whatever the array (tests; :meth:`pack` chooses)."""
+        self._refuse_size(value)
+        return _DENSE_CODES.pack(value)
+
+    def pack_sparse(self, value: npt.NDArray[np.uint8]) -> object:
+        """The sparse form, whatever the array (tests; :meth:`pack` chooses)."""
+        self._refuse_size(value)
+        return self._pack_sparse(value, np.flatnonzero(self._sent(value)))
+
+    def _pack_sparse(self, value: npt.NDArray[np.uint8], cells: npt.NDArray[np.intp]) -> object:
+        n, x, y = value.shape
+        index_dtype = _CELL_INDEX_DTYPES[0] if x * y <= 1 << 16 else _CELL_INDEX_DTYPES[1]
+        codes = np.take(value.reshape(n, x * y), cells, axis=1)  # [N, M]
+        return {
+            "shape": [n, x, y],
+            "cells": ArrayField(dtype=index_dtype, ndim=1).pack(cells.astype(index_dtype)),
+            "codes": ArrayField(dtype="|u1", ndim=2).pack(codes),
+        }
+
+    def unpack(self, raw: object, *, name: str) -> object:
+        if not isinstance(raw, dict):
+            raise CodecError(
+                f"{name}: expected an array map or a sparse one, got {_type_name(raw)}"
+            )
+        keys = set(raw)
+        if keys == _ARRAY_KEYS:
+            dense = _DENSE_CODES.unpack(raw, name=name)
+            assert isinstance(dense, np.ndarray)
+            if dense.size > self.max_elements:
+                limit = self.max_elements
+                raise CodecError(
+                    f"{name}: shape {list(dense.shape)} is over the {limit}-element limit"
+                )
+            return dense
+        if keys != _SPARSE_KEYS:
+            # Name the form it comes nearer to: sparse if it has a key of its own.
+            form, want = (
+                ("sparse", _SPARSE_KEYS) if keys & {"cells", "codes"} else ("array", _ARRAY_KEYS)
+            )
+            missing = sorted(want - keys)
+            extra = sorted(str(k) for k in keys - want)
+            raise CodecError(
+                f"{name}: {form} map keys wrong (missing {missing}, extra {extra}); expected "
+                f"{sorted(_ARRAY_KEYS)} (dense) or {sorted(_SPARSE_KEYS)} (sparse)"
+            )
+        return self._unpack_sparse(raw, name=name)
+
+    def _unpack_sparse(self, raw: dict[Any, Any], *, name: str) -> npt.NDArray[np.uint8]:
+        shape = raw["shape"]
+        if not isinstance(shape, list) or len(shape) != 3:
+            raise CodecError(f"{name}.shape: expected an array of 3 ints, got {shape!r}")
+        for s in shape:
+            if not _is_int(s) or not 0 <= s <= _MAX_AXIS:
+                raise CodecError(f"{name}.shape: entry {s!r} not an int in [0, {_MAX_AXIS}]")
+        n, x, y = shape
+        if n * x * y > self.max_elements:
+            raise CodecError(f"{name}.shape: {shape} is over the {self.max_elements}-element limit")
+        cells_raw = raw["cells"]
+        dtype = cells_raw.get("dtype") if isinstance(cells_raw, dict) else None
+        if isinstance(cells_raw, dict) and dtype not in _CELL_INDEX_DTYPES:
+            raise CodecError(
+                f"{name}.cells: dtype {dtype!r}, expected one of {list(_CELL_INDEX_DTYPES)}"
+            )
+        wire = dtype if isinstance(dtype, str) else _CELL_INDEX_DTYPES[1]
+        cells = ArrayField(dtype=wire, ndim=1).unpack(cells_raw, name=f"{name}.cells")
+        codes = ArrayField(dtype="|u1", ndim=2).unpack(raw["codes"], name=f"{name}.codes")
+        assert isinstance(cells, np.ndarray) and isinstance(codes, np.ndarray)
+        m = cells.shape[0]
+        if codes.shape != (n, m):
+            raise CodecError(
+                f"{name}.codes: shape {list(codes.shape)}, expected [{n}, {m}] "
+                f"({n} codes for each of the {m} cells listed)"
+            )
+        if m:
+            index = cells.astype(np.int64)
+            if m > 1 and not (np.diff(index) > 0).all():
+                raise CodecError(f"{name}.cells: flat cell indices not strictly increasing")
+            if index[-1] >= x * y:
+                raise CodecError(
+                    f"{name}.cells: cell index {int(index[-1])} out of range for {x} x {y} cells"
+                )
+        dense = scatter_columns(codes, cells, num_columns=x * y, fill=self.fill)  # [N, XY]
+        dense.flags.writeable = False  # fresh: check need not copy it
+        return dense.reshape(n, x, y)
 
 
 # --- nested structs ----------------------------------------------------------------

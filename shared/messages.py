@@ -21,14 +21,19 @@ bytes. :func:`decode` is strict and raises :class:`CodecError` only, for any
 input bytes; its message names the type and field at fault.
 
 The velocity histograms of a :class:`GridMsg` travel as one byte per bin,
-log-quantised per cell (see :func:`quantise_velocity_pdf`): at 128 x 128
-cells x 81 bins a grid message weighs about 1.36 MiB (vs 5.2 MiB as float32,
-2.6 MiB as float16), and every bin comes back within
-:func:`velocity_pdf_error_bound` (4.5 % relative + 1e-4 absolute at 81 bins).
+log-quantised per cell (see :func:`quantise_velocity_pdf`), and only for the
+cells at least ``pdf_min_occupancy`` likely occupied (the others decode as
+uniform); occupancy travels as uint16, labels as int8 where they fit. At
+128 x 128 cells x 81 bins, all histograms weigh about 1.4 MB (vs 5.2 MiB as
+float32); a grid with 4 % of its cells occupied and the rest seen free, about
+0.11 MB (the histograms sent sparse, as the cells that carry one, when that
+saves at least two thirds of their bytes). What the planner reads comes back
+within :func:`grid_mass_error_bound`.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
@@ -39,6 +44,8 @@ import numpy as np
 import numpy.typing as npt
 
 from shared.codec import (
+    UNIT_CODE_ONE,
+    UNIT_CODE_STEP,
     ArrayField,
     BoolField,
     CodecError,
@@ -48,10 +55,14 @@ from shared.codec import (
     GeometryField,
     IntField,
     IntTupleField,
+    NarrowIntArrayField,
     OptionalArrayField,
     OptionalFloatField,
+    SparseCellArrayField,
     StrField,
+    UnitArrayField,
     pack_map,
+    scatter_columns,
     unpack_map,
 )
 from shared.geometry import GridGeometry
@@ -60,10 +71,12 @@ if TYPE_CHECKING:
     from shared.grid import DynamicGrid
 
 __all__ = [
+    "DEFAULT_PDF_MIN_OCCUPANCY",
     "GOAL_FRAMES",
     "MAX_PAYLOAD_BYTES",
     "MESSAGE_TYPES",
     "NAV_STATES",
+    "OCCUPANCY_ERROR_BOUND",
     "PROPOSAL_FRAMES",
     "SUPERVISOR_STATES",
     "CodecError",
@@ -87,6 +100,8 @@ __all__ = [
     "decode_any",
     "dequantise_velocity_pdf",
     "encode",
+    "grid_mass_error_bound",
+    "quantise_occupancy",
     "quantise_velocity_pdf",
     "quaternion_from_yaw",
     "velocity_pdf_error_bound",
@@ -97,7 +112,7 @@ _MIB = 1 << 20
 _DEFAULT_LIMIT_BYTES = 1 * _MIB
 MAX_SCAN_BEAMS = 8192
 MAX_OBSTACLES = 4096
-# Labels travel as int16, so the robot's label K + 1 must fit.
+# Labels are int16 (int8 on the wire when they fit), so the robot's label K + 1 must fit.
 MAX_GRID_OBJECTS = 2**15 - 2
 # Beam count and angles must agree to this many beams (float32 angles from a
 # ROS driver are off by ~1e-4 beams over a full turn; float64 by far less).
@@ -119,14 +134,19 @@ class MessageBase:
     """Fields and checks every message shares.
 
     Class constants of each message type: ``type_tag`` (the wire's ``"type"``),
-    ``schema_version`` (bumped on any wire change; decode refuses others) and
-    ``max_payload_bytes`` (checked before unpacking).
+    ``schema_version`` (bumped on any wire change; decode refuses versions
+    other than it and those in ``older_wire_fields``), ``older_wire_fields``
+    (earlier versions' wire fields, still read) and ``max_payload_bytes``
+    (checked before unpacking).
     """
 
     type_tag: ClassVar[str] = ""
     schema_version: ClassVar[int] = 1
     max_payload_bytes: ClassVar[int] = _DEFAULT_LIMIT_BYTES
     wire_fields: ClassVar[Mapping[str, Field]] = MappingProxyType(_HEADER)
+    # Earlier schema versions still read, each with its wire fields; fields added
+    # since take their defaults.
+    older_wire_fields: ClassVar[Mapping[int, Mapping[str, Field]]] = MappingProxyType({})
 
     seq: int
     stamp_ns: int
@@ -408,6 +428,29 @@ def velocity_pdf_error_bound(num_bins: int) -> tuple[float, float]:
     return rtol, PDF_MIN_RATIO
 
 
+# The quantiser and dequantiser work through their arrays a block at a time, so
+# that each elementwise step reads what the previous one wrote from cache, not
+# memory: 10-40 % faster at 128 x 128 x 81 and beyond, and the same values (the
+# same float32 operations on each element, each cell's sum bin by bin in order).
+_BLOCK_BYTES = 512 * 1024
+# The dequantiser's block copy costs more than it saves on arrays that fit in cache.
+_DEQUANTISE_BLOCKED_ABOVE_BYTES = 8 * _MIB
+
+
+def _cell_sums(pdf: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+    """``[1, C]`` the sums over bins of ``pdf [N, C]``, bin by bin in order.
+
+    numpy sums a two-dimensional array's columns so, but one lone column
+    pairwise (other last bits): a cell's sum must not depend on its company.
+    """
+    sums: npt.NDArray[np.float32]
+    if pdf.shape[1] == 1:
+        sums = np.add.accumulate(pdf[:, 0])[-1:].reshape(1, 1)
+    else:
+        sums = pdf.sum(axis=0, keepdims=True)
+    return sums
+
+
 def quantise_velocity_pdf(velocity_pdf: npt.NDArray[np.floating[Any]]) -> npt.NDArray[np.uint8]:
     """Log-quantise velocity histograms to one byte per bin (see module notes).
 
@@ -421,22 +464,43 @@ def quantise_velocity_pdf(velocity_pdf: npt.NDArray[np.floating[Any]]) -> npt.ND
     pdf = np.asarray(velocity_pdf, dtype=np.float32)
     if pdf.ndim != 3:
         raise ValueError(f"velocity_pdf: expected [N, X, Y], got shape {pdf.shape}")
-    # min() propagates NaN, so one pass refuses NaN and negatives; +inf would
-    # be a cell's peak, checked on the small [X, Y] array.
-    if pdf.size == 0 or not pdf.min() >= 0.0:
+    if pdf.size == 0:
         raise ValueError("velocity_pdf: values must be >= 0 and not NaN")
-    peak = pdf.max(axis=0)  # [X, Y]
+    n = pdf.shape[0]
+    flat = pdf.reshape(n, -1)  # [N, C]
+    cells = flat.shape[1]
+    rows = max(1, _BLOCK_BYTES // (4 * cells))  # bins per block
+    peak = np.empty(cells, dtype=np.float32)  # [C]
+    for r0 in range(0, n, rows):
+        block = flat[r0 : r0 + rows]  # [R, C]
+        # min() propagates NaN, so one pass refuses NaN and negatives; +inf would
+        # be a cell's peak, checked on the small [C] array.
+        if not block.min() >= 0.0:
+            raise ValueError("velocity_pdf: values must be >= 0 and not NaN")
+        if r0 == 0:
+            np.max(block, axis=0, out=peak)
+        else:
+            np.maximum(peak, block.max(axis=0), out=peak)
     if not (np.isfinite(peak) & (peak > 0.0)).all():
         raise ValueError("velocity_pdf: every cell needs a finite, positive peak bin")
+    log_peak = np.log(peak)  # [C]
+    scale = np.float32(1.0 / _PDF_LOG_STEP)
+    offset = np.float32(PDF_CODE_PEAK + 0.5)
+    code = np.empty((n, cells), dtype=np.uint8)  # [N, C]
+    work = np.empty((min(rows, n), cells), dtype=np.float32)
     with np.errstate(divide="ignore"):
-        level = np.log(pdf)  # [N, X, Y]; -inf for empty bins
-    level -= np.log(peak)
-    level *= np.float32(1.0 / _PDF_LOG_STEP)
-    # Truncating x + 255.5 rounds to the nearest code; anything below code 1
-    # (including -inf) becomes 0.
-    level += np.float32(PDF_CODE_PEAK + 0.5)
-    np.maximum(level, 0.0, out=level)
-    return level.astype(np.uint8)
+        for r0 in range(0, n, rows):
+            r1 = min(n, r0 + rows)
+            level = work[: r1 - r0]
+            np.log(flat[r0:r1], out=level)  # -inf for empty bins
+            level -= log_peak
+            level *= scale
+            # Truncating x + 255.5 rounds to the nearest code; anything below code 1
+            # (including -inf) becomes 0.
+            level += offset
+            np.maximum(level, 0.0, out=level)
+            code[r0:r1] = level  # truncates, as astype(np.uint8) does
+    return code.reshape(pdf.shape)
 
 
 def dequantise_velocity_pdf(code: npt.NDArray[np.uint8]) -> npt.NDArray[np.float32]:
@@ -446,16 +510,149 @@ def dequantise_velocity_pdf(code: npt.NDArray[np.uint8]) -> npt.NDArray[np.float
         code: ``(ndarray[N, X, Y], uint8)`` with a code 255 in every cell.
 
     Returns:
-        ``(ndarray[N, X, Y], float32)``.
+        ``(ndarray[N, X, Y], float32)``; each cell's values depend on its codes only.
     """
-    pdf = np.take(_PDF_LUT, code)  # [N, X, Y]
-    pdf /= pdf.sum(axis=0, keepdims=True)
-    return pdf
+    n = code.shape[0]
+    flat = code.reshape(n, -1)  # [N, C]
+    cells = flat.shape[1]
+    # "clip" skips the bounds check: a uint8 code always indexes the 256 entries.
+    if 4 * code.size <= _DEQUANTISE_BLOCKED_ABOVE_BYTES:
+        pdf = np.take(_PDF_LUT, flat, mode="clip")  # [N, C]
+        pdf /= _cell_sums(pdf)
+        return pdf.reshape(code.shape)
+    width = max(2, _BLOCK_BYTES // (4 * n))  # cells per block
+    bounds = [*range(0, cells, width), cells]
+    if len(bounds) > 2 and bounds[-1] - bounds[-2] == 1:
+        del bounds[-2]  # no block of one cell (see _cell_sums)
+    out = np.empty((n, cells), dtype=np.float32)  # [N, C]
+    for c0, c1 in itertools.pairwise(bounds):
+        block = np.take(_PDF_LUT, flat[:, c0:c1], mode="clip")  # [N, W]
+        block /= _cell_sums(block)
+        out[:, c0:c1] = block
+    return out.reshape(code.shape)
+
+
+DEFAULT_PDF_MIN_OCCUPANCY = 0.02
+""":meth:`GridMsg.from_grid`'s ``pdf_min_occupancy``: the histogram of a cell less
+likely occupied than this is not sent (it decodes as uniform)."""
+
+OCCUPANCY_ERROR_BOUND = 0.5 * UNIT_CODE_STEP
+""":func:`quantise_occupancy` moves a value by at most this (``2**-16``)."""
+
+# A grid may stand for no more velocity codes than the largest v2 grid could carry
+# (one byte each within the size limit), whatever few bytes a payload has.
+_MAX_GRID_CODES = 16 * _MIB
+# The histograms travel sparse when that takes at most this share of the dense
+# bytes. Sparse saves copying and hashing bytes (both ends SHA-256 a sealed grid)
+# but costs a scatter on decode that a dense payload, viewed in place, does not.
+# Measured at 128 x 128 and 256 x 256 x 81 (median of 30, from_grid to to_grid
+# with both hashes): below about a third sparse is the cheaper end to end, above
+# it dense. decode + to_grid alone is always cheaper dense (by ~25 % at a quarter).
+_PDF_MAX_SPARSE_SHARE = 1.0 / 3.0
+
+
+def quantise_occupancy(occupancy: npt.NDArray[np.floating[Any]]) -> npt.NDArray[np.float32]:
+    """``P(Occ)`` rounded to the nearest multiple of ``2**-15``, as :meth:`GridMsg.from_grid` does.
+
+    Args:
+        occupancy: ``(ndarray[X, Y], float)`` in ``[0, 1]``.
+
+    Returns:
+        ``(ndarray[X, Y], float32)``, every value within :data:`OCCUPANCY_ERROR_BOUND`
+        (``2**-16``) of the input and exact in float32 (0, 0.5 and 1 unchanged);
+        such an array travels as uint16.
+    """
+    occ = np.asarray(occupancy)
+    work = occ if occ.dtype == np.float32 else occ.astype(np.float64)
+    scaled = work * UNIT_CODE_ONE  # exact: a power of two, as is the step below
+    np.rint(scaled, out=scaled)
+    scaled *= UNIT_CODE_STEP
+    return scaled.astype(np.float32, copy=False)
+
+
+def _sends_histogram(
+    occupancy: npt.NDArray[np.float32], pdf_min_occupancy: float
+) -> npt.NDArray[np.bool_]:
+    """``[X, Y]``: the cells whose histogram a grid may carry (compared in float64)."""
+    return occupancy >= np.float64(pdf_min_occupancy)
+
+
+def grid_mass_error_bound(num_bins: int, *, pdf_min_occupancy: float) -> tuple[float, float]:
+    """``(rtol, atol)`` of the grid's whole round trip, for what the PVO reads.
+
+    The PVO reads, per cell and velocity bin, the mass ``m = P(Occ) * P(v_n)``
+    (eq. 5). From :meth:`GridMsg.from_grid` through the wire to
+    :meth:`GridMsg.to_grid`, every ``m`` comes back as ``m'`` with
+    ``|m' - m| <= atol + rtol * m``.
+
+    Derivation, with ``o, p`` the producer's values, ``o', p'`` the planner's,
+    ``e = OCCUPANCY_ERROR_BOUND`` (``|o' - o| <= e``), ``t = pdf_min_occupancy``
+    and ``(r, a) = velocity_pdf_error_bound(N)``:
+
+    * a cell at or above the threshold (``o' >= t``) keeps its quantised
+      histogram, ``|p' - p| <= a + r p``, so ``|o'p' - op| <= |o' - o| p' +
+      o |p' - p| <= e + a + r m`` (as ``p' <= 1`` and ``o <= 1``);
+    * a cell below it (``o' < t``, so ``o < t + e``) decodes to the uniform
+      ``p' = 1/N``: ``|o'/N - op| <= e/N + o |p - 1/N| < e/N + (t + e) |p - 1/N|``,
+      below ``t + e`` as ``|p - 1/N| <= 1 - 1/N``. Over any set of velocities
+      (what one cell adds to eq. 7) its mass moves by less than
+      ``(t + e)(1 - 1/N) + e``.
+
+    Hence ``rtol = r``, ``atol = max(a, t) + e``: at 81 bins and ``t = 0.02``,
+    about ``(0.0452, 0.02002)``; with ``t = 0`` it is the v2 bound plus ``e``.
+    Eq. (6) keeps the largest term over cells, which moves by no more than the
+    terms do, so every ``P_coll(v_r, k, v_n)`` is within the same bound.
+    """
+    rtol, pdf_atol = velocity_pdf_error_bound(num_bins)
+    return rtol, max(pdf_atol, pdf_min_occupancy) + OCCUPANCY_ERROR_BOUND
+
+
+# The fields of every grid schema since v2, after the header.
+_GRID_COMMON: dict[str, Field] = {
+    "geometry": GeometryField(),
+    "origin_cell": IntTupleField(length=2, lo=-(2**53), hi=2**53),
+    "robot_position_m": FloatTupleField(length=2),
+    "robot_yaw_rad": FloatField(),
+    "robot_velocity_mps": FloatTupleField(length=2),
+    "robot_angular_radps": FloatField(),
+    "scan_seq": IntField(lo=-1),
+    "scan_stamp_ns": IntField(lo=0),
+    "num_objects": IntField(lo=0, hi=MAX_GRID_OBJECTS),
+}
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
 class GridMsg(MessageBase):
     """The dynamic grid (see :mod:`shared.grid`) with the robot state it was built at.
+
+    On the wire (schema version 3), each form lossless, so a message decodes
+    to itself (see :mod:`shared.codec`):
+
+    * ``occupancy`` as uint16 multiples of ``2**-15`` (as float32 if some
+      value is not one: a grid built by hand);
+    * ``velocity_pdf_code`` in one of two forms, decided per message by size
+      (:class:`shared.codec.SparseCellArrayField`), both decoding to the same
+      array. Sparse: only the cells whose codes are not all
+      :data:`PDF_CODE_PEAK` (the uniform histogram), their flat indices
+      (uint16 up to 65,536 cells, else uint32) and codes ``[N, M]`` uint8;
+      sent when it takes at most a third of the dense bytes. Otherwise dense,
+      the whole ``[N, X, Y]`` uint8 array as in v2 (the cells below
+      ``pdf_min_occupancy`` holding uniform codes), which decodes without a
+      copy: scattering the codes back costs the planner more than a sparse
+      form that saves less than two thirds of the bytes repays. A cell less
+      likely occupied than ``pdf_min_occupancy`` must be uniform, so only
+      cells at or above it carry a histogram;
+    * ``labels`` as int8 when every label fits (always with ``K <= 126``),
+      else int16.
+
+    :meth:`from_grid` is where the grid loses precision: it rounds the
+    occupancy (:func:`quantise_occupancy`), log-quantises the histograms
+    (:func:`quantise_velocity_pdf`) and makes the cells below
+    ``pdf_min_occupancy`` uniform; :func:`grid_mass_error_bound` bounds the
+    result. At 128 x 128 x 81, a grid with 4 % of its cells occupied and the
+    rest seen free weighs about 0.11 MB (v2: 1.43 MB, sparse); the
+    estimator's grids also carry the unknown cells' histograms (occupancy
+    near 0.5), up to about two thirds of the cells: dense, 1.38 MB.
 
     Attributes:
         geometry: size ``(X, Y)``, cell size, step and velocity range ``V``.
@@ -473,28 +670,40 @@ class GridMsg(MessageBase):
             objects, ``K + 1`` the robot.
         occupancy: ``(ndarray[X, Y], float32)`` ``P(Occ)`` in ``[0, 1]``.
         velocity_pdf_code: ``(ndarray[N, X, Y], uint8)`` log-quantised
-            velocity histograms (:func:`quantise_velocity_pdf`); read them
-            with :meth:`velocity_pdf` or :meth:`to_grid`.
+            velocity histograms (:func:`quantise_velocity_pdf`), all
+            :data:`PDF_CODE_PEAK` where ``occupancy < pdf_min_occupancy``;
+            read them with :meth:`velocity_pdf` or :meth:`to_grid`.
         labels: ``(ndarray[X, Y], int16)`` in ``[-1, K + 1]``.
+        pdf_min_occupancy: in ``[0, 1]``; the histograms of the cells below it
+            were not sent (0, the constructor's default: all were).
     """
 
     type_tag: ClassVar[str] = "GridMsg"
-    schema_version: ClassVar[int] = 2
-    # 128 x 128 x 81 weighs ~1.36 MiB; the limit leaves room for 256 x 256 grids.
+    schema_version: ClassVar[int] = 3
+    # All 16,384 histograms of 128 x 128 x 81 weigh ~1.4 MB; the limit leaves room
+    # for 256 x 256 grids.
     max_payload_bytes: ClassVar[int] = 16 * _MIB
     wire_fields: ClassVar[Mapping[str, Field]] = _spec(
-        geometry=GeometryField(),
-        origin_cell=IntTupleField(length=2, lo=-(2**53), hi=2**53),
-        robot_position_m=FloatTupleField(length=2),
-        robot_yaw_rad=FloatField(),
-        robot_velocity_mps=FloatTupleField(length=2),
-        robot_angular_radps=FloatField(),
-        scan_seq=IntField(lo=-1),
-        scan_stamp_ns=IntField(lo=0),
-        num_objects=IntField(lo=0, hi=MAX_GRID_OBJECTS),
-        occupancy=ArrayField(dtype="<f4", ndim=2, lo=0.0, hi=1.0),
-        velocity_pdf_code=ArrayField(dtype="|u1", ndim=3),
-        labels=ArrayField(dtype="<i2", ndim=2),
+        **_GRID_COMMON,
+        occupancy=UnitArrayField(ndim=2),
+        pdf_min_occupancy=FloatField(lo=0.0, hi=1.0),
+        velocity_pdf_code=SparseCellArrayField(
+            fill=PDF_CODE_PEAK, max_elements=_MAX_GRID_CODES, max_sparse_share=_PDF_MAX_SPARSE_SHARE
+        ),
+        labels=NarrowIntArrayField(dtype="<i2", ndim=2, wire_dtypes=("|i1", "<i2")),
+    )
+    # Earlier wire forms still read (recordings hold them): v2 sent every
+    # histogram, float32 occupancy and int16 labels; it decodes with
+    # pdf_min_occupancy = 0.
+    older_wire_fields: ClassVar[Mapping[int, Mapping[str, Field]]] = MappingProxyType(
+        {
+            2: _spec(
+                **_GRID_COMMON,
+                occupancy=ArrayField(dtype="<f4", ndim=2, lo=0.0, hi=1.0),
+                velocity_pdf_code=ArrayField(dtype="|u1", ndim=3),
+                labels=ArrayField(dtype="<i2", ndim=2),
+            )
+        }
     )
 
     geometry: GridGeometry
@@ -509,6 +718,7 @@ class GridMsg(MessageBase):
     velocity_pdf_code: npt.NDArray[np.uint8]
     labels: npt.NDArray[np.int16]
     robot_angular_radps: float = 0.0
+    pdf_min_occupancy: float = 0.0
 
     def _check_consistency(self) -> None:
         x, y = self.geometry.size_cells
@@ -527,17 +737,42 @@ class GridMsg(MessageBase):
                 f"GridMsg.labels: values in [{lo}, {hi}], expected within "
                 f"[-1, {self.num_objects + 1}] for num_objects={self.num_objects}"
             )
-        not_peaked = self.velocity_pdf_code.max(axis=0) != PDF_CODE_PEAK  # [X, Y]
+        code = self.velocity_pdf_code
+        not_peaked = code.max(axis=0) != PDF_CODE_PEAK  # [X, Y]
         if not_peaked.any():
             ix, iy = (int(i[0]) for i in np.nonzero(not_peaked))
             raise ValueError(
                 f"GridMsg.velocity_pdf_code: cell ({ix}, {iy}) has no bin at code "
                 f"{PDF_CODE_PEAK} (not a quantised histogram)"
             )
+        dropped = ~_sends_histogram(self.occupancy, self.pdf_min_occupancy)  # [X, Y]
+        if dropped.any():
+            kept_anyway = dropped & (code.min(axis=0) != PDF_CODE_PEAK)  # [X, Y]
+            if kept_anyway.any():
+                ix, iy = (int(i[0]) for i in np.nonzero(kept_anyway))
+                raise ValueError(
+                    f"GridMsg.velocity_pdf_code: cell ({ix}, {iy}) has occupancy "
+                    f"{float(self.occupancy[ix, iy])} below pdf_min_occupancy "
+                    f"{self.pdf_min_occupancy} but a histogram that is not uniform "
+                    f"(codes all {PDF_CODE_PEAK})"
+                )
 
     def velocity_pdf(self) -> npt.NDArray[np.float32]:
-        """Dequantised histograms, ``(ndarray[N, X, Y], float32)``, summing to 1 per cell."""
-        return dequantise_velocity_pdf(self.velocity_pdf_code)
+        """Dequantised histograms, ``(ndarray[N, X, Y], float32)``, summing to 1 per cell.
+
+        The same values as ``dequantise_velocity_pdf(velocity_pdf_code)``; uniform
+        cells (all the dropped ones) are filled, not dequantised.
+        """
+        code = self.velocity_pdf_code
+        n = code.shape[0]
+        flat = code.reshape(n, -1)  # [N, XY]
+        cells = np.flatnonzero(flat.min(axis=0) != PDF_CODE_PEAK)  # [M]
+        if 2 * cells.size > flat.shape[1]:  # mostly not uniform: one pass is cheaper
+            return dequantise_velocity_pdf(code)
+        sent = dequantise_velocity_pdf(np.take(flat, cells, axis=1)[:, :, None])[:, :, 0]  # [N, M]
+        uniform = np.float32(1.0) / np.float32(n)  # what dequantising all-peak codes gives
+        pdf = scatter_columns(sent, cells, num_columns=flat.shape[1], fill=uniform)  # [N, XY]
+        return pdf.reshape(code.shape)
 
     @classmethod
     def from_grid(
@@ -552,12 +787,37 @@ class GridMsg(MessageBase):
         scan_seq: int,
         scan_stamp_ns: int,
         robot_angular_radps: float = 0.0,
+        pdf_min_occupancy: float = DEFAULT_PDF_MIN_OCCUPANCY,
     ) -> GridMsg:
-        """Message of a :class:`shared.grid.DynamicGrid` (velocity pdf quantised)."""
-        occupancy = grid.occupancy.detach().to("cpu").numpy().astype(np.float32, copy=True)
-        pdf = grid.velocity_pdf.detach().to("cpu").numpy()
-        code = quantise_velocity_pdf(pdf)
+        """Message of a :class:`shared.grid.DynamicGrid`: occupancy rounded, histograms
+        quantised, and uniform below ``pdf_min_occupancy`` (see :func:`grid_mass_error_bound`).
+
+        When at most half the cells are kept, only their histograms are
+        quantised (and checked), and only they leave the grid's device.
+        """
+        occupancy = quantise_occupancy(grid.occupancy.detach().to("cpu").numpy())
+        x, y = grid.geometry.size_cells
+        n = grid.geometry.num_velocity_bins
+        keep = _sends_histogram(occupancy, pdf_min_occupancy).reshape(x * y)  # [XY]
+        kept = np.flatnonzero(keep)  # [M]
+        pdf = grid.velocity_pdf.detach().reshape(n, x * y)  # [N, XY]
+        if 2 * kept.size > x * y:  # gathering and scattering would cost more than they save
+            flat_code = quantise_velocity_pdf(pdf.to("cpu").numpy()[:, :, None])[:, :, 0]
+            # max(code, 255) = 255 in the dropped cells, max(code, 0) = code in the others.
+            blank = np.where(keep, 0, PDF_CODE_PEAK).astype(np.uint8)  # [XY]
+            np.maximum(flat_code, blank[None, :], out=flat_code)  # [N, XY]
+        elif kept.size:
+            import torch  # noqa: PLC0415  # the grid's own tensors: imported already
+
+            index = torch.from_numpy(kept).to(pdf.device)
+            picked = pdf.index_select(1, index).to("cpu").numpy()  # [N, M]
+            sent = quantise_velocity_pdf(picked[:, :, None])[:, :, 0]  # [N, M]
+            flat_code = scatter_columns(sent, kept, num_columns=x * y, fill=PDF_CODE_PEAK)
+        else:
+            flat_code = np.full((n, x * y), PDF_CODE_PEAK, dtype=np.uint8)  # [N, XY]
+        code = flat_code.reshape(n, x, y)
         code.flags.writeable = False  # fresh array: the message may keep it as is
+        occupancy.flags.writeable = False
         labels_i64 = grid.labels.detach().to("cpu").numpy()
         if labels_i64.size and (labels_i64.min() < -1 or labels_i64.max() > MAX_GRID_OBJECTS + 1):
             raise ValueError("labels: values outside the int16 range the message carries")
@@ -576,6 +836,7 @@ class GridMsg(MessageBase):
             occupancy=occupancy,
             velocity_pdf_code=code,
             labels=labels_i64.astype(np.int16),
+            pdf_min_occupancy=pdf_min_occupancy,
         )
 
     def to_grid(self) -> DynamicGrid:
@@ -1011,17 +1272,17 @@ def _build(cls: type[_M], body: dict[str, object]) -> _M:
     version = body.get("schema_version")
     if not isinstance(version, int) or isinstance(version, bool):
         raise CodecError(f"{tag}.schema_version: missing or not an int")
-    if version != cls.schema_version:
+    specs = cls.wire_fields if version == cls.schema_version else cls.older_wire_fields.get(version)
+    if specs is None:
         raise CodecError(f"{tag}.schema_version: {version}, this build reads {cls.schema_version}")
     names = set(body) - {"type", "schema_version"}
-    expected = set(cls.wire_fields)
+    expected = set(specs)
     if missing := sorted(expected - names):
         raise CodecError(f"{tag}: missing field(s) {missing}")
     if extra := sorted(names - expected):
         raise CodecError(f"{tag}: unknown field(s) {extra}")
     values: dict[str, Any] = {
-        name: spec.unpack(body[name], name=f"{tag}.{name}")
-        for name, spec in cls.wire_fields.items()
+        name: spec.unpack(body[name], name=f"{tag}.{name}") for name, spec in specs.items()
     }
     try:
         return cls(**values)

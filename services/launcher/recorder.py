@@ -18,8 +18,10 @@ and writes two kinds of channels into each file:
   (:attr:`shared.messages.MessageBase.wire_fields`). Arrays are maps
   ``{dtype, shape, data}`` whose ``data`` is a msgpack ``bin`` (JSON Schema has
   no byte type; the schema marks it ``contentMediaType:
-  application/octet-stream``). :class:`PvonavDecoderFactory` decodes them for
-  mcap's reader.
+  application/octet-stream``); a field with several wire forms (the grid's
+  occupancy and labels by dtype, its velocity codes dense or as a sparse map
+  ``{shape, cells, codes}``) is a ``oneOf`` of them. :class:`PvonavDecoderFactory`
+  decodes them for mcap's reader.
 * **Foxglove channels**, what Foxglove (and Lichtblick) open: the viewer's
   topics (``/pvonav/grid`` ``foxglove.Grid``, ``/pvonav/scan``
   ``foxglove.LaserScan``, ``/pvonav/pose`` ``foxglove.PoseInFrame``,
@@ -100,6 +102,8 @@ from shared.auth import TAG_BYTES, AuthError
 from shared.bus import Bus, BusError, Publisher, Sample
 from shared.clock import NS_PER_S, Clock, SystemClock
 from shared.codec import (
+    UNIT_CODE_ONE,
+    UNIT_CODE_STEP,
     ArrayField,
     BoolField,
     Field,
@@ -108,9 +112,12 @@ from shared.codec import (
     GeometryField,
     IntField,
     IntTupleField,
+    NarrowIntArrayField,
     OptionalArrayField,
     OptionalFloatField,
+    SparseCellArrayField,
     StrField,
+    UnitArrayField,
 )
 from shared.command_gate import HEADER_BYTES, MAGIC, split_sealed
 from shared.keys import DEFAULT_PREFIX, DEFAULT_ROBOT, Keys
@@ -199,6 +206,31 @@ class ToolError(Exception):
 # --- channels and schemas ----------------------------------------------------------
 
 
+def _array_schema(
+    dtype: str, ndim: int, *, lo: float | None = None, hi: float | None = None, note: str = ""
+) -> dict[str, object]:
+    """JSON Schema of one ``{dtype, shape, data}`` array map."""
+    return {
+        "type": "object",
+        "description": f"numpy array, {ndim}-D, dtype {dtype}, raw bytes in C order"
+        + ("" if lo is None else f", values >= {lo}")
+        + ("" if hi is None else f", values <= {hi}")
+        + (f", {note}" if note else ""),
+        "properties": {
+            "dtype": {"const": dtype},
+            "shape": {
+                "type": "array",
+                "items": {"type": "integer", "minimum": 0},
+                "minItems": ndim,
+                "maxItems": ndim,
+            },
+            "data": {"contentMediaType": "application/octet-stream"},
+        },
+        "required": ["dtype", "shape", "data"],
+        "additionalProperties": False,
+    }
+
+
 def _field_schema(f: Field) -> dict[str, object]:
     """JSON Schema of one wire field."""
     if isinstance(f, IntField):
@@ -234,24 +266,40 @@ def _field_schema(f: Field) -> dict[str, object]:
             "maxItems": f.length,
         }
     if isinstance(f, ArrayField):
+        return _array_schema(f.dtype, f.ndim, lo=f.lo, hi=f.hi)
+    if isinstance(f, UnitArrayField):
         return {
+            "oneOf": [
+                _array_schema(
+                    "<u2", f.ndim, note=f"value / {UNIT_CODE_STEP}, at most {UNIT_CODE_ONE}"
+                ),
+                _array_schema("<f4", f.ndim, lo=0.0, hi=1.0),
+            ]
+        }
+    if isinstance(f, NarrowIntArrayField):
+        return {"oneOf": [_array_schema(dtype, f.ndim) for dtype in f.wire_dtypes]}
+    if isinstance(f, SparseCellArrayField):
+        dense = _array_schema("|u1", 3, note="[N, X, Y] codes, when sparse would save too little")
+        sparse = {
             "type": "object",
-            "description": f"numpy array, {f.ndim}-D, dtype {f.dtype}, raw bytes in C order"
-            + ("" if f.lo is None else f", values >= {f.lo}")
-            + ("" if f.hi is None else f", values <= {f.hi}"),
+            "description": f"uint8 array [N, X, Y], sparse: the cells (flat index ix * Y + iy, "
+            f"strictly increasing) whose N codes are not all {f.fill}, and their codes [N, M]; "
+            f"every other cell is all {f.fill}. Sent when it takes at most "
+            f"{f.max_sparse_share:.3g} of the dense form's bytes",
             "properties": {
-                "dtype": {"const": f.dtype},
                 "shape": {
                     "type": "array",
                     "items": {"type": "integer", "minimum": 0},
-                    "minItems": f.ndim,
-                    "maxItems": f.ndim,
+                    "minItems": 3,
+                    "maxItems": 3,
                 },
-                "data": {"contentMediaType": "application/octet-stream"},
+                "cells": {"oneOf": [_array_schema("<u2", 1), _array_schema("<u4", 1)]},
+                "codes": _array_schema("|u1", 2),
             },
-            "required": ["dtype", "shape", "data"],
+            "required": ["shape", "cells", "codes"],
             "additionalProperties": False,
         }
+        return {"oneOf": [dense, sparse]}
     if isinstance(f, OptionalArrayField):
         return {"oneOf": [{"type": "null"}, _field_schema(f.inner)]}
     if isinstance(f, OptionalFloatField):

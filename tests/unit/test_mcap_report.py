@@ -133,7 +133,13 @@ def test_file_has_summary_schemas_channels_and_metadata(
         assert schemas[grid.schema_id].name == "GridMsg"
         assert schemas[grid.schema_id].encoding == "jsonschema"
         doc = json.loads(schemas[grid.schema_id].data)
-        assert doc["properties"]["occupancy"]["properties"]["dtype"] == {"const": "<f4"}
+        occupancy = doc["properties"]["occupancy"]["oneOf"]
+        assert [o["properties"]["dtype"] for o in occupancy] == [{"const": "<u2"}, {"const": "<f4"}]
+        pdf_forms = doc["properties"]["velocity_pdf_code"]["oneOf"]  # dense, sparse
+        assert [f["required"] for f in pdf_forms] == [
+            ["dtype", "shape", "data"],
+            ["shape", "cells", "codes"],
+        ]
         assert set(doc["required"]) >= {"type", "seq", "stamp_ns", "labels"}
         cmd = channels[KEYS.cmd_vel]
         assert cmd.message_encoding == SIGNED_MESSAGE_ENCODING

@@ -15,12 +15,14 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from shared.codec import SparseCellArrayField
 from shared.geometry import GridGeometry
 from shared.grid import DynamicGrid
 from shared.messages import (
     GOAL_FRAMES,
     MESSAGE_TYPES,
     NAV_STATES,
+    OCCUPANCY_ERROR_BOUND,
     PDF_CODE_PEAK,
     PDF_MIN_RATIO,
     CodecError,
@@ -41,6 +43,7 @@ from shared.messages import (
     decode_any,
     dequantise_velocity_pdf,
     encode,
+    quantise_occupancy,
     quantise_velocity_pdf,
     quaternion_from_yaw,
     velocity_pdf_error_bound,
@@ -141,17 +144,30 @@ def ground_truths(draw: st.DrawFn) -> GroundTruth:
 
 
 def random_grid_msg(
-    rng: np.random.Generator, *, size: tuple[int, int], v: int, **kw: Any
+    rng: np.random.Generator,
+    *,
+    size: tuple[int, int],
+    v: int,
+    threshold: float = 0.0,
+    dyadic: bool = False,
+    num_objects: int | None = None,
+    **kw: Any,
 ) -> GridMsg:
+    """A valid grid: random peaked codes, a tenth of the cells uniform, and uniform
+    below ``threshold``; occupancy on the 2**-15 grid if ``dyadic`` (as from_grid sends it)."""
     geometry = GridGeometry(
         size_cells=size, cell_size_m=0.1, step_s=0.1, max_velocity_cells_per_step=v
     )
     n, (x, y) = geometry.num_velocity_bins, size
-    num_objects = int(rng.integers(0, 5))
+    k = int(rng.integers(0, 5)) if num_objects is None else num_objects
+    occupancy = rng.uniform(0.0, 1.0, size=(x, y)).astype(np.float32)
+    if dyadic:
+        occupancy = quantise_occupancy(occupancy)
     code = rng.integers(0, 256, size=(n, x, y), dtype=np.uint8)
     # Put every cell's peak at code 255, as the quantiser does.
     peak = rng.integers(0, n, size=(x, y))
     np.put_along_axis(code, peak[None], PDF_CODE_PEAK, axis=0)
+    code[:, (rng.random((x, y)) < 0.1) | (occupancy < threshold)] = PDF_CODE_PEAK
     fields: dict[str, Any] = {
         "seq": int(rng.integers(0, 1000)),
         "stamp_ns": int(rng.integers(0, 10**18)),
@@ -162,10 +178,11 @@ def random_grid_msg(
         "robot_velocity_mps": (float(rng.normal()), float(rng.normal())),
         "scan_seq": int(rng.integers(-1, 1000)),
         "scan_stamp_ns": int(rng.integers(0, 10**18)),
-        "num_objects": num_objects,
-        "occupancy": rng.uniform(0.0, 1.0, size=(x, y)).astype(np.float32),
+        "num_objects": k,
+        "occupancy": occupancy,
         "velocity_pdf_code": code,
-        "labels": rng.integers(-1, num_objects + 2, size=(x, y)).astype(np.int16),
+        "labels": rng.integers(-1, k + 2, size=(x, y)).astype(np.int16),
+        "pdf_min_occupancy": threshold,
     }
     fields.update(kw)
     return GridMsg(**fields)
@@ -176,7 +193,14 @@ def grid_msgs(draw: st.DrawFn) -> GridMsg:
     size = (draw(st.integers(3, 7)), draw(st.integers(3, 7)))
     v = draw(st.integers(0, min(1, (min(size) - 1) // 2)))
     rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
-    return random_grid_msg(rng, size=size, v=v)
+    return random_grid_msg(
+        rng,
+        size=size,
+        v=v,
+        threshold=draw(st.sampled_from([0.0, 0.02, 0.5, 1.0])),
+        dyadic=draw(st.booleans()),
+        num_objects=draw(st.sampled_from([None, 126, 300])),  # labels int8 or int16
+    )
 
 
 @st.composite
@@ -433,12 +457,47 @@ def _delete(key: str) -> Callable[[dict[str, Any]], None]:
     return edit
 
 
-_GRID = random_grid_msg(np.random.default_rng(7), size=(5, 6), v=1)
+# Grids as from_grid sends them: uint16 occupancy, int8 labels, histograms dropped
+# below the threshold (5 x 6 cells, 9 bins). Below 0.3, about 60 % of the cells keep
+# theirs: the codes travel dense. Below 0.8, a few: sparse.
+_GRID = random_grid_msg(np.random.default_rng(7), size=(5, 6), v=1, threshold=0.3, dyadic=True)
+_GRID_SPARSE = random_grid_msg(
+    np.random.default_rng(7), size=(5, 6), v=1, threshold=0.8, dyadic=True
+)
+
+
+def _pdf_field() -> SparseCellArrayField:
+    spec = GridMsg.wire_fields["velocity_pdf_code"]
+    assert isinstance(spec, SparseCellArrayField)
+    return spec
+
+
+_PDF_FIELD = _pdf_field()
 _RANGES_NAN = np.array([1.0, np.nan, 2.0, 3.0, 4.0])
 _RANGES_F8 = _array("<f8", np.ones(5))
-_OCC_WRONG_SHAPE = _array("<f4", np.zeros((6, 5)))
-_OCC_SHORT_DATA = {**_array("<f4", np.zeros((5, 6))), "data": b"\x00" * 8}
+_OCC_WRONG_SHAPE = _array("<u2", np.zeros((6, 5)))
+_OCC_SHORT_DATA = {**_array("<u2", np.zeros((5, 6))), "data": b"\x00" * 8}
 _CODE_FLAT = _array("|u1", np.full((9, 5, 6), 3))
+
+
+def _sparse(cells: Any, codes: np.ndarray, *, dtype: str = "<u2", shape: Any = None) -> Any:
+    """A velocity_pdf_code wire map, for the 5 x 6 x 9 grid unless ``shape`` says otherwise."""
+    return {
+        "shape": [9, 5, 6] if shape is None else shape,
+        "cells": _array(dtype, np.asarray(cells)),
+        "codes": _array("|u1", codes),
+    }
+
+
+def _peaked(m: int) -> np.ndarray:
+    codes = np.full((9, m), 7, np.uint8)
+    codes[4] = PDF_CODE_PEAK
+    return codes
+
+
+def _set_pdf(value: Any) -> Callable[[dict[str, Any]], None]:
+    return _set("velocity_pdf_code", value)
+
 
 REFUSALS: list[tuple[str, type[Any], Callable[[], bytes], list[str]]] = [
     (
@@ -575,6 +634,12 @@ REFUSALS: list[tuple[str, type[Any], Callable[[], bytes], list[str]]] = [
         ["frame_id", "256"],
     ),
     (
+        "grid schema version",
+        GridMsg,
+        lambda: _mutated(_GRID, _set("schema_version", 4)),
+        ["schema_version", "4"],
+    ),
+    (
         "shape vs geometry",
         GridMsg,
         lambda: _mutated(_GRID, _set("occupancy", _OCC_WRONG_SHAPE)),
@@ -587,22 +652,196 @@ REFUSALS: list[tuple[str, type[Any], Callable[[], bytes], list[str]]] = [
         ["occupancy", "bytes"],
     ),
     (
+        "occupancy code above 1",
+        GridMsg,
+        lambda: _mutated(_GRID, _set("occupancy", _array("<u2", np.full((5, 6), 32769)))),
+        ["occupancy", "above"],
+    ),
+    (
         "occupancy above 1",
         GridMsg,
         lambda: _mutated(_GRID, _set("occupancy", _array("<f4", np.full((5, 6), 1.5)))),
         ["occupancy", "above"],
     ),
     (
+        "occupancy dtype",
+        GridMsg,
+        lambda: _mutated(_GRID, _set("occupancy", _array("<f8", np.zeros((5, 6))))),
+        ["occupancy", "dtype"],
+    ),
+    (
         "labels out of range",
         GridMsg,
-        lambda: _mutated(_GRID, _set("labels", _array("<i2", np.full((5, 6), 99)))),
+        lambda: _mutated(_GRID, _set("labels", _array("|i1", np.full((5, 6), 99)))),
         ["labels"],
+    ),
+    (
+        "labels dtype",
+        GridMsg,
+        lambda: _mutated(_GRID, _set("labels", _array("<i4", np.zeros((5, 6))))),
+        ["labels", "dtype"],
+    ),
+    (
+        "pdf dense code not peaked",
+        GridMsg,
+        lambda: _mutated(_GRID, _set_pdf(_CODE_FLAT)),
+        ["velocity_pdf_code", "255"],
+    ),
+    (
+        "pdf dense dtype",
+        GridMsg,
+        lambda: _mutated(_GRID, _set_pdf(_array("<u2", np.full((9, 5, 6), PDF_CODE_PEAK)))),
+        ["velocity_pdf_code", "dtype"],
+    ),
+    (
+        "pdf dense rank",
+        GridMsg,
+        lambda: _mutated(_GRID, _set_pdf(_array("|u1", np.full((9, 30), PDF_CODE_PEAK)))),
+        ["velocity_pdf_code", "shape"],
+    ),
+    (
+        "pdf dense shape vs geometry",
+        GridMsg,
+        lambda: _mutated(_GRID, _set_pdf(_array("|u1", np.full((9, 6, 5), PDF_CODE_PEAK)))),
+        ["velocity_pdf_code", "geometry"],
+    ),
+    (
+        "pdf dense data short",
+        GridMsg,
+        lambda: _mutated(_GRID, lambda b: b["velocity_pdf_code"].update(data=b"\xff" * 269)),
+        ["velocity_pdf_code", "bytes"],
+    ),
+    (
+        "pdf map keys mixed",
+        GridMsg,
+        lambda: _mutated(_GRID, lambda b: b["velocity_pdf_code"].update(cells=b"")),
+        ["velocity_pdf_code", "extra ['data', 'dtype']", "missing ['codes']"],
+    ),
+    (
+        "pdf dense map keys",
+        GridMsg,
+        lambda: _mutated(_GRID, lambda b: b["velocity_pdf_code"].pop("data")),
+        ["velocity_pdf_code", "missing ['data']"],
+    ),
+    (
+        "pdf neither map",
+        GridMsg,
+        lambda: _mutated(_GRID, _set_pdf([1, 2])),
+        ["velocity_pdf_code", "expected an array map or a sparse one"],
     ),
     (
         "pdf code not peaked",
         GridMsg,
-        lambda: _mutated(_GRID, _set("velocity_pdf_code", _CODE_FLAT)),
-        ["velocity_pdf_code"],
+        lambda: _mutated(_GRID, _set_pdf(_sparse(np.arange(30), np.full((9, 30), 3)))),
+        ["velocity_pdf_code", "255"],
+    ),
+    (
+        "pdf cells not increasing",
+        GridMsg,
+        lambda: _mutated(_GRID, _set_pdf(_sparse([4, 2], _peaked(2)))),
+        ["velocity_pdf_code.cells", "increasing"],
+    ),
+    (
+        "pdf cell twice",
+        GridMsg,
+        lambda: _mutated(_GRID, _set_pdf(_sparse([2, 2], _peaked(2)))),
+        ["velocity_pdf_code.cells", "increasing"],
+    ),
+    (
+        "pdf cell out of range",
+        GridMsg,
+        lambda: _mutated(_GRID, _set_pdf(_sparse([3, 30], _peaked(2)))),
+        ["velocity_pdf_code.cells", "out of range"],
+    ),
+    (
+        "pdf cells dtype",
+        GridMsg,
+        lambda: _mutated(_GRID, _set_pdf(_sparse([3], _peaked(1), dtype="<i4"))),
+        ["velocity_pdf_code.cells", "dtype"],
+    ),
+    (
+        "pdf codes vs cells",
+        GridMsg,
+        lambda: _mutated(_GRID, _set_pdf(_sparse([1, 2], _peaked(3)))),
+        ["velocity_pdf_code.codes", "shape"],
+    ),
+    (
+        "pdf codes vs bins",
+        GridMsg,
+        lambda: _mutated(_GRID, _set_pdf(_sparse([1], _peaked(1)[:8]))),
+        ["velocity_pdf_code.codes", "shape"],
+    ),
+    (
+        "pdf codes transposed",
+        GridMsg,
+        lambda: _mutated(_GRID, _set_pdf(_sparse([1, 2], _peaked(2).T.copy()))),
+        ["velocity_pdf_code.codes", "shape"],
+    ),
+    (
+        "pdf shape vs geometry",
+        GridMsg,
+        lambda: _mutated(_GRID, _set_pdf(_sparse([], _peaked(0), shape=[9, 6, 5]))),
+        ["velocity_pdf_code", "geometry"],
+    ),
+    (
+        "pdf shape over the limit",
+        GridMsg,
+        lambda: _mutated(_GRID, _set_pdf(_sparse([], _peaked(0), shape=[81, 4096, 4096]))),
+        ["velocity_pdf_code.shape", "limit"],
+    ),
+    (
+        "pdf map keys",
+        GridMsg,
+        lambda: _mutated(_GRID_SPARSE, lambda b: b["velocity_pdf_code"].pop("codes")),
+        ["velocity_pdf_code", "missing ['codes']"],
+    ),
+    (
+        "pdf histogram below the threshold",
+        GridMsg,
+        lambda: _mutated(_GRID, _set("pdf_min_occupancy", 1.0)),
+        ["velocity_pdf_code", "below pdf_min_occupancy"],
+    ),
+    (
+        "pdf sparse histogram below the threshold",
+        GridMsg,
+        lambda: _mutated(_GRID_SPARSE, _set("pdf_min_occupancy", 1.0)),
+        ["velocity_pdf_code", "below pdf_min_occupancy"],
+    ),
+    (
+        "threshold NaN",
+        GridMsg,
+        lambda: _mutated(_GRID, _set("pdf_min_occupancy", math.nan)),
+        ["pdf_min_occupancy", "NaN"],
+    ),
+    (
+        "threshold infinite",
+        GridMsg,
+        lambda: _mutated(_GRID, _set("pdf_min_occupancy", math.inf)),
+        ["pdf_min_occupancy", "finite"],
+    ),
+    (
+        "threshold above 1",
+        GridMsg,
+        lambda: _mutated(_GRID, _set("pdf_min_occupancy", 1.5)),
+        ["pdf_min_occupancy", "above"],
+    ),
+    (
+        "threshold negative",
+        GridMsg,
+        lambda: _mutated(_GRID, _set("pdf_min_occupancy", -0.1)),
+        ["pdf_min_occupancy", "below"],
+    ),
+    (
+        "threshold int",
+        GridMsg,
+        lambda: _mutated(_GRID, _set("pdf_min_occupancy", 0)),
+        ["pdf_min_occupancy", "float"],
+    ),
+    (
+        "threshold missing",
+        GridMsg,
+        lambda: _mutated(_GRID, _delete("pdf_min_occupancy")),
+        ["pdf_min_occupancy"],
     ),
     (
         "bad geometry",
@@ -804,9 +1043,9 @@ def mutated_payloads(draw: st.DrawFn) -> bytes:
     elif kind == "swap":
         body[key] = draw(msgpack_values)
     else:
-        arrays = [k for k, v in body.items() if isinstance(v, dict) and "dtype" in v]
+        arrays = _array_maps(body)  # the grid's nest some (velocity_pdf_code's cells, codes)
         if arrays:
-            target = body[draw(st.sampled_from(arrays))]
+            target = draw(st.sampled_from(arrays))
             part = draw(st.sampled_from(["dtype", "shape", "data"]))
             target[part] = draw(
                 st.one_of(
@@ -827,6 +1066,92 @@ def mutated_payloads(draw: st.DrawFn) -> bytes:
 @given(payload=mutated_payloads())
 def test_mutated_valid_payloads_raise_only_codec_error(payload: bytes) -> None:
     _decode_all_ways(payload)
+
+
+def _array_maps(value: Any) -> list[dict[str, Any]]:
+    """Every ``{dtype, shape, data}`` map in a decoded body, nested ones too."""
+    if not isinstance(value, dict):
+        return []
+    if "dtype" in value:
+        return [value]
+    return [a for v in value.values() for a in _array_maps(v)]
+
+
+def _cells(sparse: dict[str, Any]) -> np.ndarray:
+    return np.frombuffer(sparse["cells"]["data"], dtype=sparse["cells"]["dtype"]).astype(np.int64)
+
+
+@st.composite
+def broken_sparse_grids(draw: st.DrawFn) -> tuple[bytes, str]:
+    """A valid grid's payload with its histogram cells or codes made invalid, and the word
+    the refusal must name."""
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    size = (draw(st.integers(3, 9)), draw(st.integers(3, 9)))
+    msg = random_grid_msg(rng, size=size, v=1, threshold=draw(st.sampled_from([0.0, 0.3])))
+    body = _body(msg)
+    # Most of these grids' codes would travel dense: send them sparse.
+    sparse = body["velocity_pdf_code"] = _PDF_FIELD.pack_sparse(msg.velocity_pdf_code)
+    assert isinstance(sparse, dict)
+    cells = _cells(sparse)
+    codes = np.frombuffer(sparse["codes"]["data"], np.uint8).reshape(9, cells.size)
+    kinds = ["out of range", "codes short", "threshold"]
+    if cells.size >= 2:
+        kinds += ["swap", "repeat"]
+    kind = draw(st.sampled_from(kinds))
+    word = "velocity_pdf_code"
+    if kind == "swap":  # no longer increasing
+        i = draw(st.integers(0, cells.size - 2))
+        cells[[i, i + 1]] = cells[[i + 1, i]]
+    elif kind == "repeat":
+        i = draw(st.integers(0, cells.size - 2))
+        cells[i + 1] = cells[i]
+    elif kind == "out of range":
+        cells = np.append(cells, size[0] * size[1] + draw(st.integers(0, 1000)))
+        codes = np.concatenate([codes, np.full((9, 1), PDF_CODE_PEAK, np.uint8)], axis=1)
+    elif kind == "codes short":  # one cell more than codes, or one fewer
+        if cells.size and draw(st.booleans()):
+            codes = codes[:, :-1]
+        else:
+            codes = np.concatenate([codes, np.full((9, 1), PDF_CODE_PEAK, np.uint8)], axis=1)
+    else:
+        value = draw(st.sampled_from([math.nan, math.inf, -math.inf, -1e-9, 1.0 + 1e-9, 2.0]))
+        body["pdf_min_occupancy"] = value
+        word = "pdf_min_occupancy"
+    sparse["cells"] = _array(sparse["cells"]["dtype"], cells)
+    sparse["codes"] = _array("|u1", codes)
+    return _pack(body), word
+
+
+@settings(max_examples=200, deadline=None)
+@given(case=broken_sparse_grids())
+def test_broken_histogram_cells_are_refused_by_name(case: tuple[bytes, str]) -> None:
+    payload, word = case
+    with pytest.raises(CodecError, match=word):
+        decode(GridMsg, payload)
+
+
+def test_refusal_fixtures_are_compact_grids() -> None:
+    body = _body(_GRID)
+    assert body["occupancy"]["dtype"] == "<u2" and body["labels"]["dtype"] == "|i1"
+    assert set(body["velocity_pdf_code"]) == {"dtype", "shape", "data"}  # dense
+    dropped = _GRID.occupancy < 0.3
+    assert 0 < dropped.sum() < 30 and (_GRID.velocity_pdf_code[:, dropped] == PDF_CODE_PEAK).all()
+    cells = _cells(_body(_GRID_SPARSE)["velocity_pdf_code"])
+    assert 0 < cells.size < 30  # some histograms sent, some dropped
+    assert (_GRID_SPARSE.occupancy.ravel()[cells] >= 0.8).all()
+
+
+def test_grid_strategy_draws_both_wire_forms() -> None:
+    """grid_msgs' thresholds give dense codes (most kept) and sparse ones (few): the round
+    trips and the mutation fuzz above see both."""
+    forms = set()
+    for seed in range(20):
+        for threshold in (0.0, 0.02, 0.5, 1.0):
+            msg = random_grid_msg(
+                np.random.default_rng(seed), size=(5, 7), v=1, threshold=threshold
+            )
+            forms.add("data" in _body(msg)["velocity_pdf_code"])
+    assert forms == {True, False}
 
 
 # --- the grid message: weight, quantisation error, DynamicGrid round trip -------------------
@@ -886,17 +1211,24 @@ def _from_grid(grid: DynamicGrid) -> GridMsg:
 
 
 def test_grid_message_weight_at_128x128x81() -> None:
-    """A 128 x 128 x 81 grid must weigh at most 1.5 MiB.
+    """Every histogram kept, a 128 x 128 x 81 grid must weigh at most 1.5 MiB.
 
-    Why this bound: 81 bytes of velocity codes per cell (1.27 MiB) plus 4 bytes
-    of occupancy and 2 of labels (0.09 MiB) is 1.36 MiB; 1.5 MiB leaves the
-    framing some slack but fails if anything goes back to float16 (2.6 MiB)
-    or float32 (5.2 MiB). At 20 Hz that is 30 MiB/s on loopback.
+    Why this bound: so many histograms travel dense, 81 bytes of velocity
+    codes, 2 of occupancy and 1 of labels per cell: 84 bytes, 1.31 MiB; 1.5
+    MiB leaves the framing some slack but fails if anything goes back to
+    float16 (2.6 MiB) or float32 (5.2 MiB). A typical grid sends a fraction
+    of the histograms, sparse (tests/unit/test_grid_wire.py).
     """
     grid = _dynamic_grid(np.random.default_rng(0), PAPER_GEOMETRY)
-    payload = encode(_from_grid(grid))
+    msg = GridMsg.from_grid(
+        grid, seq=3, stamp_ns=10**9, robot_position_m=(1.2, -4.0), robot_yaw_rad=0.5,
+        robot_velocity_mps=(0.3, 0.1), scan_seq=2, scan_stamp_ns=10**9 - 5, pdf_min_occupancy=0.0,
+    )  # fmt: skip
+    payload = encode(msg)
+    sent = int((msg.velocity_pdf_code != PDF_CODE_PEAK).any(axis=0).sum())
+    assert sent > 0.7 * 128 * 128  # a fifth of _random_pdfs' histograms are uniform
     assert len(payload) <= 1.5 * 2**20
-    assert len(payload) >= 128 * 128 * (81 + 4 + 2)  # and the bytes are really in it
+    assert len(payload) >= 128 * 128 * (81 + 3)  # and the bytes are really in it
 
 
 def test_from_grid_to_grid_error_is_bounded() -> None:
@@ -904,12 +1236,18 @@ def test_from_grid_to_grid_error_is_bounded() -> None:
         size_cells=(24, 20), cell_size_m=0.2, step_s=0.1, max_velocity_cells_per_step=4
     )
     grid = _dynamic_grid(np.random.default_rng(3), geometry)
-    back = decode(GridMsg, encode(_from_grid(grid))).to_grid()
+    msg = _from_grid(grid)
+    back = decode(GridMsg, encode(msg)).to_grid()
     rtol, atol = velocity_pdf_error_bound(geometry.num_velocity_bins)
     assert rtol < 0.05
-    torch.testing.assert_close(back.velocity_pdf, grid.velocity_pdf, rtol=rtol, atol=atol)
+    # The histograms kept (the default threshold drops the rest: test_grid_wire.py)
+    kept = torch.from_numpy(msg.occupancy >= msg.pdf_min_occupancy)
+    assert 0 < int(kept.sum()) < 24 * 20
+    torch.testing.assert_close(
+        back.velocity_pdf[:, kept], grid.velocity_pdf[:, kept], rtol=rtol, atol=atol
+    )
     torch.testing.assert_close(back.velocity_pdf.sum(0), torch.ones(24, 20))
-    torch.testing.assert_close(back.occupancy, grid.occupancy, rtol=0, atol=0)
+    torch.testing.assert_close(back.occupancy, grid.occupancy, rtol=0, atol=OCCUPANCY_ERROR_BOUND)
     assert torch.equal(back.labels, grid.labels)
     assert back.labels.dtype == torch.int64 and back.velocity_pdf.dtype == torch.float32
     assert back.origin_cell == grid.origin_cell and back.num_objects == grid.num_objects
