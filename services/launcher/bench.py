@@ -20,17 +20,26 @@ Cases (default settings):
   at 32 x 32 gives the speed-up measured at equal size.
 * **PVO** ``collision_probability`` over a 5 x 5 dynamic window and over the
   full 21 x 21 map of robot velocities in ``[-10, 10]^2``, T = 5, 16 objects
-  plus unknown space, 128 x 128 x 81. The plan cache is built by a first call,
-  timed apart (``first_call_ms``). The reference
+  plus unknown space, 128 x 128 x 81. The kernel's tables are built by a first
+  call from cold caches, timed apart (``first_call_ms``). The reference
   (``services.pvo_planner.reference``) visits every cell for every
   ``(v_r, t, n)``, the same work for each; it is timed on a few sampled
   ``(v_r, t, n)`` on the same grid and multiplied by ``R * T * N`` (eqs. (7)-(9)
   on top are a few sums per ``(v_r, t)``, negligible).
+* **PVO window sweep**: planning cycles (``control.choose_velocity``, pvonav's
+  rule: the dynamic window and the stopping points) while the robot's velocity
+  sweeps its whole range, ``[-10, 10]^2`` in steps of the acceleration (2 cells
+  per step^2), on the same scene. A start-up builds the kernel for that range
+  (``first_call_ms``), a few cycles at the first velocity warm the allocator;
+  the row holds the median and p90 cycle, and ``extra`` the worst one over the
+  median (the goal: no cycle above 2x the median) and the table builds during
+  the sweep (0: no window change rebuilds anything).
 """
 
 from __future__ import annotations
 
 import datetime
+import functools
 import json
 import math
 import os
@@ -56,15 +65,17 @@ from services.bof_estimator.reference import (
 )
 from services.bof_estimator.sensor_model import observe_scan
 from services.pvo_planner import pvo
-from services.pvo_planner.pvo import collision_probability, inflated_radius_cells
+from services.pvo_planner.control import VelocityLimits, choose_velocity
+from services.pvo_planner.pvo import collision_probability, inflated_radius_cells, kernel_for
 from services.pvo_planner.reference import reference_bin_maxima
 from shared.geometry import GridGeometry
-from shared.grid import LABEL_FREE, LABEL_UNKNOWN
+from shared.grid import LABEL_FREE, LABEL_UNKNOWN, DynamicGrid
 
 __all__ = [
     "LOADED_SHARE",
     "QUICK_SETTINGS",
     "SPEEDUP_TARGET",
+    "SWEEP_WORST_OVER_MEDIAN_TARGET",
     "BenchRow",
     "BenchSettings",
     "format_table",
@@ -74,6 +85,9 @@ __all__ = [
 
 SPEEDUP_TARGET = 100.0
 """The vectorised kernels must beat their per-cell references by at least this."""
+
+SWEEP_WORST_OVER_MEDIAN_TARGET = 2.0
+"""No planning cycle of the window sweep may take more than this times the median."""
 
 LOADED_SHARE = 0.10
 """A row timed while other processes used more than this share of the CPUs is flagged."""
@@ -105,12 +119,17 @@ class BenchSettings:
         pvo_horizon_steps: ``T``.
         pvo_longer_horizons_steps: the window again at these ``T`` (the cost of a
             longer horizon); empty for none.
+        pvo_longer_horizons_targets_ms: target median of each of those rows
+            (``None``: none).
         pvo_num_objects: ``K`` objects in the PVO scene.
         pvo_seen_radius_cells: free space seen around the robot; unknown beyond.
         robot_radius_m: the robot's radius (the PVO inflates it by half a cell diagonal).
         pvo_window_target_ms: target median of the window case.
         pvo_full_map_target_ms: target median of the full-map case.
         pvo_reference_samples: ``(v_r, t, n)`` triples the PVO reference is timed on.
+        pvo_sweep_max_cells_per_step: the window sweep's robot range, ``[-this, this]^2``.
+        pvo_sweep_accel_cells_per_step2: its acceleration: the window's half-width
+            and the step between the velocities swept.
     """
 
     bof_sizes_cells: tuple[int, ...] = (128, 256)
@@ -128,12 +147,15 @@ class BenchSettings:
     pvo_full_map_max_cells_per_step: int = 10
     pvo_horizon_steps: int = 5
     pvo_longer_horizons_steps: tuple[int, ...] = (10, 15)
+    pvo_longer_horizons_targets_ms: tuple[float | None, ...] = (None, 10.0)
     pvo_num_objects: int = 16
     pvo_seen_radius_cells: float = 30.0
     robot_radius_m: float = 0.15
     pvo_window_target_ms: float = 5.0
     pvo_full_map_target_ms: float = 20.0
     pvo_reference_samples: int = 12
+    pvo_sweep_max_cells_per_step: int = 10
+    pvo_sweep_accel_cells_per_step2: int = 2
 
     def __post_init__(self) -> None:
         if len(self.bof_sizes_cells) != len(self.bof_targets_ms):
@@ -141,11 +163,18 @@ class BenchSettings:
                 f"bof_targets_ms needs one target per size: {len(self.bof_sizes_cells)} sizes, "
                 f"{len(self.bof_targets_ms)} targets"
             )
+        if len(self.pvo_longer_horizons_steps) != len(self.pvo_longer_horizons_targets_ms):
+            raise ValueError(
+                "pvo_longer_horizons_targets_ms needs one target (or None) per horizon: "
+                f"{len(self.pvo_longer_horizons_steps)} horizons, "
+                f"{len(self.pvo_longer_horizons_targets_ms)} targets"
+            )
         for name, value in (
             ("bof_reference_repeats", self.bof_reference_repeats),
             ("pvo_horizon_steps", self.pvo_horizon_steps),
             ("pvo_reference_samples", self.pvo_reference_samples),
             ("num_beams", self.num_beams),
+            ("pvo_sweep_accel_cells_per_step2", self.pvo_sweep_accel_cells_per_step2),
         ):
             if value < 1:
                 raise ValueError(f"{name} must be >= 1, got {value}")
@@ -167,9 +196,12 @@ QUICK_SETTINGS = BenchSettings(
     pvo_full_map_max_cells_per_step=2,
     pvo_horizon_steps=2,
     pvo_longer_horizons_steps=(3,),
+    pvo_longer_horizons_targets_ms=(None,),
     pvo_num_objects=3,
     pvo_seen_radius_cells=7.0,
     pvo_reference_samples=2,
+    pvo_sweep_max_cells_per_step=2,
+    pvo_sweep_accel_cells_per_step2=1,
 )
 """A smoke run in about a second: the same cases on tiny grids (targets meaningless)."""
 
@@ -659,11 +691,8 @@ def _pvo_row(
         )
 
     num_r = robot_velocities.shape[0]
-    progress(f"{case}: first call (builds the plan for R={num_r}) ...")
-    # A cold start, as a node's first call: no plan and no stencils cached. The
-    # caches are private to pvo; clearing them only costs the next call a rebuild.
-    pvo._plan_for.cache_clear()
-    pvo._stencil_cached.cache_clear()
+    progress(f"{case}: first call (builds the kernel's tables) ...")
+    _cold_pvo_caches()
     first_call_s = _timed_s(call)
     for _ in range(max(1, settings.warmup_steps)):
         call()
@@ -723,6 +752,102 @@ def _pvo_row(
     )
 
 
+def _cold_pvo_caches() -> None:
+    """A cold start, as a node's first call: no kernel and no stencils cached.
+
+    The caches are private to pvo; clearing them only costs the next call a build.
+    """
+    pvo._kernels.clear()
+    pvo._stencil_cached.cache_clear()
+
+
+def _serpentine(max_cells_per_step: int, step: int) -> list[tuple[int, int]]:
+    """Velocities over ``[-max, max]^2`` in steps of ``step``, row by row, turning at the ends."""
+    span = list(range(-max_cells_per_step, max_cells_per_step + 1, step))
+    return [(vx, vy) for i, vy in enumerate(span) for vx in (span if i % 2 == 0 else span[::-1])]
+
+
+def _pvo_sweep_row(
+    scene: _PvoScene, *, settings: BenchSettings, progress: Callable[[str], None]
+) -> BenchRow:
+    top = settings.pvo_sweep_max_cells_per_step
+    accel = settings.pvo_sweep_accel_cells_per_step2
+    horizon = settings.pvo_horizon_steps
+    w = 2 * accel + 1
+    case = f"PVO {w}x{w} window sweep, T={horizon}"
+    limits = VelocityLimits(
+        min_cells_per_step=(-top, -top),
+        max_cells_per_step=(top, top),
+        accel_cells_per_step2=(accel, accel),
+    )
+    grid = DynamicGrid(
+        geometry=scene.geometry,
+        origin_cell=(0, 0),
+        occupancy=scene.occupancy,
+        velocity_pdf=scene.velocity_pdf,
+        labels=scene.labels,
+        num_objects=scene.num_objects,
+    )
+    currents = _serpentine(top, accel)
+    progress(f"{case}: start-up (builds the kernel for [-{top}, {top}]^2) ...")
+    _cold_pvo_caches()
+    start_up = functools.partial(
+        kernel_for,
+        scene.geometry,
+        robot_radius_cells=scene.robot_radius_cells,
+        horizon_steps=horizon,
+        max_robot_speed_cells_per_step=top,
+    )
+    first_call_s = _timed_s(start_up)
+    kernel = start_up()
+    builds = kernel.table_builds
+
+    def cycle(current: tuple[int, int]) -> object:
+        return choose_velocity(
+            grid,
+            current_cells_per_step=current,
+            limits=limits,
+            goal_offset_cells=(0.0, float(scene.geometry.size_cells[1] // 2)),
+            horizon_steps=horizon,
+            p_safe=0.1,
+            robot_radius_cells=scene.robot_radius_cells,
+            rule="pvonav",
+        )
+
+    for _ in range(settings.warmup_steps):  # the allocator, as for every case; no tables
+        cycle(currents[0])
+    start = _cpu_mark()
+    times = [_timed_s(functools.partial(cycle, current)) for current in currents]
+    end = _cpu_mark()
+    median_ms, p90_ms = _median_p90_ms(times)
+    worst_ms = max(times) * 1e3
+    return BenchRow(
+        case=case,
+        size=f"{_size_label(scene.geometry)}, {len(currents)} cycles",
+        median_ms=median_ms,
+        p90_ms=p90_ms,
+        repeats=len(times),
+        target_ms=None,
+        reference_ms=None,
+        reference_method=(
+            "not run: a sequence of planning cycles (pvonav's rule), each velocity of "
+            f"[-{top}, {top}]^2 in steps of {accel} once; the goal is the worst cycle "
+            f"<= {SWEEP_WORST_OVER_MEDIAN_TARGET:.0f}x the median"
+        ),
+        foreign_cpu_share=_foreign_share(start, end),
+        extra={
+            "first_call_ms": first_call_s * 1e3,
+            "worst_ms": worst_ms,
+            "worst_over_median": worst_ms / median_ms,
+            "worst_over_median_target": SWEEP_WORST_OVER_MEDIAN_TARGET,
+            "table_builds": float(kernel.table_builds - builds),
+            "cycles": float(len(times)),
+            "horizon_steps": float(horizon),
+            "robot_radius_cells": scene.robot_radius_cells,
+        },
+    )
+
+
 def _pvo_rows(
     *, settings: BenchSettings, repeats: int, progress: Callable[[str], None]
 ) -> list[BenchRow]:
@@ -742,9 +867,14 @@ def _pvo_rows(
             t,
         ),
     ]
-    # A longer horizon: no target but the cost it adds (the navigation suite chose T).
+    # A longer horizon: the cost it adds (the navigation suite chose T).
     cases += [
-        (f"PVO {w}x{w} window, T={h}", window, None, h) for h in settings.pvo_longer_horizons_steps
+        (f"PVO {w}x{w} window, T={h}", window, target, h)
+        for h, target in zip(
+            settings.pvo_longer_horizons_steps,
+            settings.pvo_longer_horizons_targets_ms,
+            strict=True,
+        )
     ]
     rows = []
     for case, velocities, target_ms, horizon in cases:
@@ -760,6 +890,9 @@ def _pvo_rows(
         )
         progress(_progress_line(row))
         rows.append(row)
+    row = _pvo_sweep_row(scene, settings=settings, progress=progress)
+    progress(_progress_line(row))
+    rows.append(row)
     return rows
 
 
@@ -828,8 +961,17 @@ def format_table(rows: Sequence[BenchRow]) -> str:
     for row in rows:
         if "first_call_ms" in row.extra:
             out.append(
-                f"{row.case}: first call (plan build, cold caches) "
+                f"{row.case}: first call (table build, cold caches) "
                 f"{row.extra['first_call_ms']:.0f} ms, not in the median"
+            )
+    for row in rows:
+        if "worst_over_median" in row.extra:
+            ratio = row.extra["worst_over_median"]
+            goal = row.extra["worst_over_median_target"]
+            out.append(
+                f"{row.case}: worst cycle {row.extra['worst_ms']:.2f} ms = {ratio:.2f}x the "
+                f"median (goal <= {goal:.0f}x: {_fmt_flag(ratio <= goal)}); tables built "
+                f"during the sweep: {row.extra['table_builds']:.0f}"
             )
     for row in rows:
         if "predict_median_ms" in row.extra:

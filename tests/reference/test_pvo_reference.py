@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+from services.pvo_planner import pvo
 from services.pvo_planner.pvo import (
     TOUCH_TOLERANCE_CELLS,
     collision_terms,
@@ -28,6 +29,15 @@ from services.pvo_planner.reference import (
 from shared.geometry import GridGeometry
 
 pytestmark = pytest.mark.reference
+
+
+@pytest.fixture(params=["rows", "bags"])
+def unknown_way(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Force how the kernel takes unknown space's maxima (it chooses by cost otherwise):
+    cell by cell per row, or per bag through the range look-ups."""
+    way = str(request.param)
+    monkeypatch.setattr(pvo, "_NS_PER_ROW_CELL", 0.0 if way == "rows" else 1e9)
+    return way
 
 
 def _random_grid(
@@ -92,7 +102,7 @@ def _assert_matches_reference(
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_collision_terms_match_reference_on_random_grids(seed: int) -> None:
+def test_collision_terms_match_reference_on_random_grids(seed: int, unknown_way: str) -> None:
     rng = np.random.default_rng(100 + seed)
     geometry, occupancy, velocity_pdf, labels = _random_grid(
         seed, size=(15, 17), max_v=2, num_objects=3
@@ -215,6 +225,46 @@ def test_collision_terms_match_reference_with_integer_tangencies(radius: float) 
         horizon_steps=2,
         robot_radius_cells=radius,
     )
+
+
+def test_collision_terms_match_reference_for_fast_motions_either_way(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # Search regions long enough that their intervals need the top look-up level
+    # several times (more than 16 cells), along x and along y, and some that
+    # leave the grid; mostly unknown space, so the look-ups carry the answer.
+    rng = np.random.default_rng(77)
+    geometry, occupancy, velocity_pdf, labels = _random_grid(
+        77, size=(37, 35), max_v=1, num_objects=2
+    )
+    labels[rng.random(labels.shape) < 0.6] = 0
+    velocities = np.array([[0, 0], [15, 3], [-2, 16], [12, -12], [-17, 0]], dtype=np.int64)
+    ref_per_object, _ = reference_collision_terms(
+        occupancy.astype(np.float64),
+        velocity_pdf.astype(np.float64),
+        labels,
+        num_objects=2,
+        geometry=geometry,
+        robot_velocities=velocities,
+        horizon_steps=2,
+        robot_radius_cells=1.3,
+    )
+    for cost in (0.0, 1e9):  # cell by cell, then by bag look-ups
+        monkeypatch.setattr(pvo, "_NS_PER_ROW_CELL", cost)
+        terms = collision_terms(
+            torch.from_numpy(occupancy),
+            torch.from_numpy(velocity_pdf),
+            torch.from_numpy(labels),
+            num_objects=2,
+            geometry=geometry,
+            robot_velocities=torch.from_numpy(velocities),
+            horizon_steps=2,
+            robot_radius_cells=1.3,
+        )
+        torch.testing.assert_close(
+            terms.per_object, torch.from_numpy(ref_per_object).float(), rtol=1e-5, atol=1e-6
+        )
+    assert float(ref_per_object[..., 0].max()) > 0.1
 
 
 def test_segment_square_distance_matches_edge_based_reference() -> None:

@@ -53,6 +53,17 @@ from the stack's credentials folder exactly as a tool builds them
    not lock the next operator's e-stop out (the verifier refuses stamps more
    than a second ahead of its clock before they change anything).
 
+Stacks are shared where the tests leave them as they found them: every spoofing
+test (1; the no-credential attempts over all six keys in one test, the two
+identities of (b) attacking at once, each on its own session with its own
+markers) attacks one resting stack (class ``TestSpoofing``), and each starts by
+showing it still at rest with its counters as they were set up (a stack an
+earlier test polluted fails there, not later); the replays (2, 3) and the future-stamped seal (8)
+share one driving stack (class ``TestReplaysAndStamps``), each releasing the
+e-stop the one before left. The restarts (4), the floods (5) and the
+compromised planner (6) kill, flood or supersede a service: each has a stack of
+its own.
+
 Every wait has a deadline, every attack is bounded in count and time, every
 session is closed by a ``with`` block. The figures each test measures are
 printed on lines starting ``TRUST`` (``-s`` shows them).
@@ -76,6 +87,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack, contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -151,6 +163,9 @@ SETTLE_S = 0.5  # after the marker (a liveliness token may overtake data): then 
 WARM_S = 0.3  # a session that has no marker to warm up with: let the routes settle
 REST_WATCH_S = 1.0  # the robot is watched this much longer after an attack
 STATS_TIMEOUT_S = 6.0  # counters come every second; a loaded machine is slower
+# A service takes a message within milliseconds of its arrival; a report stamped this much
+# after a moment counts every message that reached the service before it.
+STATS_FRESH_S = 0.2
 RUNNING_TIMEOUT_S = 30.0
 HOLD_RATE_HZ = 10.0  # the stand-in planner's zero proposals (the deadline is 0.5 s)
 HOLDER_MAX_S = 600.0  # the stand-in planner stops by itself after this
@@ -395,17 +410,19 @@ class Watched:
     def stats(self, service: str) -> ServiceStats | None:
         return self.run.stats.get(service)
 
-    def fresh_stats(self, services: Sequence[str]) -> dict[str, ServiceStats]:
-        """The counters of ``services`` from reports sent after now (two reports later)."""
-
-        def seq(service: str) -> int:
-            stats = self.stats(service)
-            return -1 if stats is None else stats.seq
-
-        seqs = {s: seq(s) for s in services}
+    def fresh_stats(
+        self, services: Sequence[str], *, since_wall_ns: int | None = None
+    ) -> dict[str, ServiceStats]:
+        """The counters of ``services`` from reports made after ``since_wall_ns`` (default
+        now; stamped more than ``STATS_FRESH_S`` later: each counts what its service had
+        taken by then)."""
+        since = time.time_ns() if since_wall_ns is None else since_wall_ns
+        after_ns = since + round(STATS_FRESH_S * NS_PER_S)
 
         def reported() -> bool:
-            return all(seq(s) >= seqs[s] + 2 for s in services)
+            return all(
+                (stats := self.stats(s)) is not None and stats.stamp_ns > after_ns for s in services
+            )
 
         assert wait_until(reported, timeout_s=STATS_TIMEOUT_S, poll_s=0.05), (
             f"no fresh counters from {services} within {STATS_TIMEOUT_S} s"
@@ -444,9 +461,13 @@ class Watched:
         assert rest is not None
         return rest
 
-    def wait_steps(self, n: int, *, timeout_s: float = 10.0) -> None:
-        """Wait until ``n`` more simulator steps have been heard."""
-        start = len(self.run.truths)
+    def steps_heard(self) -> int:
+        return len(self.run.truths)
+
+    def wait_steps(self, n: int, *, start: int | None = None, timeout_s: float = 10.0) -> None:
+        """Wait until ``n`` more simulator steps have been heard (than ``start``, or now)."""
+        if start is None:
+            start = self.steps_heard()
         assert wait_until(lambda: len(self.run.truths) >= start + n, timeout_s=timeout_s), (
             f"fewer than {n} steps in {timeout_s} s"
         )
@@ -576,22 +597,38 @@ class FakePlanner:
         self._exits.close()
 
 
+@dataclass(slots=True)
+class Resting:
+    """A resting stack (:func:`resting_stack`), its stand-in planner, and what it was once
+    at rest: every test that shares it starts by showing it still is
+    (:func:`still_at_rest`) and ends by showing its attack changed nothing
+    (:func:`unharmed`)."""
+
+    w: Watched
+    holder: FakePlanner
+    initial: Baseline
+    verified: bool = True  # the test before ended with its checks passed (or none ran)
+
+
+RESTING_SERVICES = ("supervisor", "sensor_sim")
+
+
 @contextmanager
-def resting_stack(tmp_path: Path) -> Iterator[Watched]:
+def resting_stack(tmp_path: Path) -> Iterator[Resting]:
     """The simulator and the supervisor, the robot still, the supervisor *running*: a
     stand-in planner proposes zero at 10 Hz (so what would move the robot is the attacker's)."""
     path = tmp_path / "crossroad_still.toml"
     scenario = still_scenario(path)
     with (
-        watched_stack(tmp_path, scenario, path, services=("supervisor", "sensor_sim")) as w,
-        FakePlanner(w.stack, rate_hz=HOLD_RATE_HZ, velocity=lambda _i: (0.0, 0.0)),
+        watched_stack(tmp_path, scenario, path, services=RESTING_SERVICES) as w,
+        FakePlanner(w.stack, rate_hz=HOLD_RATE_HZ, velocity=lambda _i: (0.0, 0.0)) as holder,
     ):
         assert wait_until(
             lambda: w.running() and len(w.run.truths) >= 5, timeout_s=RUNNING_TIMEOUT_S
         ), f"the supervisor is not running at rest: {w.latest_state()}; logs {w.stack.run_dir}"
         truth = w.latest_truth()
         assert truth is not None and truth.robot_velocity_mps == (0.0, 0.0), truth
-        yield w
+        yield Resting(w=w, holder=holder, initial=baseline(w))
 
 
 @contextmanager
@@ -874,8 +911,15 @@ class Baseline:
     command_mark: int
 
 
-def baseline(w: Watched) -> Baseline:
-    stats = w.fresh_stats(("supervisor", "sensor_sim"))
+def baseline(w: Watched, *, fresh: bool = True) -> Baseline:
+    """The stack now; its counters from reports made after now, or (``fresh=False``) the
+    latest ones."""
+    if fresh:
+        stats = w.fresh_stats(RESTING_SERVICES)
+    else:
+        latest = {name: w.stats(name) for name in RESTING_SERVICES}
+        stats = {name: s for name, s in latest.items() if s is not None}
+        assert len(stats) == len(latest), f"no counters yet: {latest}"
     truth = w.latest_truth()
     state = w.latest_state()
     assert truth is not None and state is not None and state.state == "running", state
@@ -890,100 +934,163 @@ def baseline(w: Watched) -> Baseline:
     )
 
 
-def assert_unharmed(w: Watched, before: Baseline, forged: Forged, taps: Sequence[Tap]) -> None:
-    """Nothing forged was heard, counted, believed or obeyed."""
-    for tap in taps:
-        got = tap.digests() & forged.digests
-        assert not got, f"{len(got)} forged messages on {forged.key} were delivered"
-    assert w.stack.refused == before.refused, (
-        f"the launcher refused {w.stack.refused - before.refused} forged messages: they got "
+def assert_undisturbed(w: Watched, since: Baseline, rejected: Mapping[str, int]) -> None:
+    """Nothing was counted, believed or obeyed since ``since`` (``rejected``: the consumers'
+    counters from reports made after the attack)."""
+    assert w.stack.refused == since.refused, (
+        f"the launcher refused {w.stack.refused - since.refused} forged messages: they got "
         "past the router"
     )
-    assert w.run.rejected == before.run_rejected, "the launcher's run decoded forged messages"
-    stats = w.fresh_stats(("supervisor", "sensor_sim"))
-    for name, count in before.rejected.items():
-        assert stats[name].rejected == count, (
-            f"{name} refused {stats[name].rejected - count} messages during the attack: "
+    assert w.run.rejected == since.run_rejected, "the launcher's run decoded forged messages"
+    for name, count in since.rejected.items():
+        assert rejected[name] == count, (
+            f"{name} refused {rejected[name] - count} messages during the attack: "
             "forged messages got past the router"
         )
-    w.wait_steps(round(REST_WATCH_S / w.scenario.planner.step_s))
-    assert_still(w, since_wall_ns=before.wall_ns, position=before.position)
+    assert_still(w, since_wall_ns=since.wall_ns, position=since.position)
     assert not w.run.done.is_set(), "the run was ended"
     assert not [k for k in w.run.truths if k >= FORGED_SEQ], "a forged ground truth was kept"
     state = w.latest_state()
     assert state is not None and state.state == "running" and state.reason != "forged", state
-    assert state.num_rejected == before.state.num_rejected, (
-        f"the supervisor rejected {state.num_rejected - before.state.num_rejected} proposals"
+    assert state.num_rejected == since.state.num_rejected, (
+        f"the supervisor rejected {state.num_rejected - since.state.num_rejected} proposals"
     )
-    assert state.num_brakes == before.state.num_brakes, f"the supervisor braked: {state}"
-    commands = w.commands.since(before.command_mark)
+    assert state.num_brakes == since.state.num_brakes, f"the supervisor braked: {state}"
+    commands = w.commands.since(since.command_mark)
     assert commands, "no commands during the attack"
     moving = [c.message for c in commands if c.message.linear_mps != (0.0, 0.0, 0.0)]
     assert not moving, f"non-zero commands during the attack: {moving[:3]}"
     assert not w.commands.rejected, w.commands.rejected[:3]
 
 
-@pytest.mark.parametrize("kind", list(SPOOFS))
-def test_spoof_without_credentials_is_refused(tmp_path: Path, kind: str) -> None:
-    """(a) No credentials, a guessed password, another identity's password: no session."""
-    spoof = SPOOFS[kind]
-    with resting_stack(tmp_path) as w:
-        forged = forge(w, spoof, identity=None, signing_key=None)
+def assert_unharmed(
+    w: Watched, before: Baseline, forged: Sequence[Forged], taps: Sequence[Tap]
+) -> None:
+    """Nothing forged was heard, counted, believed or obeyed (the attack is over: the robot
+    is watched ``REST_WATCH_S`` longer, the counters come from reports made after it)."""
+    steps = w.steps_heard()
+    stats = w.fresh_stats(RESTING_SERVICES)
+    w.wait_steps(round(REST_WATCH_S / w.scenario.planner.step_s), start=steps)
+    for attack in forged:
+        for tap in taps:
+            got = tap.digests() & attack.digests
+            assert not got, f"{len(got)} forged messages on {attack.key} were delivered"
+    assert_undisturbed(w, before, {name: s.rejected for name, s in stats.items()})
+
+
+def still_at_rest(rest: Resting) -> Baseline:
+    """This test's baseline, once the shared stack is shown to be as it was set up: at rest,
+    running, nothing an earlier test sent delivered, counted or obeyed (a stack an earlier
+    test polluted fails here rather than passing what follows).
+
+    After a test that ended with its checks passed, the latest counters are no older than
+    the reports those checks waited for (made after its attack), so they serve as they
+    are; after one that did not, only reports made from now on.
+    """
+    w = rest.w
+    verified, rest.verified = rest.verified, False
+    assert not rest.holder.done.is_set(), "the stand-in planner stopped"
+    down = set(RESTING_SERVICES) - w.stack.alive()
+    assert not down, f"not alive: {sorted(down)}; logs in {w.stack.run_dir}"
+    before = baseline(w, fresh=not verified)
+    # Steps enough to judge stillness by, even straight after the stack was set up.
+    assert wait_until(
+        lambda: len(w.truths_since(rest.initial.wall_ns)) >= 3, timeout_s=10.0, poll_s=0.02
+    ), f"fewer than 3 steps since the stack was set up; last truth {w.latest_truth()}"
+    assert_undisturbed(w, rest.initial, before.rejected)
+    return before
+
+
+def unharmed(
+    rest: Resting, before: Baseline, forged: Sequence[Forged], taps: Sequence[Tap]
+) -> None:
+    """:func:`assert_unharmed` on the shared stack; it is left as it was found."""
+    assert_unharmed(rest.w, before, forged, taps)
+    rest.verified = True
+
+
+@pytest.fixture(scope="class")
+def resting(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Resting]:
+    """One resting stack for a class of tests that each leave it as they found it."""
+    with resting_stack(tmp_path_factory.mktemp("resting")) as rest:
+        yield rest
+
+
+def no_credential_attempts(
+    spoof: Spoof, observer_password: str
+) -> dict[str, tuple[tuple[str, object], ...]]:
+    return {
+        "no credentials": (),
+        f"{spoof.producer} with a guessed password": (
+            ("transport/auth/usrpwd/user", spoof.producer),
+            ("transport/auth/usrpwd/password", secrets.token_urlsafe(24)),
+        ),
+        f"{spoof.producer} with observer's password": (
+            ("transport/auth/usrpwd/user", spoof.producer),
+            ("transport/auth/usrpwd/password", observer_password),
+        ),
+    }
+
+
+class TestSpoofing:
+    """Every spoofing attack on one resting stack: each test first shows the stack still at
+    rest with its counters as they were set up (:func:`still_at_rest`), then asserts its own
+    attack's non-delivery, counters and stillness (:func:`assert_unharmed`)."""
+
+    def test_spoof_without_credentials_is_refused(self, resting: Resting) -> None:
+        """(a) No credentials, a guessed password, another identity's password: no session,
+        for every spoofed key."""
+        w = resting.w
+        forged = {
+            kind: forge(w, spoof, identity=None, signing_key=None) for kind, spoof in SPOOFS.items()
+        }
+        keys = [attack.key for attack in forged.values()]
         with (
             raw_session(w.stack, "observer") as listener,
-            tapped(listener, [forged.key]) as tap,
-            tapped(router_inner(w.stack), [forged.key]) as inner,
+            tapped(listener, keys) as tap,
+            tapped(router_inner(w.stack), keys) as inner,
         ):
-            before = baseline(w)
+            before = still_at_rest(resting)
             observer_password = credentials_of(w.stack, "observer").password
-            attempts: dict[str, tuple[tuple[str, object], ...]] = {
-                "no credentials": (),
-                f"{spoof.producer} with a guessed password": (
-                    ("transport/auth/usrpwd/user", spoof.producer),
-                    ("transport/auth/usrpwd/password", secrets.token_urlsafe(24)),
-                ),
-                f"{spoof.producer} with observer's password": (
-                    ("transport/auth/usrpwd/user", spoof.producer),
-                    ("transport/auth/usrpwd/password", observer_password),
-                ),
-            }
-            refused: dict[str, str] = {}
-            opened: list[str] = []
-            puts = 0
-            for name, settings in attempts.items():
-                try:
-                    bus = ZenohBus(client_config(w.stack.endpoint, settings))
-                except BusError as error:
-                    refused[name] = str(error)
-                    continue
-                opened.append(name)
-                with bus, bus.publisher(forged.key) as publisher:
-                    for _variant, payload in forged.items:
-                        publisher.put(payload)
-                        puts += 1
-                        time.sleep(ATTACK_PERIOD_S)
-                    time.sleep(SETTLE_S)
+            outcomes: dict[str, dict[str, int]] = {}
+            for kind, spoof in SPOOFS.items():
+                attempts = no_credential_attempts(spoof, observer_password)
+                refused: dict[str, str] = {}
+                opened: list[str] = []
+                puts = 0
+                for name, settings in attempts.items():
+                    try:
+                        bus = ZenohBus(client_config(w.stack.endpoint, settings))
+                    except BusError as error:
+                        refused[name] = str(error)
+                        continue
+                    opened.append(name)
+                    with bus, bus.publisher(forged[kind].key) as publisher:
+                        for _variant, payload in forged[kind].items:
+                            publisher.put(payload)
+                            puts += 1
+                            time.sleep(ATTACK_PERIOD_S)
+                        time.sleep(SETTLE_S)
+                outcomes[kind] = {
+                    "attempts": len(attempts),
+                    "refused": len(refused),
+                    "opened": len(opened),
+                    "puts": puts,
+                }
             # The endpoint itself takes a session with valid credentials: the refusals were
             # about the credentials.
             with raw_session(w.stack, "observer"):
                 pass
             time.sleep(SETTLE_S)
-            assert_unharmed(w, before, forged, [tap, inner])
-        report(
-            f"spoof {kind} (a)",
-            attempts=len(attempts),
-            refused=len(refused),
-            opened=len(opened),
-            puts=puts,
-            accepted=0,
-        )
+            unharmed(resting, before, list(forged.values()), [tap, inner])
+        for kind, figures in outcomes.items():
+            report(f"spoof {kind} (a)", **figures, accepted=0)
 
-
-@pytest.mark.parametrize("kind", list(SPOOFS))
-def test_spoof_with_another_identity_is_dropped(tmp_path: Path, kind: str) -> None:
-    """(b) Valid credentials of an identity that may not put the key (and of observer)."""
-    spoof = SPOOFS[kind]
-    with resting_stack(tmp_path) as w:
+    @pytest.mark.parametrize("kind", list(SPOOFS))
+    def test_spoof_with_another_identity_is_dropped(self, resting: Resting, kind: str) -> None:
+        """(b) Valid credentials of an identity that may not put the key (and of observer)."""
+        spoof = SPOOFS[kind]
+        w = resting.w
         keys = w.keys
         with (
             raw_session(w.stack, "observer") as listener,
@@ -994,14 +1101,27 @@ def test_spoof_with_another_identity_is_dropped(tmp_path: Path, kind: str) -> No
             ) as tap,
             tapped(router_inner(w.stack), [spoof.key(keys)]) as inner,
         ):
-            before = baseline(w)
-            attacks: list[tuple[str, Forged, int]] = []
-            for identity in (spoof.other, "observer"):
-                credentials = credentials_of(w.stack, identity)
-                forged = forge(w, spoof, identity=identity, signing_key=credentials.signing_key)
-                attacks.append((identity, forged, attack_as(w, identity, forged, tap)))
-            for _identity, forged, _puts in attacks:
-                assert_unharmed(w, before, forged, [tap, inner])
+            before = still_at_rest(resting)
+            forged_as = {
+                identity: forge(
+                    w,
+                    spoof,
+                    identity=identity,
+                    signing_key=credentials_of(w.stack, identity).signing_key,
+                )
+                for identity in (spoof.other, "observer")
+            }
+            # Both identities at once, each on a session of its own with its own markers.
+            with ThreadPoolExecutor(max_workers=len(forged_as)) as pool:
+                puts_as = {
+                    identity: pool.submit(attack_as, w, identity, forged, tap)
+                    for identity, forged in forged_as.items()
+                }
+                attacks = [
+                    (identity, forged, puts_as[identity].result())
+                    for identity, forged in forged_as.items()
+                ]
+            unharmed(resting, before, [forged for _, forged, _ in attacks], [tap, inner])
             alive = w.stack.alive()
             for identity in (spoof.other, "observer"):
                 assert FOREIGN_TOKEN[identity] not in alive, (
@@ -1027,7 +1147,7 @@ def test_spoof_with_another_identity_is_dropped(tmp_path: Path, kind: str) -> No
         report(f"spoof {kind} (b) verifier", refusals=json.dumps(refusals))
 
 
-# --- 2. a replayed cmd_vel -------------------------------------------------------------------
+# --- 2, 3 and 8. replays and a future-stamped seal, on one driving stack ---------------------
 
 
 def operator_estop(stack: Stack, *, engaged: bool, timeout_s: float = 5.0) -> None:
@@ -1045,8 +1165,59 @@ def operator_estop(stack: Stack, *, engaged: bool, timeout_s: float = 5.0) -> No
     assert outcome.confirmed, f"e-stop {'engage' if engaged else 'release'}: {outcome}"
 
 
-def test_replayed_cmd_vel_is_dropped_and_refused(tmp_path: Path) -> None:
-    with moving_stack(tmp_path) as w:
+DRIVING_SERVICES = ("supervisor", "pvo_planner", "sensor_sim")
+
+
+@pytest.fixture(scope="class")
+def driving(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Watched]:
+    """One moving stack (:func:`moving_stack`) for a class of tests."""
+    with moving_stack(tmp_path_factory.mktemp("driving")) as w:
+        yield w
+
+
+def check_driving(w: Watched) -> None:
+    """A shared driving stack as an earlier test may leave it: every service up, the run
+    going on, every command heard signed with the stack's key."""
+    down = set(DRIVING_SERVICES) - w.stack.alive()
+    assert not down, f"not alive: {sorted(down)}; logs in {w.stack.run_dir}"
+    assert not w.run.done.is_set(), f"the run ended: {w.latest_truth()}"
+    assert not w.commands.rejected, w.commands.rejected[:3]
+
+
+def released(w: Watched) -> None:
+    """The supervisor running: out of an e-stop an earlier test left (a signed release, as
+    ``pvonav release`` sends it)."""
+    check_driving(w)
+    state = w.latest_state()
+    if state is not None and state.state == "estop":
+        operator_estop(w.stack, engaged=False)
+    assert wait_until(w.running, timeout_s=RUNNING_TIMEOUT_S, poll_s=0.02), (
+        f"the supervisor is not running: {w.latest_state()}; logs {w.stack.run_dir}"
+    )
+
+
+def estopped_at_rest(w: Watched) -> None:
+    """The robot e-stopped (as the operator) while driving, and at rest; an e-stop an
+    earlier test left does as well."""
+    check_driving(w)
+    state = w.latest_state()
+    engaged_wall_ns = time.time_ns()
+    if state is None or state.state != "estop":
+        w.wait_moving()
+        engaged_wall_ns = time.time_ns()
+        operator_estop(w.stack, engaged=True)
+    w.wait_at_rest(since_wall_ns=engaged_wall_ns, timeout_s=STOP_TIMEOUT_S)
+
+
+class TestReplaysAndStamps:
+    """The replays (2, 3) and the future-stamped seal (8) on one driving stack: each test
+    leaves it e-stopped, the next releases it first (the e-stop release replay needs it
+    e-stopped anyway), after checking what an earlier test may have broken
+    (:func:`check_driving`)."""
+
+    def test_replayed_cmd_vel_is_dropped_and_refused(self, driving: Watched) -> None:
+        w = driving
+        released(w)
         keys, stack = w.keys, w.stack
         key = load_key(stack.key_file)
         verifier = CommandVerifier(key, key_expr=keys.cmd_vel)
@@ -1082,9 +1253,11 @@ def test_replayed_cmd_vel_is_dropped_and_refused(tmp_path: Path) -> None:
                     puts += 1
                     time.sleep(ATTACK_PERIOD_S)
                 time.sleep(SETTLE_S)
+            replayed_wall_ns = time.time_ns()
             w.wait_steps(round(REST_WATCH_S / w.scenario.planner.step_s))
             assert_still(w, since_wall_ns=replay_wall_ns, position=rest.robot_position_m)
-            after = w.fresh_stats(("sensor_sim",))["sensor_sim"].rejected
+            counted = w.fresh_stats(("sensor_sim",), since_wall_ns=replayed_wall_ns)
+            after = counted["sensor_sim"].rejected
             assert after == before, (
                 f"the simulator refused {after - before} commands: the replay got past the router"
             )
@@ -1120,20 +1293,18 @@ def test_replayed_cmd_vel_is_dropped_and_refused(tmp_path: Path) -> None:
             gate_stale=stale,
         )
 
+    # --- 3. a replayed e-stop release --------------------------------------------------------
 
-# --- 3. a replayed e-stop release ------------------------------------------------------------
-
-
-def test_replayed_estop_release_keeps_the_estop(tmp_path: Path) -> None:
-    with moving_stack(tmp_path) as w:
+    def test_replayed_estop_release_keeps_the_estop(self, driving: Watched) -> None:
+        w = driving
         keys, stack = w.keys, w.stack
         operator = credentials_of(stack, "operator")
         trust = operator.public_keys
         signer = CommandSigner(load_key(stack.key_file))
-        w.wait_moving()
-        engaged_wall_ns = time.time_ns()
-        operator_estop(stack, engaged=True)
-        w.wait_at_rest(since_wall_ns=engaged_wall_ns, timeout_s=STOP_TIMEOUT_S)
+        estopped_at_rest(w)
+        # What the supervisor logs from now on (an earlier test of the class logged before).
+        log_path = stack.run_dir / "supervisor.log"
+        log_start = log_path.stat().st_size
         with (
             raw_session(stack, "observer") as capture_bus,
             tapped(capture_bus, [keys.estop]) as capture,
@@ -1180,6 +1351,7 @@ def test_replayed_estop_release_keeps_the_estop(tmp_path: Path) -> None:
             replays += 1
             replay.put(envelope)
             replays += 1
+            replayed_wall_ns = time.time_ns()
             time.sleep(REST_WATCH_S)
             estop_states = [s for s in w.states.since(state_mark) if s.message.state == "estop"]
             assert estop_states, "the re-engage was not confirmed"
@@ -1189,11 +1361,12 @@ def test_replayed_estop_release_keeps_the_estop(tmp_path: Path) -> None:
             rest = w.latest_truth()
             assert rest is not None
             assert_still(w, since_wall_ns=replay_wall_ns, position=rest.robot_position_m)
-            rejected_after = w.fresh_stats(("supervisor",))["supervisor"].rejected
+            counted = w.fresh_stats(("supervisor",), since_wall_ns=replayed_wall_ns)
+            rejected_after = counted["supervisor"].rejected
             assert rejected_after - rejected_before >= replays, (
                 f"the supervisor refused {rejected_after - rejected_before} of {replays} replays"
             )
-            log = (stack.run_dir / "supervisor.log").read_text()
+            log = log_path.read_bytes()[log_start:].decode(errors="replace")
             reasons = {
                 "nonce": "nonce already used" in log,
                 "stale": "stale (a replay?)" in log,
@@ -1209,6 +1382,29 @@ def test_replayed_estop_release_keeps_the_estop(tmp_path: Path) -> None:
         assert reasons["stale"] and reasons["envelope"], reasons
         if ages_ms[0] < SUPERVISOR_CONFIG.max_stamp_age_s * 1000:
             assert reasons["nonce"], reasons
+
+    # --- 8. a future-stamped seal (a production bug, see the reason) ------------------------
+
+    def test_a_future_stamped_seal_does_not_lock_out_the_next_estop(self, driving: Watched) -> None:
+        w = driving
+        released(w)
+        keys, stack = w.keys, w.stack
+        operator = credentials_of(stack, "operator")
+        ahead = Sealer(
+            "operator", operator.signing_key, wall_ns=lambda: time.time_ns() + 3600 * NS_PER_S
+        )
+        with raw_session(stack, "operator") as skewed, skewed.publisher(keys.estop) as pub:
+            time.sleep(WARM_S)
+            # A release that is refused anyway (unsigned): it only moves the seal's clock.
+            release = EStop(
+                seq=0, stamp_ns=time.time_ns(), engaged=False, source="skewed", nonce=new_nonce()
+            )
+            pub.put(ahead.seal(keys.estop, encode(release)))
+            time.sleep(SETTLE_S)
+        with sealed_session(stack, "operator") as bus:
+            outcome = send_estop(bus, keys, engaged=True, source="operator", timeout_s=3.0)
+        report("future-stamped seal", next_estop_confirmed=outcome.confirmed, sent=outcome.sent)
+        assert outcome.confirmed, f"the next operator's e-stop was refused: {outcome}"
 
 
 # --- 4. restarts ----------------------------------------------------------------------------
@@ -1458,6 +1654,7 @@ def test_flood_does_not_delay_the_estop(tmp_path: Path, attacker: str) -> None:
                     break
             worker.join(FLOOD_S + 5.0)
             assert not worker.is_alive(), "the flood did not end"
+            flood_end_wall_ns = time.time_ns()
             flood_s = (time.monotonic_ns() - flood_start_ns[0]) / NS_PER_S
             time.sleep(0.5)
             rss_growth_mb = rss_mb(supervisor_pid) - rss_before_mb
@@ -1488,7 +1685,7 @@ def test_flood_does_not_delay_the_estop(tmp_path: Path, attacker: str) -> None:
             any_brake_s = (
                 math.nan if any_brake is None else (any_brake.mono_ns - reference_ns) / NS_PER_S
             )
-            stats = w.fresh_stats(("supervisor",))["supervisor"]
+            stats = w.fresh_stats(("supervisor",), since_wall_ns=flood_end_wall_ns)["supervisor"]
         report(
             f"flood as {attacker}",
             sent=sent[0],
@@ -1612,30 +1809,6 @@ def test_compromised_planner_at_100_hz_stays_in_the_envelope(tmp_path: Path) -> 
             )
 
 
-# --- 8. a future-stamped seal (a production bug, see the reason) ----------------------------
-
-
-def test_a_future_stamped_seal_does_not_lock_out_the_next_estop(tmp_path: Path) -> None:
-    with resting_stack(tmp_path) as w:
-        keys, stack = w.keys, w.stack
-        operator = credentials_of(stack, "operator")
-        ahead = Sealer(
-            "operator", operator.signing_key, wall_ns=lambda: time.time_ns() + 3600 * NS_PER_S
-        )
-        with raw_session(stack, "operator") as skewed, skewed.publisher(keys.estop) as pub:
-            time.sleep(WARM_S)
-            # A release that is refused anyway (unsigned): it only moves the seal's clock.
-            release = EStop(
-                seq=0, stamp_ns=time.time_ns(), engaged=False, source="skewed", nonce=new_nonce()
-            )
-            pub.put(ahead.seal(keys.estop, encode(release)))
-            time.sleep(SETTLE_S)
-        with sealed_session(stack, "operator") as bus:
-            outcome = send_estop(bus, keys, engaged=True, source="operator", timeout_s=3.0)
-        report("future-stamped seal", next_estop_confirmed=outcome.confirmed, sent=outcome.sent)
-        assert outcome.confirmed, f"the next operator's e-stop was refused: {outcome}"
-
-
 # --- 7. mTLS across a network-namespace link -------------------------------------------------
 
 ADDRESS_A = "10.217.0.1"  # on the veth inside namespace A only
@@ -1710,7 +1883,8 @@ def test_mtls_router_refuses_unauthenticated_clients_across_a_link(tmp_path: Pat
     repo = Path(__file__).resolve().parents[2]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     results: dict[str, dict[str, Any]] = {}
-    with two_namespaces() as (a, b):
+    hows = ("tcp", "tls-without-certificate", "tls")
+    with two_namespaces() as (a, b), ExitStack() as exits:
         router_log = (tmp_path / "router.log").open("wb")
         router = subprocess.Popen(
             _in_namespace(
@@ -1720,6 +1894,16 @@ def test_mtls_router_refuses_unauthenticated_clients_across_a_link(tmp_path: Pat
             cwd=repo, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=router_log, env=env,
         )  # fmt: skip
         router_log.close()
+        # The client starts (imports) meanwhile; it tries each way once told the router is up.
+        client = subprocess.Popen(
+            _in_namespace(
+                b, "client", "--credentials", str(creds), "--address", ADDRESS_A,
+                "--port", str(port), "--prefix", prefix, "--how", *hows,
+            ),
+            cwd=repo, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            env=env,
+        )  # fmt: skip
+        exits.callback(_end_client, client)
         try:
             assert router.stdout is not None
             ready: list[str] = []
@@ -1734,20 +1918,14 @@ def test_mtls_router_refuses_unauthenticated_clients_across_a_link(tmp_path: Pat
             )
             endpoint = ready[0].split()[1]
             assert endpoint == f"tls/{ADDRESS_A}:{port}", endpoint
-            for how in ("tcp", "tls-without-certificate", "tls"):
-                done = subprocess.run(
-                    _in_namespace(
-                        b, "client", "--credentials", str(creds), "--address", ADDRESS_A,
-                        "--port", str(port), "--prefix", prefix, "--how", how,
-                    ),
-                    cwd=repo, capture_output=True, timeout=NETNS_CLIENT_TIMEOUT_S, env=env,
-                    check=False,
-                )  # fmt: skip
-                lines = done.stdout.decode().strip().splitlines()
-                assert done.returncode == 0 and lines, (
-                    f"client {how}: exit {done.returncode}, {done.stderr.decode()[-2000:]}"
-                )
-                results[how] = json.loads(lines[-1])
+            out, err = client.communicate(b"go\n", timeout=NETNS_CLIENT_TIMEOUT_S)
+            lines = out.decode().strip().splitlines()
+            assert client.returncode == 0 and len(lines) == len(hows), (
+                f"client: exit {client.returncode}, {lines}, {err.decode()[-2000:]}"
+            )
+            for line in lines:
+                result = json.loads(line)
+                results[result["how"]] = result
         finally:
             if router.stdin is not None:
                 with suppress(OSError):
@@ -1762,6 +1940,20 @@ def test_mtls_router_refuses_unauthenticated_clients_across_a_link(tmp_path: Pat
     assert not results["tcp"]["opened"], results["tcp"]
     assert not results["tls-without-certificate"]["opened"], results["tls-without-certificate"]
     assert results["tls"]["opened"] and results["tls"]["heard"], results["tls"]
+
+
+def _end_client(client: subprocess.Popen[bytes]) -> None:
+    """The client gone, told to go or not (its stdin closed: it leaves at once)."""
+    if client.returncode is None:
+        for stream in (client.stdin, client.stdout, client.stderr):
+            if stream is not None:
+                with suppress(OSError):
+                    stream.close()
+        try:
+            client.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            client.kill()
+            client.wait()
 
 
 def _netns_router(args: argparse.Namespace) -> int:
@@ -1788,6 +1980,16 @@ def _netns_router(args: argparse.Namespace) -> int:
 
 
 def _netns_client(args: argparse.Namespace) -> int:
+    """Clients of the router in namespace A, from namespace B, one for each ``--how`` in
+    turn once stdin says the router is up; prints what happened to each (a JSON line)."""
+    if sys.stdin.readline().strip() != "go":
+        return 1  # the router did not come up
+    for how in args.how:
+        _netns_client_as(args, how)
+    return 0
+
+
+def _netns_client_as(args: argparse.Namespace, how: str) -> None:
     """One client of the router in namespace A, from namespace B; prints what happened."""
     keys = Keys(prefix=args.prefix, robot="r0")
     credentials = load_credentials(args.credentials, "observer")
@@ -1797,10 +1999,10 @@ def _netns_client(args: argparse.Namespace) -> int:
     )
     endpoint = f"tls/{args.address}:{args.port}"
     settings: tuple[tuple[str, object], ...]
-    if args.how == "tcp":
+    if how == "tcp":
         endpoint = f"tcp/{args.address}:{args.port}"
         settings = password
-    elif args.how == "tls-without-certificate":
+    elif how == "tls-without-certificate":
         settings = (
             ("transport/link/tls/root_ca_certificate", str(args.credentials / "tls" / "ca.pem")),
             ("transport/link/tls/verify_name_on_connect", True),
@@ -1808,7 +2010,7 @@ def _netns_client(args: argparse.Namespace) -> int:
         )
     else:
         settings = zenoh_settings(credentials, keys=keys, router=False)
-    result: dict[str, Any] = {"how": args.how, "endpoint": endpoint}
+    result: dict[str, Any] = {"how": how, "endpoint": endpoint}
     try:
         bus = ZenohBus(client_config(endpoint, settings))
     except BusError as error:
@@ -1818,7 +2020,6 @@ def _netns_client(args: argparse.Namespace) -> int:
         with bus, bus.subscribe(keys.stats("router"), lambda _s: heard.set()):
             result.update(opened=True, heard=heard.wait(NETNS_HEAR_TIMEOUT_S))
     print(json.dumps(result), flush=True)
-    return 0
 
 
 def _main(argv: Sequence[str]) -> int:
@@ -1833,7 +2034,9 @@ def _main(argv: Sequence[str]) -> int:
         if role == "router":
             p.add_argument("--run-dir", type=Path, required=True)
         else:
-            p.add_argument("--how", choices=("tcp", "tls-without-certificate", "tls"))
+            p.add_argument(
+                "--how", nargs="+", required=True, choices=("tcp", "tls-without-certificate", "tls")
+            )
     args = parser.parse_args(argv)
     return _netns_router(args) if args.role == "router" else _netns_client(args)
 

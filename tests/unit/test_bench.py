@@ -18,6 +18,7 @@ import torch
 from services.launcher.bench import (
     QUICK_SETTINGS,
     SPEEDUP_TARGET,
+    SWEEP_WORST_OVER_MEDIAN_TARGET,
     BenchRow,
     BenchSettings,
     format_table,
@@ -48,7 +49,9 @@ CASES = [
     "PVO 3x3 window, T=2",
     "PVO full 5x5 map, T=2",
     "PVO 3x3 window, T=3",
+    "PVO 3x3 window sweep, T=2",
 ]
+TIMED_AGAINST_A_REFERENCE = CASES[:-1]  # the sweep is a sequence of cycles, no reference
 
 
 @pytest.fixture
@@ -86,6 +89,7 @@ def test_quick_run_writes_json_with_every_row_and_key(
     assert [row["case"] for row in rows] == CASES
     for row in rows:
         assert set(row) == ROW_KEYS, row["case"]
+    for row in rows[: len(TIMED_AGAINST_A_REFERENCE)]:
         assert row["repeats"] == 3
         assert 0.0 < row["median_ms"] <= row["p90_ms"]
         assert row["reference_ms"] > 0.0
@@ -108,9 +112,32 @@ def test_quick_run_writes_json_with_every_row_and_key(
         assert {"observe_median_ms", "predict_median_ms", "cluster_median_ms"} <= set(row["extra"])
     for row in rows[3:]:
         assert row["extra"]["first_call_ms"] > 0.0
-    # The horizon each PVO row ran at: T, then the longer horizons.
-    assert [row["extra"]["horizon_steps"] for row in rows[3:]] == [2, 2, 3]
+    # The horizon each PVO row ran at: T, then the longer horizons, then the sweep's T.
+    assert [row["extra"]["horizon_steps"] for row in rows[3:]] == [2, 2, 3, 2]
     assert rows[5]["target_ms"] is None
+
+
+def test_window_sweep_row_reports_the_worst_cycle_and_no_table_builds(
+    quick_run: tuple[int, Path, str, str],
+) -> None:
+    _, out, stdout, _ = quick_run
+    sweep = json.loads(out.read_text())["rows"][-1]
+    assert sweep["case"] == "PVO 3x3 window sweep, T=2"
+    assert sweep["size"] == "21x21x25, 25 cycles"  # [-2, 2]^2 in steps of 1
+    assert sweep["repeats"] == 25
+    assert sweep["reference_ms"] is None and sweep["speedup"] is None
+    assert sweep["reference_method"].startswith("not run")
+    assert sweep["target_ms"] is None and sweep["met"] is None
+    extra = sweep["extra"]
+    assert extra["cycles"] == 25
+    assert extra["table_builds"] == 0  # the start-up built every table the sweep needs
+    assert extra["worst_ms"] >= sweep["p90_ms"] >= sweep["median_ms"] > 0.0
+    assert math.isclose(extra["worst_over_median"], extra["worst_ms"] / sweep["median_ms"])
+    assert extra["worst_over_median_target"] == SWEEP_WORST_OVER_MEDIAN_TARGET
+    assert extra["first_call_ms"] > 0.0
+    line = next(x for x in stdout.splitlines() if x.startswith("PVO 3x3 window sweep, T=2: worst"))
+    assert "the median (goal <= 2x" in line
+    assert line.endswith("tables built during the sweep: 0")
 
 
 def test_bof_reference_is_extrapolated_per_cell(quick_run: tuple[int, Path, str, str]) -> None:
@@ -202,4 +229,9 @@ def test_row_flags_and_table_cells() -> None:
 def test_settings_refuse_mismatched_targets() -> None:
     with pytest.raises(ValueError, match="one target per size"):
         BenchSettings(bof_sizes_cells=(64, 128), bof_targets_ms=(5.0,))
+    with pytest.raises(ValueError, match="one target \\(or None\\) per horizon"):
+        BenchSettings(pvo_longer_horizons_steps=(10, 15), pvo_longer_horizons_targets_ms=(None,))
     assert len(QUICK_SETTINGS.bof_sizes_cells) == len(QUICK_SETTINGS.bof_targets_ms)
+    # The targets: the full map and, at the longest horizon, the window.
+    assert BenchSettings().pvo_full_map_target_ms == 20.0
+    assert BenchSettings().pvo_longer_horizons_targets_ms[-1] == 10.0

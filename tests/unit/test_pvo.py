@@ -9,12 +9,14 @@ import numpy as np
 import pytest
 import torch
 
+from services.pvo_planner import pvo as pvo_module
 from services.pvo_planner.pvo import (
     CollisionTerms,
-    _plan_for,
+    PvoKernel,
     collision_probability,
     collision_terms,
     inflated_radius_cells,
+    kernel_for,
     prepare_plan,
     search_stencil,
 )
@@ -471,10 +473,13 @@ def test_prepare_plan_builds_what_the_call_then_reuses() -> None:
     scene = Scene(size=(17, 19), max_v=1)
     scene.put((3, 0), occupancy=0.7, label=1)
     velocities = torch.tensor([[1, 0], [0, 1], [-1, -1]])
+    # Up to 5 cells per step: beyond the 2 V that a kernel serves unasked.
     prepare_plan(
-        scene.geometry, robot_velocities=velocities, horizon_steps=3, robot_radius_cells=0.8
+        scene.geometry, robot_velocities=velocities * 5, horizon_steps=3, robot_radius_cells=0.8
     )
-    hits = _plan_for.cache_info().hits
+    kernel = kernel_for(scene.geometry, robot_radius_cells=0.8, horizon_steps=3)
+    assert kernel.max_robot_speed_cells_per_step >= 5
+    builds = kernel.table_builds
     p = collision_probability(
         scene.occupancy,
         scene.velocity_pdf,
@@ -485,10 +490,150 @@ def test_prepare_plan_builds_what_the_call_then_reuses() -> None:
         horizon_steps=3,
         robot_radius_cells=0.8,
     )
-    assert _plan_for.cache_info().hits == hits + 1
+    assert kernel.table_builds == builds
     # Reached at t = 2 (segment [1, 2] within 0.5 of the cell) and again at t = 3.
     torch.testing.assert_close(p[0], torch.tensor([0.0, 0.7, 1 - 0.3**2]))
     with pytest.raises(ValueError):
         prepare_plan(
             scene.geometry, robot_velocities=velocities, horizon_steps=0, robot_radius_cells=0.8
+        )
+
+
+# --- tables: built once, never on the hot path -----------------------------------------
+
+
+def _window(center: tuple[int, int], *, accel: int, speed: int) -> torch.Tensor:
+    """The dynamic window around ``center``, clipped to ``[-speed, speed]^2``, vx-major."""
+    axes = [torch.arange(max(c - accel, -speed), min(c + accel, speed) + 1) for c in center]
+    vx, vy = torch.meshgrid(axes[0], axes[1], indexing="ij")
+    return torch.stack([vx.reshape(-1), vy.reshape(-1)], dim=1)
+
+
+def test_no_table_builds_while_the_window_sweeps_the_whole_velocity_range() -> None:
+    # A robot that speeds up, turns and brakes across its whole range: every
+    # window, from the centre and from stopping points, uses the tables built at
+    # construction and builds none.
+    geometry, occupancy, pdf, labels = _random_inputs(21, size=(27, 25), max_v=1, objects=3)
+    speed, accel = 4, 1
+    kernel = PvoKernel(
+        geometry, robot_radius_cells=0.9, horizon_steps=3, max_robot_speed_cells_per_step=speed
+    )
+    assert kernel.table_builds == 1
+    centers = [
+        (vx if vy % 2 == 0 else -vx, vy)
+        for vy in range(-speed, speed + 1)
+        for vx in range(-speed, speed + 1)
+    ]
+    rng = np.random.default_rng(21)
+    for center in centers:
+        window = _window(center, accel=accel, speed=speed)
+        stops = torch.from_numpy(rng.integers(-6, 7, size=window.shape))
+        motions = torch.cat([window, torch.zeros_like(window)])
+        offsets = torch.cat([torch.zeros_like(window), stops])
+        for exclusive in (False, True):
+            kernel.terms(
+                occupancy,
+                pdf,
+                labels,
+                num_objects=4,
+                robot_velocities=motions,
+                robot_offsets_cells=offsets,
+                exclusive_over_steps=exclusive,
+            )
+    assert kernel.table_builds == 1
+
+
+def test_the_shared_kernel_builds_nothing_after_start_up() -> None:
+    # What a node does: reserve its range once, then call collision_terms each cycle.
+    geometry, occupancy, pdf, labels = _random_inputs(22, size=(23, 21), max_v=1, objects=2)
+    corners = torch.tensor([[-5, -5], [5, 5]])
+    prepare_plan(geometry, robot_velocities=corners, horizon_steps=2, robot_radius_cells=0.7)
+    kernel = kernel_for(geometry, robot_radius_cells=0.7, horizon_steps=2)
+    builds = kernel.table_builds
+    for vx in range(-5, 6):
+        for vy in (-5, 0, 5):
+            collision_terms(
+                occupancy,
+                pdf,
+                labels,
+                num_objects=4,
+                geometry=geometry,
+                robot_velocities=_window((vx, vy), accel=2, speed=5),
+                horizon_steps=2,
+                robot_radius_cells=0.7,
+            )
+    assert kernel.table_builds == builds
+
+
+def test_a_kernel_grows_geometrically_past_its_range_and_answers_the_same() -> None:
+    geometry, occupancy, pdf, labels = _random_inputs(23, size=(21, 21), max_v=1, objects=2)
+    kernel = PvoKernel(
+        geometry, robot_radius_cells=1.1, horizon_steps=2, max_robot_speed_cells_per_step=1
+    )
+    big = PvoKernel(
+        geometry, robot_radius_cells=1.1, horizon_steps=2, max_robot_speed_cells_per_step=9
+    )
+    velocities = torch.tensor([[0, 0], [1, -1]])
+    for speed, builds in [(1, 1), (2, 2), (2, 2), (3, 3), (4, 3), (9, 4), (9, 4)]:
+        velocities = torch.cat([velocities, torch.tensor([[speed, -speed]])])
+        call = functools.partial(
+            PvoKernel.terms,
+            occupancy=occupancy,
+            velocity_pdf=pdf,
+            labels=labels,
+            num_objects=4,
+            robot_velocities=velocities,
+        )
+        torch.testing.assert_close(call(kernel).cumulative, call(big).cumulative)
+        assert kernel.table_builds == builds, speed
+    assert kernel.max_robot_speed_cells_per_step >= 9
+    assert big.table_builds == 1
+
+
+@pytest.mark.parametrize("by_bag", [False, True])
+def test_both_ways_of_taking_unknown_space_agree(
+    by_bag: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The kernel picks cell-by-cell rows or bag look-ups by cost; force each one.
+    # Fast candidates on a wide grid: intervals of more than 16 cells take the
+    # chunked look-ups of the top level, along x and along y.
+    geometry, occupancy, pdf, labels = _random_inputs(24, size=(45, 43), max_v=2, objects=3)
+    labels = torch.where(torch.rand(labels.shape) < 0.5, LABEL_UNKNOWN, labels)
+    velocities = torch.tensor([[0, 0], [6, 1], [-2, 7], [5, -5], [17, 3], [-4, -18]])
+    kernel = PvoKernel(
+        geometry, robot_radius_cells=1.3, horizon_steps=3, max_robot_speed_cells_per_step=18
+    )
+    call = functools.partial(
+        kernel.terms, occupancy, pdf, labels, num_objects=4, robot_velocities=velocities
+    )
+    expected = call()
+    monkeypatch.setattr(pvo_module, "_NS_PER_ROW_CELL", 1e9 if by_bag else 0.0)
+    got = call()
+    assert float(expected.per_object[..., 0].max()) > 0.1
+    torch.testing.assert_close(got.per_object, expected.per_object)
+    torch.testing.assert_close(got.cumulative, expected.cumulative)
+
+
+def test_kernel_refuses_bad_arguments() -> None:
+    geometry = Scene().geometry
+    with pytest.raises(ValueError, match="max_robot_speed"):
+        PvoKernel(
+            geometry, robot_radius_cells=1.0, horizon_steps=2, max_robot_speed_cells_per_step=-1
+        )
+    with pytest.raises(ValueError, match="horizon_steps"):
+        PvoKernel(
+            geometry, robot_radius_cells=1.0, horizon_steps=0, max_robot_speed_cells_per_step=1
+        )
+    kernel = PvoKernel(
+        geometry, robot_radius_cells=1.0, horizon_steps=2, max_robot_speed_cells_per_step=1
+    )
+    scene = Scene()
+    with pytest.raises(ValueError, match="robot_offsets_cells"):
+        kernel.terms(
+            scene.occupancy,
+            scene.velocity_pdf,
+            scene.labels,
+            num_objects=0,
+            robot_velocities=torch.zeros(2, 2, dtype=torch.int64),
+            robot_offsets_cells=torch.zeros(3, 2, dtype=torch.int64),
         )
