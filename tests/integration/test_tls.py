@@ -116,7 +116,9 @@ def _router(creds: Path, keys: Keys, *, only_certificates: bool = False) -> Iter
         acl = access_control(keys, tls=True)
         acl["subjects"] = [{"id": f"cert-{n}", "cert_common_names": [n]} for n in IDENTITIES]
         for policy in cast("list[dict[str, list[str]]]", acl["policies"]):
-            policy["subjects"] = [n for n in policy["subjects"] if n.startswith("cert-")]
+            policy["subjects"] = [
+                n for n in policy["subjects"] if n.startswith("cert-") and n != "cert-router-link"
+            ]
         settings = [(k, acl if k == "access_control" else v) for k, v in settings]
     session = zenoh.open(_config("router", listen=[endpoint], settings=settings))
     try:

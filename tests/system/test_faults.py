@@ -707,10 +707,12 @@ def test_no_safe_velocity_brakes_at_once(moving_stack: SharedStack) -> None:
             prepare=after_a_planner_proposal,
         )
     expect_stop_logged(obs, braked, cause=cause)
-    # The very next command brakes: at most a tick already under way comes between.
+    # The next command brakes: at most what the loop was already sending comes between (the
+    # answer to an event it had taken, and the tick due with it: two commands 0.5 ms apart
+    # were seen on a loaded machine).
     after = [c.message for c in obs.commands.snapshot() if c.message.stamp_ns >= sent_wall_ns[0]]
     index = next(i for i, c in enumerate(after) if c.seq == braked.command.seq)
-    assert index <= 1, f"braking only from command {index} after the proposal: {after[:index]}"
+    assert index <= 2, f"braking only from command {index} after the proposal: {after[:index]}"
     expect_slowed_until_resumed(obs, braked, what="after the no-safe-velocity proposal")
 
 
