@@ -62,8 +62,11 @@ def loopback_port(endpoint: str) -> int | None:
     return int(match["port"])
 
 
-def add_trust_arguments(p: argparse.ArgumentParser, *, identity: str) -> None:
-    """``--credentials DIR`` and ``--identity NAME`` (default ``identity``)."""
+def add_trust_arguments(
+    p: argparse.ArgumentParser, *, identity: str | None, shown: str | None = None
+) -> None:
+    """``--credentials DIR`` and ``--identity NAME`` (default ``identity``; None: the
+    command picks, as ``shown`` says)."""
     p.add_argument(
         "--credentials",
         type=Path,
@@ -76,7 +79,7 @@ def add_trust_arguments(p: argparse.ArgumentParser, *, identity: str) -> None:
         default=identity,
         choices=list(IDENTITIES),
         metavar="NAME",
-        help=f"identity to join as (default {identity})",
+        help=f"identity to join as (default {shown or identity})",
     )
 
 

@@ -83,9 +83,8 @@ from shared.messages import (
     encode,
 )
 from shared.service import StopSignals
-from shared.tool_bus import DEFAULT_ENDPOINT, tool_session
+from shared.tool_bus import DEFAULT_ENDPOINT, add_trust_arguments, tool_session
 from shared.tool_bus import open_tool_bus as open_tool_bus_session
-from shared.trust import IDENTITIES
 
 __all__ = [
     "DEFAULT_ENDPOINT",
@@ -525,20 +524,24 @@ def decode_sample(
     """Decode one sample the way ``echo`` shows it (never raises on bad bytes)."""
     payload = sample.payload
     signature = ""
+
+    def refused(error: Exception, signature: str) -> EchoRecord:
+        return EchoRecord(
+            key=sample.key,
+            received_wall_ns=received_wall_ns,
+            size_bytes=len(sample.payload),
+            message=None,
+            error=str(error),
+            signature=signature,
+        )
+
     if sample.key == keys.cmd_vel:
         # The seal (shared.command_gate), its tag only: display is not the robot's gate.
         signature = "unchecked (no --command-key-file)"
         try:
             payload = split_sealed(sample.payload).payload
         except AuthError as error:
-            return EchoRecord(
-                key=sample.key,
-                received_wall_ns=received_wall_ns,
-                size_bytes=len(sample.payload),
-                message=None,
-                error=str(error),
-                signature=signature if signer is None else f"invalid: {error}",
-            )
+            return refused(error, signature if signer is None else f"invalid: {error}")
         if signer is not None:
             try:
                 CommandVerifier(signer, key_expr=sample.key).open(sample.payload)
@@ -549,14 +552,7 @@ def decode_sample(
     try:
         message = decode(message_type, payload) if message_type else decode_any(payload)
     except CodecError as error:
-        return EchoRecord(
-            key=sample.key,
-            received_wall_ns=received_wall_ns,
-            size_bytes=len(sample.payload),
-            message=None,
-            error=str(error),
-            signature=signature,
-        )
+        return refused(error, signature)
     return EchoRecord(
         key=sample.key,
         received_wall_ns=received_wall_ns,
@@ -1006,19 +1002,10 @@ def yaw_rad(text: str) -> float:
 def add_connection_arguments(p: argparse.ArgumentParser) -> None:
     """``--connect``, ``--mode``, ``--zenoh-config``, ``--credentials``, ``--identity``: how a
     tool joins the stack."""
-    p.add_argument(
-        "--credentials",
-        type=Path,
-        metavar="DIR",
-        help="credentials folder (`pvonav keys`); default: the one a local `pvonav up` made "
-        "for the router port --connect names, if any",
-    )
-    p.add_argument(
-        "--identity",
-        choices=list(IDENTITIES),
-        metavar="NAME",
-        help="identity to join as (default: operator for estop, release and goal; observer "
-        "for the others)",
+    add_trust_arguments(
+        p,
+        identity=None,
+        shown="operator for estop, release and goal; observer for the others",
     )
     p.add_argument(
         "--connect",
