@@ -52,6 +52,7 @@ __all__ = [
     "Bus",
     "BusError",
     "Declaration",
+    "Handle",
     "InMemoryBus",
     "LivelinessCallback",
     "Mailbox",
@@ -177,7 +178,7 @@ class Bus(Protocol):
 # --- pieces both buses share -----------------------------------------------------------
 
 
-class _Handle:
+class Handle:
     """Close-once context manager around an undeclare action."""
 
     def __init__(self, undeclare: Callable[[], None]) -> None:
@@ -208,7 +209,7 @@ class _Handle:
         self.close()
 
 
-class Mailbox(_Handle):
+class Mailbox(Handle):
     """A bounded, thread-safe sample queue: the pull-style :class:`Subscriber`.
 
     With ``capacity == 1`` it is the keep-the-latest single slot.
@@ -296,7 +297,7 @@ def _undeclare(entity: zenoh.Publisher | zenoh.LivelinessToken | zenoh.Subscribe
         entity.undeclare()  # type: ignore[no-untyped-call]  # zenoh's stub lacks the annotation
 
 
-class _ZenohPublisher(_Handle):
+class _ZenohPublisher(Handle):
     def __init__(self, publisher: zenoh.Publisher, key: str) -> None:
         super().__init__(lambda: _undeclare(publisher))
         self._publisher = publisher
@@ -329,10 +330,10 @@ class ZenohBus:
         except zenoh.ZError as exc:
             raise BusError(f"cannot open a Zenoh session: {exc}") from None
         self._lock = threading.Lock()
-        self._handles: list[_Handle] = []
+        self._handles: list[Handle] = []
         self._closed = False
 
-    def _track(self, handle: _Handle) -> None:
+    def _track(self, handle: Handle) -> None:
         with self._lock:
             self._handles = [h for h in self._handles if not h.closed]
             self._handles.append(handle)
@@ -401,7 +402,7 @@ class ZenohBus:
         validate_key_expr(key_expr)
         self._check_open()
         sub = self._declare_subscriber(key_expr, _guarded(callback, key_expr))
-        handle = _Handle(lambda: _undeclare(sub))
+        handle = Handle(lambda: _undeclare(sub))
         self._track(handle)
         return handle
 
@@ -412,7 +413,7 @@ class ZenohBus:
             token = self._session.liveliness().declare_token(key)
         except zenoh.ZError as exc:
             raise BusError(f"cannot declare a liveliness token on {key!r}: {exc}") from None
-        handle = _Handle(lambda: _undeclare(token))
+        handle = Handle(lambda: _undeclare(token))
         self._track(handle)
         return handle
 
@@ -432,7 +433,7 @@ class ZenohBus:
             )
         except zenoh.ZError as exc:
             raise BusError(f"cannot watch liveliness on {key_expr!r}: {exc}") from None
-        handle = _Handle(lambda: _undeclare(sub))
+        handle = Handle(lambda: _undeclare(sub))
         self._track(handle)
         return handle
 
@@ -560,7 +561,7 @@ class MemoryNetwork:
             return sorted(set(self._tokens.values()))
 
 
-class _MemoryPublisher(_Handle):
+class _MemoryPublisher(Handle):
     def __init__(self, bus: InMemoryBus, key: str) -> None:
         super().__init__(lambda: None)
         self._bus = bus
@@ -589,14 +590,14 @@ class InMemoryBus:
     def __init__(self, network: MemoryNetwork | None = None) -> None:
         self.network = network if network is not None else MemoryNetwork()
         self._lock = threading.Lock()
-        self._handles: list[_Handle] = []
+        self._handles: list[Handle] = []
         self._closed = False
 
     def _check_open(self) -> None:
         if self._closed:
             raise BusError("the bus is closed")
 
-    def _track(self, handle: _Handle) -> None:
+    def _track(self, handle: Handle) -> None:
         with self._lock:
             self._handles = [h for h in self._handles if not h.closed]
             self._handles.append(handle)
@@ -634,7 +635,7 @@ class InMemoryBus:
         validate_key_expr(key_expr)
         self._check_open()
         sid = self.network._add_subscriber(key_expr, _guarded(callback, key_expr))
-        handle = _Handle(lambda: self.network._remove_subscriber(sid))
+        handle = Handle(lambda: self.network._remove_subscriber(sid))
         self._track(handle)
         return handle
 
@@ -642,7 +643,7 @@ class InMemoryBus:
         validate_key(key)
         self._check_open()
         tid = self.network._add_token(key)
-        handle = _Handle(lambda: self.network._remove_token(tid))
+        handle = Handle(lambda: self.network._remove_token(tid))
         self._track(handle)
         return handle
 
@@ -652,7 +653,7 @@ class InMemoryBus:
         validate_key_expr(key_expr)
         self._check_open()
         wid = self.network._add_watcher(key_expr, _guarded(callback, key_expr), history=history)
-        handle = _Handle(lambda: self.network._remove_watcher(wid))
+        handle = Handle(lambda: self.network._remove_watcher(wid))
         self._track(handle)
         return handle
 

@@ -23,6 +23,7 @@ from shared.bus import (
     DEFAULT_MAILBOX_CAPACITY,
     Bus,
     Declaration,
+    Handle,
     LivelinessCallback,
     Mailbox,
     Publisher,
@@ -39,8 +40,9 @@ __all__ = ["RefusedCallback", "SecureBus"]
 RefusedCallback = Callable[[str, Exception], None]
 
 
-class _SealingPublisher:
+class _SealingPublisher(Handle):
     def __init__(self, inner: Publisher, sealer: Sealer) -> None:
+        super().__init__(inner.close)
         self._inner = inner
         self._sealer = sealer
 
@@ -50,20 +52,6 @@ class _SealingPublisher:
 
     def put(self, payload: bytes) -> None:
         self._inner.put(self._sealer.seal(self._inner.key, payload))
-
-    def close(self) -> None:
-        self._inner.close()
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
 
 class SecureBus:

@@ -258,6 +258,23 @@ class _Padded:
     count: Tensor  # [NB] int64
 
 
+def _chunks_by_table(
+    padded: _Padded, bags: Tensor, *, budget: int
+) -> Iterator[tuple[Tensor, Tensor]]:
+    """Positions into ``bags`` grouped by the padded table that holds each bag, as
+    ``(table, positions)``, at most ``budget // width`` rows at a time (bounded scratch)."""
+    bucket = padded.bucket.index_select(0, bags)
+    order = torch.argsort(bucket, stable=True)
+    counts = torch.bincount(bucket, minlength=len(padded.tables)).tolist()
+    first = 0
+    for table, count in zip(padded.tables, counts, strict=True):
+        chosen = order[first : first + count]
+        first += count
+        chunk = max(1, budget // table.shape[1])
+        for lo in range(0, count, chunk):
+            yield table, chosen[lo : lo + chunk]
+
+
 def _pad_lists(owner: _IntArray, values: _IntArray, *, num_lists: int, pad: int | None) -> _Padded:
     """Pad ``values`` grouped by ``owner`` (ascending, ``[E]``) into :class:`_Padded` buckets.
 
@@ -849,45 +866,25 @@ class PvoKernel:
         planes = self._planes.view(-1)
         stride = self._num_cells + 1
         out = torch.empty(bags.numel())
-        bucket = padded.bucket.index_select(0, bags)
-        order = torch.argsort(bucket, stable=True)
-        counts = torch.bincount(bucket, minlength=len(padded.tables)).tolist()
-        first = 0
-        for table, count in zip(padded.tables, counts, strict=True):
-            chosen = order[first : first + count]
-            first += count
-            width = table.shape[1]
-            chunk = max(1, _CHUNK_CELLS // width)
-            for lo in range(0, count, chunk):
-                part = chosen[lo : lo + chunk]
-                plane = (bins.index_select(0, part) * stride).to(torch.int32)
-                index = table.index_select(
-                    0, padded.slot.index_select(0, bags.index_select(0, part))
-                )
-                index += plane[:, None]
-                values = planes.index_select(0, index.view(-1)).view(index.shape)
-                out.index_copy_(0, part, values.amax(dim=1))
+        slot = padded.slot.index_select(0, bags)
+        for table, part in _chunks_by_table(padded, bags, budget=_CHUNK_CELLS):
+            plane = (bins.index_select(0, part) * stride).to(torch.int32)
+            index = table.index_select(0, slot.index_select(0, part))
+            index += plane[:, None]
+            values = planes.index_select(0, index.view(-1)).view(index.shape)
+            out.index_copy_(0, part, values.amax(dim=1))
         return out
 
     def _bag_maxima(self, bags: Tensor, *, out: Tensor, rows: Tensor) -> None:
         """``max_{o in bag} J(o, :)`` of each bag, from range look-ups, into row ``rows[i]``
         of ``out (Tensor[., N])``."""
         padded = self._tables.lookups
-        bucket = padded.bucket.index_select(0, bags)
         slot = padded.slot.index_select(0, bags)
-        order = torch.argsort(bucket, stable=True)
-        counts = torch.bincount(bucket, minlength=len(padded.tables)).tolist()
-        first = 0
-        for table, count in zip(padded.tables, counts, strict=True):
-            chosen = order[first : first + count]
-            first += count
+        for table, part in _chunks_by_table(padded, bags, budget=_CHUNK_LOOKUPS):
             width = table.shape[1]
-            chunk = max(1, _CHUNK_LOOKUPS // width)
-            for lo in range(0, count, chunk):
-                part = chosen[lo : lo + chunk]
-                index = table.index_select(0, slot.index_select(0, part)).view(-1)
-                values = self._stack.index_select(0, index).view(part.numel(), width, -1)
-                out.index_copy_(0, rows.index_select(0, part), values.amax(dim=1))
+            index = table.index_select(0, slot.index_select(0, part)).view(-1)
+            values = self._stack.index_select(0, index).view(part.numel(), width, -1)
+            out.index_copy_(0, rows.index_select(0, part), values.amax(dim=1))
 
     def _build_levels(self, *, level_y: int, level_x: int) -> None:
         """Sparse tables of J: slot ``k`` (y) / ``L + k`` (x) holds ``2^k``-cell maxima."""
