@@ -1444,22 +1444,9 @@ PRODUCER_KEY: Mapping[str, Callable[[Keys], str]] = {
 }
 
 
-@pytest.mark.parametrize(
-    "producer",
-    [
-        "bof_estimator",
-        "pvo_planner",
-        "supervisor",
-        pytest.param(
-            "sensor_sim",
-            marks=pytest.mark.skip(
-                reason="the simulator is the world: a restarted one starts the scenario again "
-                "(step 0, the start pose, rolling at its start velocity of 0.5 m/s), so there "
-                "is no motion to resume, only a new run"
-            ),
-        ),
-    ],
-)
+# Not the simulator: it is the world, and a restarted one starts the scenario again (step
+# 0, the start pose, rolling at its start velocity), so there is no motion to resume.
+@pytest.mark.parametrize("producer", ["bof_estimator", "pvo_planner", "supervisor"])
 def test_restarted_producer_resumes_motion_within_a_second(tmp_path: Path, producer: str) -> None:
     input_mode = "sensor" if producer == "bof_estimator" else "perfect"
     with moving_stack(tmp_path, input_mode=input_mode) as w:
