@@ -1,8 +1,14 @@
-"""Loading a service's frozen config dataclass from TOML.
+"""Loading a service's frozen config dataclass from TOML: the one path every service uses.
 
 Code defaults live in the dataclass, range checks in its ``__post_init__``;
 a TOML file under ``deploy/`` sets what differs; CLI flags override last. A
 bad file is refused at start-up with the file, the field and what is allowed.
+Types are checked against the dataclass's annotations before the dataclass
+sees a value (:func:`shared.toml_check.annotation_problem`: ``float``, ``int``,
+``bool``, ``str``, ``Literal``, fixed and variadic ``tuple``): TOML's ``true``
+is not a number of seconds, ``1`` is not a flag::
+
+    supervisor.toml: proposal_timeout_s = true: must be a number, got a boolean
 """
 
 from __future__ import annotations
@@ -10,9 +16,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import tomllib
+import typing
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
+
+from shared.toml_check import annotation_problem, coerce, format_value
 
 __all__ = ["ConfigError", "config_from_mapping", "load_config_file", "toml_text"]
 
@@ -23,15 +32,9 @@ class ConfigError(ValueError):
     """A configuration refused at start-up; the message names the file and the field."""
 
 
-def _normalise(value: object) -> object:
-    # TOML arrays arrive as lists; the dataclasses hold tuples (frozen, hashable).
-    if isinstance(value, list):
-        return tuple(_normalise(v) for v in value)
-    return value
-
-
 def config_from_mapping(cls: type[_T], data: Mapping[str, Any], *, source: str) -> _T:
-    """Build ``cls`` from a mapping, refusing unknown keys; errors name ``source``."""
+    """Build ``cls`` from a mapping, refusing unknown keys and values of the wrong type;
+    errors name ``source``, the field, the value and what it must be."""
     if not dataclasses.is_dataclass(cls):
         raise TypeError(f"{cls!r} is not a dataclass")
     known = {f.name for f in dataclasses.fields(cls) if f.init}
@@ -40,8 +43,16 @@ def config_from_mapping(cls: type[_T], data: Mapping[str, Any], *, source: str) 
         raise ConfigError(
             f"{source}: unknown key(s) {', '.join(unknown)}; allowed: {', '.join(sorted(known))}"
         )
+    hints = typing.get_type_hints(cls)
+    values: dict[str, object] = {}
+    for name, value in data.items():
+        annotation = hints.get(name, object)
+        problem = annotation_problem(value, annotation)
+        if problem is not None:
+            raise ConfigError(f"{source}: {name} = {format_value(value)}: {problem}")
+        values[name] = coerce(value, annotation)
     try:
-        return cls(**{k: _normalise(v) for k, v in data.items()})
+        return cls(**values)
     except (TypeError, ValueError) as error:
         raise ConfigError(f"{source}: {error}") from error
 

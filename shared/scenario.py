@@ -54,6 +54,7 @@ from typing import Final, Literal, TypeAlias, cast
 
 from shared.geometry import GridGeometry
 from shared.resources import deploy_dir
+from shared.toml_check import UNSET, Problems, Table, Unset, format_value
 
 __all__ = [
     "CONTROL_RULES",
@@ -417,388 +418,10 @@ def _ceil_cells(value: float) -> int:
     return math.ceil(value - _CELLS_TOLERANCE)
 
 
-# --- reading fields, collecting problems -------------------------------------
-
-
-class _Unset:
-    """Marks a field that is absent, or required (no default)."""
-
-
-_UNSET: Final = _Unset()
-
-
-def _fmt(value: object) -> str:
-    """A value as TOML would write it, for messages."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(value, Mapping):
-        return "{" + ", ".join(f"{k} = {_fmt(v)}" for k, v in value.items()) + "}"
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(_fmt(v) for v in value) + "]"
-    return repr(value)
-
-
-def _type_name(value: object) -> str:
-    if isinstance(value, bool):
-        return "a boolean"
-    if isinstance(value, int):
-        return "an integer"
-    if isinstance(value, float):
-        return "a float"
-    if isinstance(value, str):
-        return "a string"
-    if isinstance(value, Mapping):
-        return "a table"
-    if isinstance(value, list | tuple):
-        return "an array"
-    return type(value).__name__
-
-
-def _bound(value: float) -> str:
-    """A range bound as people write it: ``0`` rather than ``0.0``."""
-    if isinstance(value, float) and value.is_integer() and abs(value) < 1e15:
-        return str(int(value))
-    return repr(value)
-
-
-def _range_text(
-    *,
-    gt: float | None = None,
-    ge: float | None = None,
-    lt: float | None = None,
-    le: float | None = None,
-) -> str:
-    """What a range allows: ``"> 0"``, ``"in (0, 1)"``, ``"1"`` ..."""
-    lo = gt if gt is not None else ge
-    hi = lt if lt is not None else le
-    if lo is not None and hi is not None:
-        if lo == hi:
-            return _bound(lo)
-        left = "(" if gt is not None else "["
-        right = ")" if lt is not None else "]"
-        return f"in {left}{_bound(lo)}, {_bound(hi)}{right}"
-    if gt is not None:
-        return f"> {_bound(gt)}"
-    if ge is not None:
-        return f">= {_bound(ge)}"
-    if lt is not None:
-        return f"< {_bound(lt)}"
-    if le is not None:
-        return f"<= {_bound(le)}"
-    return "finite"
-
-
-def _in_range(
-    value: float,
-    *,
-    gt: float | None = None,
-    ge: float | None = None,
-    lt: float | None = None,
-    le: float | None = None,
-) -> bool:
-    return (
-        (gt is None or value > gt)
-        and (ge is None or value >= ge)
-        and (lt is None or value < lt)
-        and (le is None or value <= le)
-    )
-
-
-class _Problems:
-    def __init__(self, source: str) -> None:
-        self.source = source
-        self.lines: list[str] = []
-
-    def add(self, field: str, message: str, value: object = _UNSET) -> None:
-        if isinstance(value, _Unset):
-            self.lines.append(f"{self.source}: {field}: {message}")
-        else:
-            self.lines.append(f"{self.source}: {field} = {_fmt(value)}: {message}")
-
-
-class _Table:
-    """One TOML table being read: remembers the keys read, so the rest are unknown."""
-
-    def __init__(self, data: Mapping[str, object], *, path: str, problems: _Problems) -> None:
-        self._data = data
-        self._path = path
-        self.problems = problems
-        self._read: set[str] = set()
-
-    def field(self, key: str) -> str:
-        return f"{self._path}.{key}" if self._path else key
-
-    def has(self, key: str) -> bool:
-        return key in self._data
-
-    def raw(self, key: str) -> object:
-        return self._data.get(key)
-
-    def skip(self, *keys: str) -> None:
-        """Mark keys as known without reading them (another problem makes them moot)."""
-        self._read.update(keys)
-
-    def only_with(
-        self, shape: str | None, owners: Mapping[str, str], *, selector: str = "shape"
-    ) -> None:
-        """Refuse keys that belong to another shape than ``shape`` (``owners``: key -> shape);
-        ``selector`` names the key that chooses (``shape``, a robot's ``kind``)."""
-        for key, owner in owners.items():
-            if not self.has(key):
-                continue
-            self.skip(key)
-            if shape is not None and shape != owner:
-                self.problems.add(
-                    self.field(key), f'only allowed with {selector} = "{owner}"', self.raw(key)
-                )
-
-    def _get(self, key: str, *, required: bool, expected: str) -> object:
-        self._read.add(key)
-        if key in self._data:
-            return self._data[key]
-        if required:
-            self.problems.add(self.field(key), f"missing; expected {expected}")
-        return _UNSET
-
-    def _number(
-        self,
-        value: object,
-        field: str,
-        *,
-        gt: float | None = None,
-        ge: float | None = None,
-        lt: float | None = None,
-        le: float | None = None,
-    ) -> float | None:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            self.problems.add(field, f"must be a number, got {_type_name(value)}", value)
-            return None
-        number = float(value)
-        if not math.isfinite(number):
-            self.problems.add(field, "must be finite", value)
-            return None
-        if not _in_range(number, gt=gt, ge=ge, lt=lt, le=le):
-            self.problems.add(field, "must be " + _range_text(gt=gt, ge=ge, lt=lt, le=le), value)
-            return None
-        return number
-
-    def number(
-        self,
-        key: str,
-        *,
-        default: float | _Unset = _UNSET,
-        gt: float | None = None,
-        ge: float | None = None,
-        lt: float | None = None,
-        le: float | None = None,
-    ) -> float | None:
-        """A float (integers accepted, booleans not); ``None`` when invalid or missing."""
-        expected = "a number" + (
-            "" if (gt, ge, lt, le) == (None,) * 4 else " " + _range_text(gt=gt, ge=ge, lt=lt, le=le)
-        )
-        value = self._get(key, required=isinstance(default, _Unset), expected=expected)
-        if isinstance(value, _Unset):
-            return None if isinstance(default, _Unset) else default
-        return self._number(value, self.field(key), gt=gt, ge=ge, lt=lt, le=le)
-
-    def integer(self, key: str, *, ge: int | None = None, le: int | None = None) -> int | None:
-        expected = "an integer" + (
-            "" if ge is None and le is None else " " + _range_text(ge=ge, le=le)
-        )
-        value = self._get(key, required=True, expected=expected)
-        if isinstance(value, _Unset):
-            return None
-        return self._integer(value, self.field(key), ge=ge, le=le)
-
-    def _integer(
-        self, value: object, field: str, *, ge: int | None = None, le: int | None = None
-    ) -> int | None:
-        if isinstance(value, bool) or not isinstance(value, int):
-            self.problems.add(field, f"must be an integer, got {_type_name(value)}", value)
-            return None
-        if not _in_range(value, ge=ge, le=le):
-            self.problems.add(field, "must be " + _range_text(ge=ge, le=le), value)
-            return None
-        return value
-
-    def string(
-        self, key: str, *, default: str | _Unset = _UNSET, nonempty: bool = True
-    ) -> str | None:
-        value = self._get(key, required=isinstance(default, _Unset), expected="a string")
-        if isinstance(value, _Unset):
-            return None if isinstance(default, _Unset) else default
-        if not isinstance(value, str):
-            self.problems.add(self.field(key), f"must be a string, got {_type_name(value)}", value)
-            return None
-        if nonempty and not value.strip():
-            self.problems.add(self.field(key), "must be a non-empty string", value)
-            return None
-        return value
-
-    def choice(
-        self, key: str, choices: Sequence[str], *, default: str | _Unset = _UNSET
-    ) -> str | None:
-        allowed = "one of " + ", ".join(_fmt(c) for c in choices)
-        value = self._get(key, required=isinstance(default, _Unset), expected=allowed)
-        if isinstance(value, _Unset):
-            return None if isinstance(default, _Unset) else default
-        if not isinstance(value, str) or value not in choices:
-            self.problems.add(self.field(key), f"must be {allowed}", value)
-            return None
-        return value
-
-    def boolean(self, key: str, *, default: bool) -> bool | None:
-        """An optional boolean (``true``/``false`` only, not 0/1)."""
-        value = self._get(key, required=False, expected="a boolean")
-        if isinstance(value, _Unset):
-            return default
-        if not isinstance(value, bool):
-            self.problems.add(self.field(key), f"must be a boolean, got {_type_name(value)}", value)
-            return None
-        return value
-
-    def _array(
-        self, value: object, field: str, *, length: int | None, what: str
-    ) -> list[object] | None:
-        if not isinstance(value, list | tuple):
-            sized = what if length is None else f"{length} {what}"
-            self.problems.add(field, f"must be an array of {sized}, got {_type_name(value)}", value)
-            return None
-        if length is not None and len(value) != length:
-            self.problems.add(
-                field, f"must be an array of {length} {what}, got {len(value)}", value
-            )
-            return None
-        return list(value)
-
-    def numbers(
-        self,
-        key: str,
-        *,
-        length: int | None,
-        default: tuple[float, ...] | _Unset = _UNSET,
-        gt: float | None = None,
-        ge: float | None = None,
-    ) -> tuple[float, ...] | None:
-        """An array of numbers (of ``length`` when given), each checked against the range."""
-        what = "numbers" if length is None else f"{length} numbers"
-        value = self._get(key, required=isinstance(default, _Unset), expected=f"an array of {what}")
-        if isinstance(value, _Unset):
-            return None if isinstance(default, _Unset) else default
-        return self._numbers(value, self.field(key), length=length, gt=gt, ge=ge)
-
-    def _numbers(
-        self,
-        value: object,
-        field: str,
-        *,
-        length: int | None,
-        gt: float | None = None,
-        ge: float | None = None,
-    ) -> tuple[float, ...] | None:
-        items = self._array(value, field, length=length, what="numbers")
-        if items is None:
-            return None
-        out = [self._number(v, f"{field}[{i}]", gt=gt, ge=ge) for i, v in enumerate(items)]
-        if any(v is None for v in out):
-            return None
-        return tuple(cast(list[float], out))
-
-    def vec2(
-        self,
-        key: str,
-        *,
-        default: Vec2 | _Unset = _UNSET,
-        gt: float | None = None,
-        ge: float | None = None,
-    ) -> Vec2 | None:
-        values = self.numbers(key, length=2, default=default, gt=gt, ge=ge)
-        return None if values is None else (values[0], values[1])
-
-    def int_pair(self, key: str, *, ge: int, le: int) -> tuple[int, int] | None:
-        value = self._get(key, required=True, expected="an array of 2 integers")
-        if isinstance(value, _Unset):
-            return None
-        field = self.field(key)
-        items = self._array(value, field, length=2, what="integers")
-        if items is None:
-            return None
-        out = [self._integer(v, f"{field}[{i}]", ge=ge, le=le) for i, v in enumerate(items)]
-        if out[0] is None or out[1] is None:
-            return None
-        return out[0], out[1]
-
-    def points(self, key: str, *, min_count: int) -> tuple[Vec2, ...] | None:
-        """An array of ``[x, y]`` points, at least ``min_count`` of them."""
-        value = self._get(key, required=True, expected="an array of [x, y] points")
-        if isinstance(value, _Unset):
-            return None
-        field = self.field(key)
-        items = self._array(value, field, length=None, what="[x, y] points")
-        if items is None:
-            return None
-        if len(items) < min_count:
-            self.problems.add(field, f"must hold at least {min_count} [x, y] points", value)
-            return None
-        points = [self._numbers(v, f"{field}[{i}]", length=2) for i, v in enumerate(items)]
-        if any(p is None for p in points):
-            return None
-        return tuple((p[0], p[1]) for p in cast(list[tuple[float, ...]], points))
-
-    def table(self, key: str) -> _Table | None:
-        value = self._get(key, required=True, expected=f"a [{self.field(key)}] table")
-        if isinstance(value, _Unset):
-            return None
-        if not isinstance(value, Mapping):
-            self.problems.add(self.field(key), f"must be a table, got {_type_name(value)}", value)
-            return None
-        return _Table(
-            cast(Mapping[str, object], value), path=self.field(key), problems=self.problems
-        )
-
-    def tables(self, key: str) -> list[_Table]:
-        """An optional array of tables (``[[key]]``); absent means empty."""
-        value = self._get(key, required=False, expected="")
-        if isinstance(value, _Unset):
-            return []
-        field = self.field(key)
-        if not isinstance(value, list | tuple):
-            self.problems.add(field, f"must be an array of tables, got {_type_name(value)}", value)
-            return []
-        out = []
-        for i, item in enumerate(value):
-            if isinstance(item, Mapping):
-                out.append(
-                    _Table(
-                        cast(Mapping[str, object], item),
-                        path=f"{field}[{i}]",
-                        problems=self.problems,
-                    )
-                )
-            else:
-                self.problems.add(f"{field}[{i}]", f"must be a table, got {_type_name(item)}", item)
-        return out
-
-    def finish(self, *, known: Sequence[str] = ()) -> None:
-        """Report every key that no reader asked for.
-
-        ``known`` adds keys to the list shown as allowed (keys of another shape
-        or motion that this table did not read).
-        """
-        allowed = ", ".join(sorted(self._read.union(known)))
-        for key in self._data:
-            if key not in self._read:
-                self.problems.add(
-                    self.field(key), f"unknown key; allowed keys here: {allowed}", self._data[key]
-                )
-
-
 # --- sections -----------------------------------------------------------------
 
 
-def _parse_world(t: _Table | None) -> WorldSpec | None:
+def _parse_world(t: Table | None) -> WorldSpec | None:
     if t is None:
         return None
     bounds = t.numbers("bounds_m", length=4)
@@ -868,7 +491,7 @@ def _signed_area(vertices: Sequence[Vec2]) -> float:
     )
 
 
-def _parse_static(t: _Table, index: int) -> StaticObstacle | None:
+def _parse_static(t: Table, index: int) -> StaticObstacle | None:
     name = t.string("name", default=f"static_{index}")
     shape = t.choice("shape", ("box", "polygon"))
     result: StaticObstacle | None = None
@@ -897,7 +520,7 @@ def _parse_static(t: _Table, index: int) -> StaticObstacle | None:
     return result
 
 
-def _parse_moving(t: _Table) -> MovingObstacle | None:
+def _parse_moving(t: Table) -> MovingObstacle | None:
     name = t.string("name")
     shape = t.choice("shape", ("disc", "box"))
     radius: float | None = None
@@ -1015,7 +638,7 @@ _DIFF_DRIVE_KEYS = (
 _HOLONOMIC_KEYS = ("velocity_min_mps", "velocity_max_mps", "accel_max_mps2", "speed_max_mps")
 
 
-def _parse_robot(t: _Table | None) -> RobotSpec | None:
+def _parse_robot(t: Table | None) -> RobotSpec | None:
     if t is None:
         return None
     kind = t.choice("kind", ROBOT_KINDS, default="holonomic")
@@ -1036,7 +659,7 @@ def _parse_robot(t: _Table | None) -> RobotSpec | None:
             if vmin[axis] > vmax[axis]:
                 t.problems.add(
                     t.field(f"velocity_min_mps[{axis}]"),
-                    f"must be <= velocity_max_mps[{axis}] = {_fmt(vmax[axis])}",
+                    f"must be <= velocity_max_mps[{axis}] = {format_value(vmax[axis])}",
                     vmin[axis],
                 )
                 ok = False
@@ -1046,7 +669,7 @@ def _parse_robot(t: _Table | None) -> RobotSpec | None:
                     t.problems.add(
                         t.field(f"start_velocity_mps[{axis}]"),
                         f"must be in [velocity_min_mps[{axis}], velocity_max_mps[{axis}]]"
-                        f" = [{_fmt(vmin[axis])}, {_fmt(vmax[axis])}]",
+                        f" = [{format_value(vmin[axis])}, {format_value(vmax[axis])}]",
                         start_velocity[axis],
                     )
                     ok = False
@@ -1058,8 +681,8 @@ def _parse_robot(t: _Table | None) -> RobotSpec | None:
     ):
         t.problems.add(
             t.field("start_velocity_mps"),
-            f"its norm {_fmt(math.hypot(*start_velocity))} must be <= speed_max_mps = "
-            f"{_fmt(speed_max)}",
+            f"its norm {format_value(math.hypot(*start_velocity))} must be <= speed_max_mps = "
+            f"{format_value(speed_max)}",
             list(start_velocity),
         )
         ok = False
@@ -1085,7 +708,7 @@ def _parse_robot(t: _Table | None) -> RobotSpec | None:
     )
 
 
-def _parse_diff_drive_robot(t: _Table) -> RobotSpec | None:
+def _parse_diff_drive_robot(t: Table) -> RobotSpec | None:
     """``[robot]`` with ``kind = "diff_drive"`` (see :class:`RobotSpec`)."""
     t.only_with("diff_drive", dict.fromkeys(_HOLONOMIC_KEYS, "holonomic"), selector="kind")
     radius = t.number("radius_m", gt=0.0)
@@ -1116,16 +739,17 @@ def _parse_diff_drive_robot(t: _Table) -> RobotSpec | None:
     if abs(across) > 1e-6:
         t.problems.add(
             t.field("start_velocity_mps"),
-            f"must lie along the heading start_yaw_rad = {_fmt(yaw)} (a differential-drive "
-            f"robot has no sideways speed; {_fmt(across)} m/s across it)",
+            f"must lie along the heading start_yaw_rad = {format_value(yaw)} (a differential-drive "
+            f"robot has no sideways speed; {format_value(across)} m/s across it)",
             list(start_velocity),
         )
         return None
     if not v_min - 1e-9 <= along <= v_max + 1e-9:
         t.problems.add(
             t.field("start_velocity_mps"),
-            f"its speed along the heading, {_fmt(along)}, must be in [linear_speed_min_mps, "
-            f"linear_speed_max_mps] = [{_fmt(v_min)}, {_fmt(v_max)}]",
+            f"its speed along the heading, {format_value(along)}, must be in "
+            f"[linear_speed_min_mps, linear_speed_max_mps] = "
+            f"[{format_value(v_min)}, {format_value(v_max)}]",
             list(start_velocity),
         )
         return None
@@ -1149,7 +773,7 @@ def _parse_diff_drive_robot(t: _Table) -> RobotSpec | None:
     )
 
 
-def _parse_goal(t: _Table | None) -> GoalSpec | None:
+def _parse_goal(t: Table | None) -> GoalSpec | None:
     if t is None:
         return None
     position = t.vec2("position_m")
@@ -1160,7 +784,7 @@ def _parse_goal(t: _Table | None) -> GoalSpec | None:
     return GoalSpec(position_m=position, tolerance_m=tolerance)
 
 
-def _parse_sensor(t: _Table | None) -> SensorSpec | None:
+def _parse_sensor(t: Table | None) -> SensorSpec | None:
     if t is None:
         return None
     range_m = t.number("range_m", gt=0.0)
@@ -1173,7 +797,7 @@ def _parse_sensor(t: _Table | None) -> SensorSpec | None:
     return SensorSpec(range_m=range_m, fov_rad=fov, beams=beams, range_noise_std_m=noise)
 
 
-def _parse_grid(t: _Table | None) -> GridSpec | None:
+def _parse_grid(t: Table | None) -> GridSpec | None:
     if t is None:
         return None
     size = t.int_pair("size_cells", ge=_GRID_CELLS_RANGE[0], le=_GRID_CELLS_RANGE[1])
@@ -1186,14 +810,15 @@ def _parse_grid(t: _Table | None) -> GridSpec | None:
     if v > v_max:
         t.problems.add(
             t.field("max_velocity_cells_per_step"),
-            f"must be in [1, {v_max}] (2V + 1 <= the smaller of size_cells = {_fmt(list(size))})",
+            f"must be in [1, {v_max}] (2V + 1 <= the smaller of size_cells = "
+            f"{format_value(list(size))})",
             v,
         )
         return None
     return GridSpec(size_cells=size, cell_size_m=cell, max_velocity_cells_per_step=v)
 
 
-def _parse_planner(t: _Table | None, *, cell_size_m: float | None) -> PlannerSpec | None:
+def _parse_planner(t: Table | None, *, cell_size_m: float | None) -> PlannerSpec | None:
     if t is None:
         return None
     step = t.number("step_s", gt=0.0)
@@ -1201,7 +826,7 @@ def _parse_planner(t: _Table | None, *, cell_size_m: float | None) -> PlannerSpe
     p_safe = t.number("p_safe", gt=0.0, lt=1.0)
     # The default half cell covers the rasterisation error of a footprint drawn
     # on cell centres.
-    default_margin: float | _Unset = _UNSET if cell_size_m is None else 0.5 * cell_size_m
+    default_margin: float | Unset = UNSET if cell_size_m is None else 0.5 * cell_size_m
     if cell_size_m is None and not t.has("footprint_margin_m"):
         margin: float | None = 0.0  # grid invalid: its own problem is reported already
         t.skip("footprint_margin_m")
@@ -1241,7 +866,7 @@ def _parse_planner(t: _Table | None, *, cell_size_m: float | None) -> PlannerSpe
     )
 
 
-def _parse_inputs(t: _Table | None) -> InputSpec | None:
+def _parse_inputs(t: Table | None) -> InputSpec | None:
     if t is None:
         return None
     sigma = t.number("gaussian_sigma_cells_per_step", gt=0.0)
@@ -1251,10 +876,12 @@ def _parse_inputs(t: _Table | None) -> InputSpec | None:
     return InputSpec(gaussian_sigma_cells_per_step=sigma)
 
 
-def _check_inside(problems: _Problems, world: WorldSpec, *, field: str, point_m: Vec2) -> None:
+def _check_inside(problems: Problems, world: WorldSpec, *, field: str, point_m: Vec2) -> None:
     if not world.contains(point_m):
         problems.add(
-            field, f"must lie inside world.bounds_m = {_fmt(list(world.bounds_m))}", list(point_m)
+            field,
+            f"must lie inside world.bounds_m = {format_value(list(world.bounds_m))}",
+            list(point_m),
         )
 
 
@@ -1271,8 +898,8 @@ def parse_scenario(data: Mapping[str, object], *, source: str) -> Scenario:
     Raises:
         ScenarioError: listing every problem found, one per line.
     """
-    problems = _Problems(source)
-    root = _Table(data, path="", problems=problems)
+    problems = Problems(source)
+    root = Table(data, path="", problems=problems)
     schema_version = root.integer("schema_version", ge=SCHEMA_VERSION, le=SCHEMA_VERSION)
     name = root.string("name")
     description = root.string("description", default="", nonempty=False)
@@ -1331,9 +958,10 @@ def parse_scenario(data: Mapping[str, object], *, source: str) -> Scenario:
             if lo > hi:
                 problems.add(
                     f"robot.velocity_max_mps[{axis}]",
-                    f"the range [{_fmt(robot.velocity_min_mps[axis])}, "
-                    f"{_fmt(robot.velocity_max_mps[axis])}] m/s must hold a whole number of "
-                    f"cells per step ({_fmt(geometry.cells_per_step_to_mps(1.0))} m/s)",
+                    f"the range [{format_value(robot.velocity_min_mps[axis])}, "
+                    f"{format_value(robot.velocity_max_mps[axis])}] m/s must hold a whole "
+                    f"number of cells per step "
+                    f"({format_value(geometry.cells_per_step_to_mps(1.0))} m/s)",
                     robot.velocity_max_mps[axis],
                 )
         # Rounding an acceleration up would plan more than the robot can do: refuse it.
@@ -1343,7 +971,7 @@ def parse_scenario(data: Mapping[str, object], *, source: str) -> Scenario:
         ):
             problems.add(
                 "robot.linear_speed_max_mps",
-                f"must be >= {_fmt(geometry.cells_per_step_to_mps(1.0))} m/s, one cell per "
+                f"must be >= {format_value(geometry.cells_per_step_to_mps(1.0))} m/s, one cell per "
                 "step: the planner's forward speeds are whole cells per step",
                 robot.diff_drive.linear_speed_max_mps,
             )
@@ -1354,9 +982,9 @@ def parse_scenario(data: Mapping[str, object], *, source: str) -> Scenario:
                     if robot.diff_drive is None
                     else "robot.linear_accel_max_mps2",
                     f"must be >= {one_cell_mps2:.6g} m/s^2, one cell per step^2 "
-                    f"(grid.cell_size_m / planner.step_s^2 = {_fmt(geometry.cell_size_m)} / "
-                    f"{_fmt(geometry.step_s)}^2); planning a smaller one would round it up "
-                    "to more than the robot can do",
+                    f"(grid.cell_size_m / planner.step_s^2 = "
+                    f"{format_value(geometry.cell_size_m)} / {format_value(geometry.step_s)}^2); "
+                    "planning a smaller one would round it up to more than the robot can do",
                     robot.accel_max_mps2[axis],
                 )
 

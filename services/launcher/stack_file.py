@@ -31,12 +31,17 @@ HOST`` runs one host's part of it::
 
 Without ``[hosts]`` there is one host, ``local``, reached by no other. Every
 problem of a file is reported at once, one line each, ``<file>: <field> =
-<value>: <what is allowed>`` (:class:`StackFileError`); parameters are
+<value>: <what is allowed>`` (:class:`StackFileError`, read with
+:mod:`shared.toml_check` as scenarios are); parameters are
 checked against the service's own config dataclass, as the service would
 load them, before anything starts.
 
 Parsing reads the stack file and the service config files it names, nothing
 else: no bus, no processes.
+
+One module: a stack file's tables and the reader that checks them (hosts, endpoints,
+services, each service's parameters against its config's schema) are one contract; every
+check names a field of the tables above.
 """
 
 from __future__ import annotations
@@ -61,6 +66,7 @@ from shared.config import ConfigError, config_from_mapping
 from shared.keys import Keys
 from shared.resources import deploy_dir
 from shared.scenario import INPUT_MODES, InputMode
+from shared.toml_check import Problems, Table, Unset, annotation_problem, kind
 from shared.zenoh_config import ZenohOptions
 
 __all__ = [
@@ -274,120 +280,29 @@ def tcp_address(endpoint: str) -> tuple[str, int] | None:
 # --- reading ---------------------------------------------------------------------------------
 
 
-def _fmt(value: object) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        return f'"{value}"'
-    if isinstance(value, Mapping):
-        return "a table"
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(_fmt(v) for v in value) + "]"
-    return repr(value)
-
-
-def _kind(value: object) -> str:
-    if isinstance(value, bool):
-        return "a boolean"
-    if isinstance(value, int):
-        return "an integer"
-    if isinstance(value, float):
-        return "a float"
-    if isinstance(value, str):
-        return "a string"
-    if isinstance(value, Mapping):
-        return "a table"
-    if isinstance(value, list):
-        return "an array"
-    return type(value).__name__
-
-
-class _Problems:
-    def __init__(self, source: str) -> None:
-        self.source = source
-        self.lines: list[str] = []
-
-    def add(self, field: str, message: str, value: object = dataclasses.MISSING) -> None:
-        if value is dataclasses.MISSING:
-            self.lines.append(f"{self.source}: {field}: {message}")
+def _endpoints(table: Table, key: str) -> tuple[str, ...]:
+    value = table.get(key)
+    if isinstance(value, Unset):
+        return ()
+    if not isinstance(value, list):
+        table.problems.add(
+            table.field(key), 'must be an array of endpoints, e.g. ["tcp/10.0.0.2:7447"]', value
+        )
+        return ()
+    good: list[str] = []
+    for i, endpoint in enumerate(value):
+        problem = endpoint_problem(endpoint)
+        if problem is not None:
+            table.problems.add(f"{table.field(key)}[{i}]", problem, endpoint)
         else:
-            self.lines.append(f"{self.source}: {field} = {_fmt(value)}: {message}")
-
-
-class _Table:
-    """One table being read: keys not read by the end are unknown."""
-
-    def __init__(self, data: Mapping[str, object], *, path: str, problems: _Problems) -> None:
-        self.data = data
-        self.path = path
-        self.problems = problems
-        self._read: set[str] = set()
-
-    def field(self, key: str) -> str:
-        return f"{self.path}.{key}" if self.path else key
-
-    def get(self, key: str) -> object:
-        self._read.add(key)
-        return self.data.get(key)
-
-    def string(self, key: str, *, required: bool = False) -> str | None:
-        value = self.get(key)
-        if value is None:
-            if required:
-                self.problems.add(self.field(key), "missing: a string is required")
-            return None
-        if not isinstance(value, str) or not value.strip():
-            self.problems.add(self.field(key), "must be a non-empty string", value)
-            return None
-        return value
-
-    def choice(self, key: str, choices: Sequence[str]) -> str | None:
-        value = self.get(key)
-        if value is None:
-            return None
-        if value not in choices:
-            self.problems.add(self.field(key), f"must be one of {', '.join(choices)}", value)
-            return None
-        return cast(str, value)
-
-    def table(self, key: str) -> Mapping[str, object] | None:
-        value = self.get(key)
-        if value is None:
-            return None
-        if not isinstance(value, Mapping):
-            self.problems.add(self.field(key), f"must be a table, not {_kind(value)}", value)
-            return None
-        return value
-
-    def endpoints(self, key: str) -> tuple[str, ...]:
-        value = self.get(key)
-        if value is None:
-            return ()
-        if not isinstance(value, list):
-            self.problems.add(
-                self.field(key), 'must be an array of endpoints, e.g. ["tcp/10.0.0.2:7447"]', value
-            )
-            return ()
-        good: list[str] = []
-        for i, endpoint in enumerate(value):
-            problem = endpoint_problem(endpoint)
-            if problem is not None:
-                self.problems.add(f"{self.field(key)}[{i}]", problem, endpoint)
-            else:
-                good.append(cast(str, endpoint))
-        return tuple(good)
-
-    def finish(self) -> None:
-        allowed = ", ".join(sorted(self._read))
-        for key, value in self.data.items():
-            if key not in self._read:
-                self.problems.add(self.field(key), f"unknown key; allowed here: {allowed}", value)
+            good.append(cast(str, endpoint))
+    return tuple(good)
 
 
 def endpoint_problem(endpoint: object) -> str | None:
     """Why ``endpoint`` cannot be where a router listens or connects, or None."""
     if not isinstance(endpoint, str):
-        return f"must be an endpoint string such as tcp/10.0.0.2:7447, not {_kind(endpoint)}"
+        return f"must be an endpoint string such as tcp/10.0.0.2:7447, got {kind(endpoint)}"
     try:
         ZenohOptions(connect=(endpoint,))
     except ValueError:
@@ -412,35 +327,7 @@ def _is_host(host: str) -> bool:
     return True
 
 
-def _type_problem(value: object, hint: object) -> str | None:
-    """Why ``value`` (from TOML) cannot be a field annotated ``hint``, or None."""
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if hint is bool:
-        return None if isinstance(value, bool) else "must be a boolean (true or false)"
-    if hint is int:
-        ok = isinstance(value, int) and not isinstance(value, bool)
-        return None if ok else "must be an integer"
-    if hint is float:
-        ok = isinstance(value, int | float) and not isinstance(value, bool)
-        return None if ok else "must be a number"
-    if hint is str:
-        return None if isinstance(value, str) else "must be a string"
-    if origin is Literal:
-        return None if value in args else f"must be one of {', '.join(map(str, args))}"
-    if origin is tuple:
-        if not isinstance(value, list):
-            return "must be an array"
-        items = [args[0]] * len(value) if len(args) == 2 and args[1] is Ellipsis else list(args)
-        if len(items) != len(value):
-            return f"must be an array of {len(items)}"
-        for i, (item, item_hint) in enumerate(zip(value, items, strict=True)):
-            problem = _type_problem(item, item_hint)
-            if problem is not None:
-                return f"[{i}] {problem}"
-    return None
-
-
-def _read_config(path: Path, *, field: str, problems: _Problems) -> dict[str, object] | None:
+def _read_config(path: Path, *, field: str, problems: Problems) -> dict[str, object] | None:
     try:
         with path.open("rb") as f:
             return tomllib.load(f)
@@ -463,7 +350,7 @@ def _check_parameters(
     config: Path | None,
     parameters: Mapping[str, object],
     path: str,
-    problems: _Problems,
+    problems: Problems,
 ) -> bool:
     """Check the config file and ``parameters`` as the service will load them; False on a
     problem (each one reported)."""
@@ -490,7 +377,7 @@ def _check_parameters(
         if key in launcher:
             problems.add(field, f"set by pvonav up from {launcher[key]}, not here", value)
             continue
-        problem = _type_problem(value, hints[key])
+        problem = annotation_problem(value, hints[key])
         if problem is not None:
             problems.add(field, problem, value)
             continue
@@ -511,14 +398,14 @@ def _relative(value: str, base_dir: Path) -> Path:
     return (path if path.is_absolute() else base_dir / path).resolve()
 
 
-def _parse_hosts(root: _Table, problems: _Problems) -> list[HostSpec]:
-    table = root.table("hosts")
+def _parse_hosts(root: Table, problems: Problems) -> list[HostSpec]:
+    table = root.table("hosts", required=False)
     if table is None:
-        return [] if root.data.get("hosts") is not None else [HostSpec(name=DEFAULT_HOST)]
+        return [] if root.has("hosts") else [HostSpec(name=DEFAULT_HOST)]
     hosts: list[HostSpec] = []
-    if not table:
+    if not table.data:
         problems.add("hosts", "names no host; leave it out for one host, local")
-    for name, value in table.items():
+    for name, value in table.data.items():
         path = f"hosts.{name}"
         if not _HOST_NAME.match(name):
             problems.add(
@@ -527,20 +414,15 @@ def _parse_hosts(root: _Table, problems: _Problems) -> list[HostSpec]:
         elif service_name(name) is not None:
             problems.add(path, "a host may not be named as a service (--only takes both)", name)
         if not isinstance(value, Mapping):
-            problems.add(path, f"must be a table, not {_kind(value)}", value)
+            problems.add(path, f"must be a table, got {kind(value)}", value)
             continue
-        host = _Table(value, path=path, problems=problems)
-        listen = host.endpoints("listen")
-        connect = host.endpoints("connect")
-        port = host.get("port")
-        if port is not None and (
-            isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= _MAX_PORT
-        ):
-            problems.add(host.field("port"), f"must be an integer in [0, {_MAX_PORT}]", port)
-            port = None
+        host = Table(value, path=path, problems=problems)
+        listen = _endpoints(host, "listen")
+        connect = _endpoints(host, "connect")
+        port = host.integer("port", default=None, ge=0, le=_MAX_PORT)
         host.finish()
-        hosts.append(HostSpec(name=name, listen=listen, connect=connect, port=cast(int, port)))
-        if len(table) > 1 and "listen" not in value and "connect" not in value:
+        hosts.append(HostSpec(name=name, listen=listen, connect=connect, port=port))
+        if len(table.data) > 1 and not host.has("listen") and not host.has("connect"):
             problems.add(
                 path,
                 "one of several hosts needs listen (the others join it) or connect "
@@ -550,19 +432,19 @@ def _parse_hosts(root: _Table, problems: _Problems) -> list[HostSpec]:
 
 
 def _parse_services(
-    root: _Table, hosts: Sequence[HostSpec], *, base_dir: Path, problems: _Problems
+    root: Table, hosts: Sequence[HostSpec], *, base_dir: Path, problems: Problems
 ) -> list[ServiceSpec]:
-    table = root.table("services")
+    table = root.table("services", required=False)
     if table is None:
-        if "services" not in root.data:
-            problems.add("services", "missing: a [services.<name>] table per service")
+        if not root.has("services"):
+            problems.add("services", "missing; expected a [services.<name>] table per service")
         return []
     host_names = [h.name for h in hosts]
     seen: dict[str, str] = {}
     specs: list[ServiceSpec] = []
-    if not table:
+    if not table.data:
         problems.add("services", "names no service")
-    for key, value in table.items():
+    for key, value in table.data.items():
         path = f"services.{key}"
         name = service_name(key)
         if name is None:
@@ -573,30 +455,32 @@ def _parse_services(
             continue
         seen[name] = key
         if not isinstance(value, Mapping):
-            problems.add(path, f"must be a table, not {_kind(value)}", value)
+            problems.add(path, f"must be a table, got {kind(value)}", value)
             continue
-        service = _Table(value, path=path, problems=problems)
-        host = service.string("host")
-        if host is None and "host" not in value:
+        service = Table(value, path=path, problems=problems)
+        host = service.string("host", default=None)
+        if host is None and not service.has("host"):
             if len(hosts) == 1:
                 host = hosts[0].name
             elif hosts:
                 problems.add(
-                    service.field("host"), f"missing: one of the hosts {', '.join(host_names)}"
+                    service.field("host"),
+                    f"missing; expected one of the hosts {', '.join(host_names)}",
                 )
         elif host is not None and host not in host_names:
             known = ", ".join(host_names) or "none"
             problems.add(service.field("host"), f"not a host of this file ({known})", host)
             host = None
-        config_text = service.string("config")
+        config_text = service.string("config", default=None)
         config: Path | None = SERVICE_CONFIG_DIR / f"{name}.toml"
         if config_text is not None:
             config = _relative(config_text, base_dir)
-        elif "config" in value:
+        elif service.has("config"):
             config = None  # reported
         elif config is not None and not config.is_file():
             config = None  # the service's code defaults
-        parameters = service.table("parameters") or {}
+        parameters_table = service.table("parameters", required=False)
+        parameters = {} if parameters_table is None else parameters_table.data
         service.finish()
         ok = _check_parameters(
             name, config=config, parameters=parameters, path=path, problems=problems
@@ -619,29 +503,22 @@ def parse_stack(data: Mapping[str, object], *, source: str, base_dir: Path) -> S
     Raises:
         StackFileError: every problem found, one per line.
     """
-    problems = _Problems(source)
-    root = _Table(data, path="", problems=problems)
-    version = root.get("schema_version")
-    if version is None:
-        problems.add("schema_version", f"missing: must be {SCHEMA_VERSION}")
-    elif isinstance(version, bool) or version != SCHEMA_VERSION:
-        problems.add("schema_version", f"must be {SCHEMA_VERSION}", version)
-    name = root.string("name", required=True)
-    description = root.get("description")
-    if description is not None and not isinstance(description, str):
-        problems.add("description", "must be a string", description)
-    scenario = root.string("scenario")
+    problems = Problems(source)
+    root = Table(data, path="", problems=problems)
+    root.integer("schema_version", ge=SCHEMA_VERSION, le=SCHEMA_VERSION)
+    name = root.string("name")
+    description = root.string("description", default="", nonempty=False)
+    scenario = root.string("scenario", default=None)
     if scenario is not None and scenario.endswith(".toml"):
         scenario = str(_relative(scenario, base_dir))
-    input_mode = root.choice("input", INPUT_MODES)
-    clock = root.choice("clock", CLOCK_MODES)
-    key_text = root.string("command_key_file")
+    input_mode = root.choice("input", INPUT_MODES, default=None)
+    clock = root.choice("clock", CLOCK_MODES, default=None)
+    key_text = root.string("command_key_file", default=None)
     robot_name, prefix = Keys().robot, Keys().prefix
-    robot = root.table("robot")
-    if robot is not None:
-        robot_table = _Table(robot, path="robot", problems=problems)
-        robot_name = robot_table.string("name") or robot_name
-        prefix = robot_table.string("prefix") or prefix
+    robot_table = root.table("robot", required=False)
+    if robot_table is not None:
+        robot_name = robot_table.string("name", default=None) or robot_name
+        prefix = robot_table.string("prefix", default=None) or prefix
         robot_table.finish()
         for field, value in (("robot.name", robot_name), ("robot.prefix", prefix)):
             try:
@@ -660,7 +537,7 @@ def parse_stack(data: Mapping[str, object], *, source: str, base_dir: Path) -> S
     return StackFile(
         source=source,
         name=name,
-        description=description if isinstance(description, str) else "",
+        description=description or "",
         robot=robot_name,
         prefix=prefix,
         scenario=scenario,

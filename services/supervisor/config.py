@@ -1,7 +1,9 @@
 """The supervisor's configuration: code defaults here, overrides from a TOML file.
 
-A bad value is refused at start-up, naming the field, the allowed range and
-(when loaded from a file) the file.
+Loaded like every service's, by :func:`shared.config.load_config_file` (types
+checked from the annotations below); the ranges are checked here. A bad value
+is refused at start-up, naming the field, the allowed range and (when loaded
+from a file) the file.
 
 The velocity defaults are the paper's crossroad envelope in SI for a 0.1 m
 cell and a 0.2 s step (|v| <= 5 cells/step = 2.5 m/s, 2 cells/step per step
@@ -11,13 +13,9 @@ cell and a 0.2 s step (|v| <= 5 cells/step = 2.5 m/s, 2 cells/step per step
 from __future__ import annotations
 
 import math
-import os
-import tomllib
-from collections.abc import Mapping
-from dataclasses import dataclass, fields
-from typing import Any
+from dataclasses import dataclass
 
-__all__ = ["SupervisorConfig", "config_from_mapping", "load_config"]
+__all__ = ["SupervisorConfig"]
 
 _MAX_TIMEOUT_S = 60.0
 
@@ -137,79 +135,3 @@ class SupervisorConfig:
     @property
     def command_period_s(self) -> float:
         return 1.0 / self.command_rate_hz
-
-
-_PAIRS = ("velocity_min_mps", "velocity_max_mps", "accel_max_mps2")
-_FLOATS = (
-    "angular_speed_max_radps",
-    "angular_accel_max_radps2",
-    "command_rate_hz",
-    "proposal_timeout_s",
-    "grid_timeout_s",
-    "scan_timeout_s",
-    "max_stamp_age_s",
-    "envelope_tolerance",
-    "step_s",
-)
-
-
-def _number(name: str, value: object) -> float:
-    # bool is an int in Python; `true` for a timeout is a typo, not 1 second.
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    return float(value)
-
-
-def config_from_mapping(
-    data: Mapping[str, object], *, source: str = "<mapping>"
-) -> SupervisorConfig:
-    """Build a config from parsed TOML (or CLI overrides); unknown keys are refused.
-
-    Raises:
-        ValueError: naming ``source`` and the offending field.
-    """
-    known = {f.name for f in fields(SupervisorConfig)}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise ValueError(f"{source}: unknown keys {unknown}; allowed: {sorted(known)}")
-    kwargs: dict[str, Any] = {}
-    try:
-        for name, value in data.items():
-            if name in _FLOATS:
-                kwargs[name] = _number(name, value)
-            elif name in _PAIRS:
-                if not isinstance(value, list | tuple) or len(value) != 2:
-                    raise ValueError(f"{name} must be a pair [x, y], got {value!r}")
-                kwargs[name] = (_number(f"{name}[0]", value[0]), _number(f"{name}[1]", value[1]))
-            elif name == "resume_after_valid":
-                if isinstance(value, bool) or not isinstance(value, int):
-                    raise ValueError(f"{name} must be an integer, got {value!r}")
-                kwargs[name] = value
-            elif name == "required_services":
-                if not isinstance(value, list | tuple) or not all(
-                    isinstance(s, str) for s in value
-                ):
-                    raise ValueError(f"{name} must be a list of names, got {value!r}")
-                kwargs[name] = tuple(value)
-            elif name == "planner_service":
-                if not isinstance(value, str):
-                    raise ValueError(f"{name} must be a name, got {value!r}")
-                kwargs[name] = value
-        return SupervisorConfig(**kwargs)
-    except ValueError as err:
-        raise ValueError(f"{source}: {err}") from err
-
-
-def load_config(path: str | os.PathLike[str]) -> SupervisorConfig:
-    """Load a ``SupervisorConfig`` from a TOML file of top-level keys.
-
-    Raises:
-        ValueError: the file path and what was wrong (unknown key, bad type, out of range).
-        OSError: the file cannot be read.
-    """
-    with open(path, "rb") as f:
-        try:
-            data = tomllib.load(f)
-        except tomllib.TOMLDecodeError as err:
-            raise ValueError(f"{os.fspath(path)}: not valid TOML: {err}") from err
-    return config_from_mapping(data, source=os.fspath(path))

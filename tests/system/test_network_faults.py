@@ -80,10 +80,11 @@ import pytest
 
 # The monitor runs this file as a module: only light imports here (no torch), so that it
 # is listening within a second; the heavy ones (the conftest's) are in the fixtures.
-from services.supervisor.config import SupervisorConfig, load_config
+from services.supervisor.config import SupervisorConfig
 from shared.auth import AuthError, load_key, new_key_file
 from shared.bus import Bus, BusError, Sample, ZenohBus
 from shared.command_gate import CommandVerifier
+from shared.config import load_config_file
 from shared.keys import Keys
 from shared.messages import CodecError, GroundTruth, Proposal, SupervisorState, Twist, decode
 from shared.secure_bus import SecureBus
@@ -372,7 +373,9 @@ def two_host_stack(tmp_path: Path, wiring: Wiring) -> Iterator[TwoHostStack]:
                 keys=keys,
                 router_argv=router_argv,
                 relay=None,
-                supervisor_config=load_config(DEPLOY_SERVICES / "supervisor.toml"),
+                supervisor_config=load_config_file(
+                    SupervisorConfig, DEPLOY_SERVICES / "supervisor.toml"
+                ),
                 step_s=scenario.planner.step_s,
             )
             stack.start_router()

@@ -9,7 +9,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from services.sensor_sim.world import World, point_in_polygon, polygon_boundary_distance_m
+from services.sensor_sim.geometry import point_in_polygon, polygon_boundary_distance_m
+from services.sensor_sim.world import World
 from shared.scenario import (
     SCENARIO_DIR,
     BoxObstacle,

@@ -229,7 +229,7 @@ def test_a_bad_file_is_refused_with_every_problem_listed(tmp_path: Path) -> None
     expected = [
         ("schema_version = 2", "must be 1"),
         ("name: missing", ""),
-        ('clock = "fast"', "lockstep, realtime"),
+        ('clock = "fast"', 'must be one of "lockstep", "realtime"'),
         ("surprise = 1", "unknown key"),
         ('robot.name = "a/b"', "single chunk"),
         ('hosts.robot.listen[0] = "nonsense"', "endpoint"),
@@ -306,7 +306,7 @@ def test_a_bad_config_file_is_named_with_its_own_problem(tmp_path: Path) -> None
         (
             "schema_version = 1\nname = 'x'\n[hosts.a]\nlisten = ['tcp/10.0.0.1:7447']\n"
             "[hosts.b]\nconnect = ['tcp/10.0.0.1:7447']\n[services.planner]\n",
-            "services.planner.host: missing: one of the hosts a, b",
+            "services.planner.host: missing; expected one of the hosts a, b",
         ),
         ("schema_version = 1\nname = 'x'\n[services.planner]\nparameters = 2\n", "a table"),
         (

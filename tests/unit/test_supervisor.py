@@ -13,7 +13,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from services.supervisor.config import SupervisorConfig, config_from_mapping, load_config
+from services.supervisor.config import SupervisorConfig
 from services.supervisor.supervisor import (
     ACCEPTED,
     REASON_RUNNING,
@@ -26,6 +26,7 @@ from services.supervisor.supervisor import (
     liveliness_lost,
 )
 from shared.clock import NS_PER_S, FakeClock
+from shared.config import ConfigError, config_from_mapping, load_config_file
 
 MS = 1_000_000
 TICK_NS = 50 * MS  # 20 Hz
@@ -921,6 +922,11 @@ def test_config_range_is_in_the_message() -> None:
         SupervisorConfig(command_rate_hz=0.0)
 
 
+def load_config(path: Path) -> SupervisorConfig:
+    """The loader the service runs (services/supervisor/node.py's prepare)."""
+    return load_config_file(SupervisorConfig, path)
+
+
 def test_load_config_from_toml(tmp_path: Path) -> None:
     path = tmp_path / "supervisor.toml"
     path.write_text(
@@ -944,7 +950,7 @@ def test_load_config_from_toml(tmp_path: Path) -> None:
 def test_load_config_refuses_unknown_keys(tmp_path: Path) -> None:
     path = tmp_path / "supervisor.toml"
     path.write_text("command_rate_hz = 10\nproposal_timeout = 0.5\n")
-    with pytest.raises(ValueError, match="unknown keys") as info:
+    with pytest.raises(ConfigError, match="unknown key") as info:
         load_config(path)
     assert str(path) in str(info.value)
     assert "proposal_timeout" in str(info.value)
@@ -961,14 +967,18 @@ def test_load_config_refuses_unknown_keys(tmp_path: Path) -> None:
         ("resume_after_valid = 2.5\n", "resume_after_valid"),
         ("required_services = [1]\n", "required_services"),
         ("planner_service = 3\n", "planner_service"),
+        ("proposal_timeout_s = true\n", "proposal_timeout_s"),
+        ("command_rate_hz = false\n", "command_rate_hz"),
+        ('required_services = "pvo_planner"\n', "required_services"),
     ],
 )
 def test_load_config_names_the_file_and_field(tmp_path: Path, text: str, field: str) -> None:
     path = tmp_path / "bad.toml"
     path.write_text(text)
-    with pytest.raises(ValueError, match=field) as info:
+    with pytest.raises(ConfigError, match=field) as info:
         load_config(path)
     assert str(info.value).startswith(str(path))
+    assert "got" in str(info.value)
 
 
 def test_load_config_refuses_broken_toml(tmp_path: Path) -> None:
@@ -980,8 +990,23 @@ def test_load_config_refuses_broken_toml(tmp_path: Path) -> None:
 
 
 def test_config_from_mapping_names_its_source() -> None:
-    with pytest.raises(ValueError, match=r"^--set: unknown keys"):
-        config_from_mapping({"rate": 1}, source="--set")
+    with pytest.raises(ConfigError, match=r"^--set: unknown key"):
+        config_from_mapping(SupervisorConfig, {"rate": 1}, source="--set")
+
+
+def test_the_service_loads_its_config_through_the_tested_loader(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # `python -m services.supervisor --config F` refuses a boolean timeout at start-up
+    # (exit 2 through the config-error path), as load_config above does.
+    from services.supervisor import node
+
+    path = tmp_path / "supervisor.toml"
+    path.write_text("proposal_timeout_s = true\n")
+    key = tmp_path / "key"
+    key.write_text("00" * 32)
+    code = node.main(["--config", str(path), "--command-key-file", str(key), "--insecure"])
+    assert code == 2
 
 
 # --- planner steps and measured velocity (lockstep and realtime timing) ---------------
