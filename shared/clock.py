@@ -204,18 +204,36 @@ class Pacer:
         if stop is not None and stop.is_set():
             return False
         deadline_ns = self._next_deadline_ns
-        now_ns = self._clock.now_ns()
-        if now_ns <= deadline_ns:
+        if self._clock.now_ns() <= deadline_ns:
             if not self._clock.sleep_until(deadline_ns, stop=stop):
                 return False
             self._last_overrun = None
             self._next_deadline_ns = deadline_ns + self._period_ns
             return True
-        late_ns = now_ns - deadline_ns
-        missed = late_ns // self._period_ns
+        self._advance_late()
+        return True
+
+    def poll(self) -> bool:
+        """For an event loop that waits on its own queue until :attr:`next_deadline_ns`:
+        whether a deadline has come (then the next is set, as :meth:`wait_next` sets it:
+        overruns counted, wholly missed ticks skipped, the phase kept). Never sleeps."""
+        deadline_ns = self._next_deadline_ns
+        now_ns = self._clock.now_ns()
+        if now_ns < deadline_ns:
+            return False
+        if now_ns == deadline_ns:
+            self._last_overrun = None
+            self._next_deadline_ns = deadline_ns + self._period_ns
+            return True
+        self._advance_late()
+        return True
+
+    def _advance_late(self) -> None:
+        deadline_ns = self._next_deadline_ns
+        late_ns = self._clock.now_ns() - deadline_ns
+        missed = max(0, late_ns) // self._period_ns
         self._last_overrun = Overrun(deadline_ns=deadline_ns, late_ns=late_ns, missed_ticks=missed)
         self._overruns += 1
         self._missed_ticks += missed
         # The next deadline is the first one strictly after now, on the original phase.
         self._next_deadline_ns = deadline_ns + (missed + 1) * self._period_ns
-        return True

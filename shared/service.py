@@ -25,6 +25,7 @@ from typing import TypeVar
 
 from shared.bus import Bus, BusError, Declaration, Publisher, ZenohBus
 from shared.clock import Clock, SystemClock
+from shared.exit_codes import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
 from shared.keys import Keys
 from shared.logs import init_logging
 from shared.messages import CodecError, ServiceStats, encode
@@ -52,9 +53,6 @@ logger = logging.getLogger(__name__)
 
 _P = TypeVar("_P")
 
-EXIT_OK = 0
-EXIT_BAD_CONFIG = 2
-EXIT_NO_BUS = 1
 STATS_PERIOD_S = 1.0
 REJECT_LOG_INTERVAL_S = 5.0
 # A service must be gone within 2 s of a signal. Zenoh's undeclare can block when a
@@ -133,6 +131,14 @@ class Counters:
         if log:
             more = f" ({suppressed} more like it suppressed)" if suppressed else ""
             logger.warning("refused a message on %s: %s%s", key, error, more)
+
+    def set_faults(self, total: int, last: str) -> None:
+        """For a service whose core keeps the count (the supervisor's, which may learn
+        after a stop that it was a shutdown, not a fault): the count it reports."""
+        with self._lock:
+            self.faults = total
+            if last:
+                self.last_fault = last
 
     def fault(self, cause: str, detail: str = "") -> None:
         """Count a fault and log it, rate-limited per cause."""
@@ -257,6 +263,7 @@ class _StatsReporter:
         self._ctx = ctx
         self._publisher = publisher
         self._seq = 0
+        self._finished = False
         self._thread = threading.Thread(target=self._run, name="stats", daemon=True)
 
     def _uptime_s(self) -> float:
@@ -278,9 +285,18 @@ class _StatsReporter:
         self._thread.start()
         return self
 
-    def __exit__(self, *_exc: object) -> None:
-        self._thread.join(timeout=2 * STATS_PERIOD_S)
+    def finish(self) -> None:
+        """The last report (``final``), once: the service is stopping."""
+        if self._finished:
+            return
+        self._finished = True
+        self._ctx.stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2 * STATS_PERIOD_S)
         self.publish(final=True)
+
+    def __exit__(self, *_exc: object) -> None:
+        self.finish()
 
 
 def exit_process(code: int) -> None:
@@ -345,7 +361,7 @@ def run_service(
         prepared = prepare(args)
     except ValueError as error:
         logger.error("refused configuration: %s", error)
-        return EXIT_BAD_CONFIG
+        return EXIT_BAD_INPUT
     if credentials is None:
         logger.warning("running --insecure: no authentication, no signatures")
     started = time.monotonic()
@@ -380,7 +396,7 @@ def run_service(
     except BusError as error:
         # A client cannot open without its router: say so in one line, not a traceback.
         logger.error("cannot join the bus (is the router up, are the credentials its?): %s", error)
-        return EXIT_NO_BUS
+        return EXIT_FAILED
     threading.Thread(target=teardown_guard, name="teardown-guard", daemon=True).start()
     with StopSignals(stop), opened as bus:
         ctx = ServiceContext(
@@ -396,12 +412,19 @@ def run_service(
         )
         with (
             bus.publisher(keys.stats(service)) as stats_publisher,
-            _StatsReporter(ctx, stats_publisher),
+            _StatsReporter(ctx, stats_publisher) as reporter,
         ):
+            clean = False
             try:
                 body(ctx, prepared)
+                clean = True
             finally:
                 stop.set()
+                if clean:
+                    # The final stats before the token goes: a clean shutdown, which the
+                    # supervisor brakes for without counting a fault. A crash drops the
+                    # token first (a fault) and reports afterwards.
+                    reporter.finish()
                 if ctx.liveliness is not None:
                     ctx.liveliness.close()
     torn_down.set()

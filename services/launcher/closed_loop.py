@@ -1,8 +1,13 @@
-"""The closed loop in one process: world -> grid (oracle or BOF) -> PVO control -> world.
+"""The closed loop in one process: world -> grid (oracle or BOF) -> PVO -> supervisor -> world.
 
 This is what ``pvonav run`` executes, and what the distributed stack must
 reproduce step for step in lockstep mode. It composes the services' pure
 cores and nothing else: no bus, no clock but the planner's compute timer.
+The supervisor is the one the service runs in lockstep
+(:class:`services.supervisor.lockstep.LockstepSupervisor`, with the shipped
+``deploy/services/supervisor.toml`` and the scenario's step), fed the same
+messages in the same order (odometry, scan, grid, proposal), so its brakes,
+ramps and recovery are the same in both.
 """
 
 from __future__ import annotations
@@ -12,7 +17,6 @@ import math
 import statistics
 import time
 from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
 import torch
@@ -20,11 +24,16 @@ import torch
 from services.bof_estimator.filter import BayesianOccupancyFilter, BofParams
 from services.pvo_planner.planner import Planner, applied_diagnostics
 from services.sensor_sim.oracle import oracle_grid
+from services.sensor_sim.robot_io import apply_twist, odometry_message
 from services.sensor_sim.world import World
+from services.supervisor.config import SupervisorConfig
+from services.supervisor.lockstep import LockstepSupervisor
+from shared.config import load_config_file
 from shared.geometry import GridGeometry
 from shared.grid import DynamicGrid
 from shared.messages import GridMsg
-from shared.scenario import Scenario
+from shared.resources import deploy_dir
+from shared.scenario import InputMode, Scenario
 from shared.static_map import StaticMap
 
 __all__ = [
@@ -37,8 +46,6 @@ __all__ = [
     "record_obstacle_tracks",
     "run_closed_loop",
 ]
-
-InputMode = Literal["perfect", "gaussian", "sensor"]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -216,6 +223,31 @@ class GridSource:
         )
 
 
+def lockstep_supervisor(scenario: Scenario) -> LockstepSupervisor:
+    """The supervisor ``pvonav up`` runs in lockstep: the shipped config, the scenario's
+    step, no liveliness to wait for (one process)."""
+    config = load_config_file(
+        SupervisorConfig,
+        deploy_dir("services", "supervisor.toml"),
+        overrides={"step_s": scenario.planner.step_s, "required_services": []},
+    )
+    return LockstepSupervisor(config, step_s=scenario.planner.step_s)
+
+
+@dataclass(frozen=True, slots=True)
+class _Proposed:
+    """What the planner service would put in its :class:`Proposal` (the supervisor's
+    :class:`~services.supervisor.supervisor.ProposalLike`); the stamps are the step's."""
+
+    seq: int
+    stamp_ns: int
+    scan_stamp_ns: int
+    velocity_mps: tuple[float, float]
+    braking: bool
+    frame_id: str
+    angular_radps: float
+
+
 def run_closed_loop(
     scenario: Scenario,
     *,
@@ -234,7 +266,8 @@ def run_closed_loop(
     """
     world = World(scenario, seed=seed)
     source = GridSource(scenario, input_mode=input_mode, device=device)
-    planner = Planner(scenario, static_map=static_map)
+    planner = Planner(scenario, static_map=static_map, device=device)
+    supervisor = lockstep_supervisor(scenario)
     step_s = scenario.planner.step_s
     result = RunResult(scenario=scenario, input_mode=input_mode, seed=seed)
     limit = scenario.max_steps if max_steps is None else max_steps
@@ -247,6 +280,15 @@ def run_closed_loop(
                 result.time_to_goal_s = round(world.time_s, 6)
                 result.end_reason = "goal"
                 break
+            # The supervisor hears what the simulator publishes, in its order.
+            odometry = odometry_message(world, seq=step, stamp_ns=0)
+            supervisor.on_odometry(
+                velocity_mps=odometry.planar_velocity_world_mps(),
+                body_mps=(odometry.linear_mps[0], odometry.linear_mps[1]),
+                angular_radps=odometry.angular_radps[2],
+            )
+            supervisor.on_scan(step)
+            supervisor.on_grid(seq=step, scan_seq=step)
             # The planner reads the robot's velocity as odometry reports it, as the
             # distributed planner does, not the velocity it asked for.
             grid = source.grid(world)
@@ -274,16 +316,38 @@ def run_closed_loop(
                 for o in world.obstacle_states()
                 if o.moving
             )
-            if order.frame_id == "base_link":
-                world.apply_unicycle_command(order.linear_mps[0], order.angular_radps)
-            else:
-                world.apply_command(order.linear_mps)
-            # What the robot was told, in the odometry frame (a unicycle's along its heading).
-            command = (
-                _along(order.linear_mps[0], world.robot_yaw_rad)
-                if order.frame_id == "base_link"
-                else order.linear_mps
+            taken = supervisor.on_proposal(
+                _Proposed(
+                    seq=step,
+                    stamp_ns=0,
+                    scan_stamp_ns=0,
+                    velocity_mps=order.linear_mps,
+                    braking=decision.braked,
+                    frame_id=order.frame_id,
+                    angular_radps=order.angular_radps,
+                ),
+                scan_seq=step,
             )
+            answer = None if taken is None else taken.answer
+            if answer is None or answer.scan_seq != step:
+                # Nothing answers the step: the simulator's dead-man (a hung stack).
+                world.apply_command((0.0, 0.0))
+                command: tuple[float, float] = (0.0, 0.0)
+            else:
+                out = answer.command
+                apply_twist(
+                    world,
+                    frame_id=out.frame_id,
+                    linear_mps=out.velocity_mps,
+                    angular_radps=out.angular_radps,
+                )
+                # What the robot was told, in the odometry frame (a unicycle's along
+                # its heading).
+                command = (
+                    _along(out.velocity_mps[0], world.robot_yaw_rad)
+                    if out.frame_id == "base_link"
+                    else out.velocity_mps
+                )
             world.advance()
             result.steps.append(
                 StepRecord(

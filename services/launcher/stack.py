@@ -379,6 +379,8 @@ class Stack:
             argv += ["--robot-kind", o.scenario.robot.kind]
         if name == "pvo_planner" and o.map_path is not None:
             argv += ["--map", str(o.map_path)]
+        if name == "pvo_planner":
+            argv += ["--clock", o.clock]
         if name == "bof_estimator":
             argv += ["--grid-congestion", "block" if o.clock == "lockstep" else "drop"]
         if name == "sensor_sim":
@@ -575,6 +577,10 @@ class Stack:
                 self._tmp.cleanup()
 
 
+FINAL_STATS_S = 2.0
+"""How long the launcher waits for the stopped services' final stats to reach it."""
+
+
 @dataclass(slots=True)
 class StackRun:
     """What the launcher saw of one run."""
@@ -585,6 +591,7 @@ class StackRun:
     supervisor_state: SupervisorState | None = None  # the latest heard
     done: threading.Event = field(default_factory=threading.Event)
     rejected: int = 0
+    _stats_came: threading.Condition = field(default_factory=threading.Condition)
 
     def on_truth(self, sample: Sample) -> None:
         try:
@@ -619,7 +626,20 @@ class StackRun:
         except CodecError:
             self.rejected += 1
             return
-        self.stats[stats.service] = stats
+        with self._stats_came:
+            self.stats[stats.service] = stats
+            self._stats_came.notify_all()
+
+    def wait_final_stats(self, services: Sequence[str], *, timeout_s: float) -> bool:
+        """Wait (up to ``timeout_s``) for each service's last report (``final``)."""
+        deadline = time.monotonic() + timeout_s
+        with self._stats_came:
+            while not all((s := self.stats.get(name)) is not None and s.final for name in services):
+                remaining_s = deadline - time.monotonic()
+                if remaining_s <= 0:
+                    return False
+                self._stats_came.wait(remaining_s)
+        return True
 
     def result(self, scenario: Scenario, *, input_mode: InputMode) -> RunResult:
         """The run as the one-process loop would have recorded it."""
@@ -795,7 +815,10 @@ def run_stack(
             # brake of the run.
             last_state = run.supervisor_state
             exit_codes = stack.stop_all()
-            time.sleep(0.3)  # the final stats reports
+            # Each service that exited cleanly sent its final stats before it went.
+            run.wait_final_stats(
+                [name for name, code in exit_codes.items() if code == 0], timeout_s=FINAL_STATS_S
+            )
             result = run.result(options.scenario, input_mode=options.scenario.input)
             summary: dict[str, object]
             if simulator:

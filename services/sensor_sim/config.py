@@ -17,12 +17,14 @@ class SensorSimConfig:
     """How the simulator paces the world and guards the robot.
 
     Attributes:
-        clock: ``lockstep`` (step k+1 only after the command answering step k,
-            or the dead-man timeout: deterministic) or ``realtime`` (one step
+        clock: ``lockstep`` (step k+1 only after the command answering step k:
+            deterministic however long each step takes) or ``realtime`` (one step
             every ``step_s`` of wall time; the robot follows the latest command).
         deadman_timeout_s: like a motor driver, with no valid command for this
-            long the robot decelerates to a stop by itself (realtime); in
-            lockstep, how long a step waits for its command before the same.
+            long the robot decelerates to a stop by itself (realtime).
+        step_timeout_s: lockstep: how long (wall) a step waits for its command
+            before the dead-man acts for it: a hung stack, never a slow one (a
+            starved CPU must not change the run).
         start_timeout_s: how long to wait for the downstream services'
             liveliness (and, in lockstep, the first step's command).
         required_services: whose liveliness the simulator waits for before step 0.
@@ -32,6 +34,7 @@ class SensorSimConfig:
 
     clock: ClockMode = "lockstep"
     deadman_timeout_s: float = 0.5
+    step_timeout_s: float = 30.0
     start_timeout_s: float = 30.0
     required_services: tuple[str, ...] = ("pvo_planner", "supervisor")
     max_command_age_s: float = 0.5
@@ -40,7 +43,7 @@ class SensorSimConfig:
     def __post_init__(self) -> None:
         if self.clock not in CLOCK_MODES:
             raise ValueError(f"clock must be one of {', '.join(CLOCK_MODES)}, got {self.clock!r}")
-        for name in ("deadman_timeout_s", "start_timeout_s", "max_command_age_s"):
+        for name in ("deadman_timeout_s", "step_timeout_s", "start_timeout_s", "max_command_age_s"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and 0 < value <= 3600):
                 raise ValueError(f"{name} must be in (0, 3600] s, got {value!r}")

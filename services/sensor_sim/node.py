@@ -6,8 +6,9 @@ truth and, in the ``perfect`` and ``gaussian`` input modes, the oracle grid
 (``scan_seq = k``; no estimator runs then). Then it takes the command:
 
 * lockstep: waits for the command whose ``scan_seq`` is ``k`` (the supervisor
-  forwarding the proposal for this step, or braking at this step), or the
-  dead-man timeout, then advances;
+  forwarding the proposal for this step, or braking at this step), however
+  long it takes (up to ``step_timeout_s``: a hung stack, then the dead-man),
+  then advances;
 * realtime: advances every ``step_s`` of wall time with the latest valid
   command, or decelerates if none came within the dead-man timeout.
 
@@ -29,7 +30,8 @@ import numpy as np
 
 from services.sensor_sim.config import CLOCK_MODES, SensorSimConfig
 from services.sensor_sim.oracle import oracle_grid
-from services.sensor_sim.world import Scan, World
+from services.sensor_sim.robot_io import apply_twist, odometry_message, scan_message
+from services.sensor_sim.world import World
 from shared.auth import AuthError, load_key
 from shared.bus import Publisher, Sample
 from shared.clock import NS_PER_S, Pacer
@@ -40,16 +42,13 @@ from shared.messages import (
     Goal,
     GridMsg,
     GroundTruth,
-    LaserScan,
-    Odometry,
     decode,
     encode,
-    quaternion_from_yaw,
 )
-from shared.scenario import ROBOT_KINDS, Scenario, load_scenario, with_overrides
+from shared.scenario import INPUT_MODES, ROBOT_KINDS, Scenario, load_scenario, with_overrides
 from shared.service import ServiceContext, common_parser, run_service
 
-__all__ = ["CommandInbox", "GoalInbox", "apply_command", "main", "scan_message"]
+__all__ = ["CommandInbox", "GoalInbox", "apply_command", "main"]
 
 logger = logging.getLogger(__name__)
 
@@ -69,23 +68,13 @@ class ReceivedCommand:
 
 
 def apply_command(world: World, command: ReceivedCommand) -> None:
-    """Drive the simulated robot as a real base would take the command.
-
-    A differential-drive base takes ``linear.x`` and ``angular.z`` of a body-frame
-    (``base_link``) command and drops ``linear.y``; an odometry-frame command
-    is rotated into the body first. A holonomic base takes ``(x, y)``, rotated
-    into the odometry frame by its yaw (0) when it is a body-frame one.
-    """
-    x, y = command.linear_mps
-    yaw = world.robot_yaw_rad
-    c, s = math.cos(yaw), math.sin(yaw)
-    if command.frame_id == "base_link":
-        if world.scenario.robot.diff_drive is not None:
-            world.apply_unicycle_command(x, command.angular_radps)
-        else:
-            world.apply_command((c * x - s * y, s * x + c * y))
-    else:
-        world.apply_command((x, y))
+    """Drive the simulated robot with a checked command (:func:`apply_twist`)."""
+    apply_twist(
+        world,
+        frame_id=command.frame_id,
+        linear_mps=command.linear_mps,
+        angular_radps=command.angular_radps,
+    )
 
 
 class GoalInbox:
@@ -189,43 +178,6 @@ class CommandInbox:
         return latest
 
 
-def scan_message(scan: Scan, *, seq: int, stamp_ns: int, scan_time_s: float) -> LaserScan:
-    """A simulated scan as ``sensor_msgs/LaserScan``."""
-    beams = scan.ranges_m.shape[0]
-    return LaserScan(
-        seq=seq,
-        stamp_ns=stamp_ns,
-        frame_id="base_laser",
-        angle_min_rad=scan.angle_min_rad,
-        angle_max_rad=scan.angle_min_rad + scan.angle_increment_rad * (beams - 1),
-        angle_increment_rad=scan.angle_increment_rad if beams > 1 else 0.0,
-        time_increment_s=0.0,
-        scan_time_s=scan_time_s,
-        range_min_m=scan.range_min_m,
-        range_max_m=scan.range_max_m,
-        ranges_m=scan.ranges_m,
-        intensities=np.zeros(0, dtype=np.float32),
-    )
-
-
-def _odometry(world: World, *, seq: int, stamp_ns: int) -> Odometry:
-    x, y = (float(v) for v in world.robot_position_m)
-    vx, vy = (float(v) for v in world.robot_velocity_mps)
-    yaw = world.robot_yaw_rad
-    # The twist in the body frame, as ROS has it (a holonomic robot's yaw is 0).
-    c, s = math.cos(yaw), math.sin(yaw)
-    return Odometry(
-        seq=seq,
-        stamp_ns=stamp_ns,
-        frame_id="odom",
-        child_frame_id="base_link",
-        position_m=(x, y, 0.0),
-        orientation_xyzw=quaternion_from_yaw(yaw),
-        linear_mps=(c * vx + s * vy, -s * vx + c * vy, 0.0),
-        angular_radps=(0.0, 0.0, world.robot_angular_radps),
-    )
-
-
 def _ground_truth(world: World, *, seq: int, stamp_ns: int, done: bool) -> GroundTruth:
     moving = [o for o in world.obstacle_states() if o.moving]
     radii = [
@@ -275,7 +227,7 @@ def _publish_step(pubs: _Publishers, world: World, scenario: Scenario, *, done: 
     ctx = pubs.ctx
     step = world.step_index
     stamp_ns = ctx.clock.wall_ns()
-    ctx.publish(pubs.odometry, encode(_odometry(world, seq=step, stamp_ns=stamp_ns)))
+    ctx.publish(pubs.odometry, encode(odometry_message(world, seq=step, stamp_ns=stamp_ns)))
     scan = world.scan()
     message = scan_message(scan, seq=step, stamp_ns=stamp_ns, scan_time_s=scenario.planner.step_s)
     ctx.publish(pubs.scan, encode(message))
@@ -340,16 +292,16 @@ def simulate(
     required = list(config.required_services)
     if not oracle and "bof_estimator" not in required:
         required.append("bof_estimator")
+    # Lockstep waits for each step's answer, so what a step publishes may block on a
+    # congested link rather than be lost (a lost scan or ground truth would stall the step
+    # or drop it from the run's record); in realtime the world must never stall on a slow
+    # consumer (a hung planner), so it is dropped like any sensor sample.
+    lockstep = config.clock == "lockstep"
     with (
-        ctx.bus.publisher(ctx.keys.scan) as scan_pub,
-        ctx.bus.publisher(ctx.keys.odometry) as odom_pub,
-        ctx.bus.publisher(ctx.keys.ground_truth) as truth_pub,
-        # Lockstep waits for each step's command anyway, so a congested oracle grid may
-        # block rather than be lost; in realtime the world must never stall on a slow
-        # consumer (a hung planner), so it is dropped like any sensor sample.
-        ctx.bus.publisher(
-            ctx.keys.grid, block_when_congested=config.clock == "lockstep"
-        ) as grid_pub,
+        ctx.bus.publisher(ctx.keys.scan, block_when_congested=lockstep) as scan_pub,
+        ctx.bus.publisher(ctx.keys.odometry, block_when_congested=lockstep) as odom_pub,
+        ctx.bus.publisher(ctx.keys.ground_truth, block_when_congested=lockstep) as truth_pub,
+        ctx.bus.publisher(ctx.keys.grid, block_when_congested=lockstep) as grid_pub,
         ctx.bus.subscribe(ctx.keys.cmd_vel, inbox.offer),
         ctx.bus.subscribe(ctx.keys.goal, goals.offer),
     ):
@@ -388,7 +340,7 @@ def simulate(
                 break
             if config.clock == "lockstep":
                 timeout_s = (
-                    config.start_timeout_s if world.step_index == 0 else config.deadman_timeout_s
+                    config.start_timeout_s if world.step_index == 0 else config.step_timeout_s
                 )
                 command = inbox.wait_for_step(world.step_index, timeout_s=timeout_s)
             else:
@@ -414,7 +366,7 @@ def simulate(
 def main(argv: Sequence[str] | None = None) -> int:
     parser = common_parser(SERVICE, description=__doc__.split("\n\n")[0] if __doc__ else "")
     parser.add_argument("--scenario", default="crossroad", help="scenario name or TOML path")
-    parser.add_argument("--input", choices=("perfect", "gaussian", "sensor"), help="input mode")
+    parser.add_argument("--input", choices=INPUT_MODES, help="input mode")
     parser.add_argument("--sensor-range-m", type=float, help="override the laser's range")
     parser.add_argument("--seed", type=int, help="override the scenario's seed")
     parser.add_argument("--clock", choices=CLOCK_MODES, help="override the clock mode")

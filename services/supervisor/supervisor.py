@@ -1,5 +1,9 @@
 """The supervisor's pure core: a fail-closed state machine over proposals and input freshness.
 
+One module: the states, the faults that move between them, the recovery rule and the
+braking ramp are one transition table; split, a transition would be read across files.
+The node (bus, clock), the lockstep adapter and the config live apart.
+
 No bus, no clock, no logging: every call carries the time (``now_ns``, the
 monotonic clock, for intervals and watchdogs; ``wall_ns``, the wall clock,
 only to compare against message stamps made in other processes). The node
@@ -27,7 +31,9 @@ older than ``proposal_timeout_s`` (monotonic, since arrival), grid or scan
 older than its timeout, a proposal the planner marked ``braking`` (no safe
 velocity), and every rejected proposal. A fault in ``waiting`` goes straight
 to ``stopped`` (the output is already zero) and then needs the recovery
-below, like any other.
+below, like any other. A required service that said it stops (``on_leaving``:
+its final stats) and then goes is a clean shutdown: the supervisor brakes
+for ``shutdown:<service>`` as for a lost one, but counts no fault and no brake.
 
 Recovery: back to ``running`` only when no fault condition holds and the
 last ``resume_after_valid`` proposals were accepted, fresh, not braking,
@@ -128,7 +134,9 @@ __all__ = [
     "Supervisor",
     "SupervisorCounters",
     "Verdict",
+    "is_shutdown",
     "liveliness_lost",
+    "shut_down",
 ]
 
 NS_PER_S = 1_000_000_000
@@ -153,6 +161,7 @@ class Cause(StrEnum):
 
     ESTOP = "estop"
     LIVELINESS_LOST = "liveliness_lost"  # reported as "liveliness_lost:<service>"
+    SHUTDOWN = "shutdown"  # reported as "shutdown:<service>": it said it stops; not a fault
     PROPOSAL_TIMEOUT = "proposal_timeout"
     GRID_STALE = "grid_stale"
     SCAN_STALE = "scan_stale"
@@ -171,6 +180,17 @@ class Cause(StrEnum):
 def liveliness_lost(service: str) -> str:
     """The fault cause for a required service whose liveliness was lost."""
     return f"{Cause.LIVELINESS_LOST}:{service}"
+
+
+def shut_down(service: str) -> str:
+    """The cause for a required service gone after saying it stops (its final stats):
+    the supervisor brakes as for a lost one, but a shutdown is not a fault."""
+    return f"{Cause.SHUTDOWN}:{service}"
+
+
+def is_shutdown(cause: str) -> bool:
+    """Whether ``cause`` is a clean shutdown (:func:`shut_down`), not a fault."""
+    return cause.startswith(f"{Cause.SHUTDOWN}:")
 
 
 class ProposalLike(Protocol):
@@ -243,14 +263,19 @@ class SupervisorCounters:
     Attributes:
         proposals_accepted: proposals that passed every check (no-safe-velocity ones included).
         proposals_rejected: rejections by cause.
-        faults: fault events by cause (a condition counts once per onset).
+        faults: fault events by cause (a condition counts once per onset; a
+            clean shutdown is none).
         commands_issued: ``tick`` calls.
+        brakes: times the supervisor left ``running`` for a fault or the e-stop.
+        last_fault: the most recent fault's cause ("" for none).
     """
 
     proposals_accepted: int
     proposals_rejected: Mapping[str, int]
     faults: Mapping[str, int]
     commands_issued: int
+    brakes: int = 0
+    last_fault: str = ""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -310,6 +335,9 @@ class Supervisor:
         self._ramping = False  # running, but still clamping towards the proposal
         self._cause: str | None = None  # the most recent fault
         self._valid_streak = 0
+        # When the recovery count last restarted: a proposal that arrived before it (still
+        # queued behind an e-stop's release, say) does not count towards recovery.
+        self._streak_since_ns = now_ns
         self._active: tuple[str, ...] = ()  # fault conditions holding at the last check
         self._emitted: tuple[str, str] | None = None  # (state, reason) of the last tick
 
@@ -320,6 +348,9 @@ class Supervisor:
         self._last_grid_seq: int | None = None
         self._last_scan_seq: int | None = None
         self._liveliness: dict[str, bool] = {}  # services seen alive at least once
+        self._leaving: set[str] = set()  # said they stop (final stats), not back since
+        # A loss counted as a fault, until the service is back: whether it counted a brake.
+        self._lost: dict[str, bool] = {}
         self._estop_engaged = False
         self._measured_mps: tuple[float, float] | None = None  # odometry, for the start ramp
         self._measured_body: tuple[float, float, float] | None = None  # (x, y) body, omega
@@ -334,6 +365,8 @@ class Supervisor:
         self._rejected: Counter[str] = Counter()
         self._faults: Counter[str] = Counter()
         self._commands = 0
+        self._brakes = 0
+        self._last_fault = ""
 
     # --- inputs ------------------------------------------------------------
 
@@ -362,7 +395,7 @@ class Supervisor:
             return Verdict(accepted=True, reason=Cause.NO_SAFE_VELOCITY, seq=proposal.seq)
         # Only proposals that arrive with every input seen and every fault cleared count
         # towards recovery: N proposals while everything is fine, not N before it was.
-        held = self._active or self._missing()
+        held = self._active or self._missing() or now_ns < self._streak_since_ns
         self._valid_streak = 0 if held else self._valid_streak + 1
         return Verdict(accepted=True, reason=ACCEPTED, seq=proposal.seq)
 
@@ -392,8 +425,34 @@ class Supervisor:
         if service == planner and alive and self._liveliness.get(service) is False:
             # A new planner instance: its seq starts again.
             self._last_seq = None
+        if alive:
+            self._leaving.discard(service)
+            self._lost.pop(service, None)
         if alive or service in self._liveliness:
             self._liveliness[service] = alive
+        self._refresh(now_ns)
+
+    def on_leaving(self, service: str, *, now_ns: int) -> None:
+        """``service`` said it is stopping (its final stats): when its liveliness goes,
+        the supervisor brakes for ``shutdown:<service>``, which is not a fault.
+
+        The token's loss may arrive first (Zenoh sends declarations at a higher
+        priority than data): then the fault it counted is taken back, and the stop,
+        already made, is relabelled."""
+        self._leaving.add(service)
+        counted_brake = self._lost.pop(service, None)
+        if counted_brake is not None:
+            lost = liveliness_lost(service)
+            self._faults[lost] -= 1
+            if not self._faults[lost]:
+                del self._faults[lost]
+            self._brakes -= int(counted_brake)
+            if self._last_fault == lost:
+                self._last_fault = ""
+            if self._cause == lost:
+                self._cause = shut_down(service)
+            # Relabelled, not a new onset: the next refresh must not count it again.
+            self._active = tuple(shut_down(service) if c == lost else c for c in self._active)
         self._refresh(now_ns)
 
     def on_odometry(
@@ -436,6 +495,7 @@ class Supervisor:
         if not engaged:
             self._state = State.BRAKING if self._moving() else State.STOPPED
             self._valid_streak = 0
+            self._streak_since_ns = max(self._streak_since_ns, now_ns)
         self._refresh(now_ns)
 
     # --- output ------------------------------------------------------------
@@ -582,6 +642,8 @@ class Supervisor:
             proposals_rejected=dict(self._rejected),
             faults=dict(self._faults),
             commands_issued=self._commands,
+            brakes=self._brakes,
+            last_fault=self._last_fault,
         )
 
     # --- internals ---------------------------------------------------------
@@ -644,7 +706,7 @@ class Supervisor:
         if self._estop_engaged:
             held.append(Cause.ESTOP)
         held.extend(
-            liveliness_lost(s)
+            shut_down(s) if s in self._leaving else liveliness_lost(s)
             for s in self._config.required_services
             if self._liveliness.get(s) is False
         )
@@ -663,10 +725,19 @@ class Supervisor:
         for cause in active:
             if cause not in self._active:
                 self._fault(cause)
+                self._streak_since_ns = max(self._streak_since_ns, now_ns)
         self._active = active
 
     def _fault(self, cause: str) -> None:
-        self._faults[cause] += 1
+        """A stop: a fault, the e-stop, or (not counted as a fault) a clean shutdown."""
+        if not is_shutdown(cause):
+            self._faults[cause] += 1
+            self._last_fault = cause
+            braked = self._state is State.RUNNING
+            self._brakes += int(braked)
+            prefix = f"{Cause.LIVELINESS_LOST}:"
+            if cause.startswith(prefix):
+                self._lost[cause.removeprefix(prefix)] = braked
         self._cause = cause
         self._valid_streak = 0
         self._ramping = False

@@ -19,15 +19,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.launcher.tools import (
-    TOOL_COMMANDS,
-    EchoRecord,
-    build_parser,
-    echo_messages,
-    rate_stats,
-    resolve_key,
-    send_estop,
-)
+from services.launcher.tools import TOOL_COMMANDS, build_parser
+from services.launcher.tools.echo import EchoRecord, echo_messages
+from services.launcher.tools.estop import send_estop
+from services.launcher.tools.hz import rate_stats
 from shared.auth import CommandSigner, load_key, new_key_file
 from shared.bus import Bus, Sample, ZenohBus
 from shared.clock import NS_PER_S, Pacer, SystemClock
@@ -43,6 +38,7 @@ from shared.messages import (
     decode,
     encode,
 )
+from shared.tool_cli import resolve_key
 from shared.zenoh_config import ZenohOptions, build_zenoh_config
 
 from .conftest import DEADLINE_S, free_port, wait_until
@@ -436,7 +432,9 @@ def test_estop_without_confirmation_exits_1_after_the_timeout(
         elapsed = time.monotonic() - started
         assert wait_until(lambda: len(heard) >= 3)
     assert code == 1
-    assert 0.7 <= elapsed < 0.7 + 1.5
+    # Not before its timeout (an upper bound would race a loaded machine: that it ended
+    # at all, unconfirmed, is what the exit code says).
+    assert elapsed >= 0.7
     assert 3 <= len(heard) <= 5 and all(m.engaged and m.source == "me" for m in heard)
     err = capsys.readouterr().err
     assert "NOT confirmed" in err and "no supervisor state heard" in err

@@ -22,6 +22,7 @@ import signal
 import subprocess
 import sys
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -112,6 +113,10 @@ def test_lockstep_over_processes_equals_pvonav_run(
             f"{theirs.robot_position_m} in one process; supervisor stops: {stops}"
         )
     assert result.time_to_goal_s == reference.time_to_goal_s
+    if input_mode == "sensor":
+        # The world waits for each step: the estimator never has two scans to choose from.
+        estimator_log = (tmp_path / "run" / "bof_estimator.log").read_text()
+        assert "could not keep up" not in estimator_log
 
 
 @pytest.mark.parametrize(
@@ -146,6 +151,66 @@ def test_lockstep_over_processes_equals_pvonav_run_on_suite_scenes(
         dy = abs(ours.robot_position_m[1] - theirs.robot_position_m[1])
         assert max(dx, dy) <= POSITION_TOLERANCE_M, f"step {ours.step}"
     assert result.time_to_goal_s == reference.time_to_goal_s
+
+
+HOG_PROCESSES = 2
+"""Busy processes beside the stack: as many as the cores CI has, each bounded in time."""
+
+
+@contextmanager
+def cpu_hogs(count: int, *, limit_s: float) -> Iterator[None]:
+    """``count`` processes spinning on a core each, for at most ``limit_s``."""
+    spin = f"import time\nend = time.monotonic() + {limit_s}\nwhile time.monotonic() < end: pass"
+    hogs = [subprocess.Popen([sys.executable, "-c", spin]) for _ in range(count)]
+    try:
+        yield
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait()
+
+
+def test_lockstep_equals_pvonav_run_with_emergency_brakes_beside_a_cpu_hog(
+    tmp_path: Path, one_torch_thread: None
+) -> None:
+    # A crowd where the planner finds no safe velocity (the paper's emergency brake):
+    # the supervisor brakes and waits for fresh proposals over processes as in one
+    # process (one supervisor core, on simulated time), however starved the services
+    # are by the busy processes beside them.
+    path = tmp_path / "scene.toml"
+    scenario = write_scenario(scenario_to_dict(load_scenario("suite/crowd_16")), path)
+    reference = run_closed_loop(scenario, input_mode=scenario.input, seed=scenario.seed)
+    assert reference.reached_goal
+    brakes = sum(s.braked for s in reference.steps)
+    assert brakes >= 1, "the scene no longer makes the planner brake: pick another"
+    with cpu_hogs(HOG_PROCESSES, limit_s=RUN_TIMEOUT_S):
+        result, summary = run_over_processes(
+            scenario, path, clock="lockstep", run_dir=tmp_path / "run"
+        )
+    assert_reached_goal_safely(result, summary)
+    stops = supervisor_stops(tmp_path / "run" / "supervisor.log")
+    causes = [s["cause"] for s in stops]
+    assert len(result.steps) == len(reference.steps), (
+        f"{len(result.steps)} steps over processes, {len(reference.steps)} in one process; "
+        f"supervisor stops: {causes}"
+    )
+    for ours, theirs in zip(result.steps, reference.steps, strict=True):
+        assert ours.step == theirs.step
+        assert ours.braked == theirs.braked, f"step {ours.step}"
+        dx = abs(ours.robot_position_m[0] - theirs.robot_position_m[0])
+        dy = abs(ours.robot_position_m[1] - theirs.robot_position_m[1])
+        assert max(dx, dy) <= POSITION_TOLERANCE_M, f"step {ours.step}; stops: {causes}"
+    assert result.time_to_goal_s == reference.time_to_goal_s
+    # Every stop was the planner's (no watchdog fired on a slow step), and the services
+    # stopping at the end were shutdowns, not faults: one brake per emergency.
+    faults = [c for c in causes if not c.startswith(("shutdown:", "liveliness_lost:"))]
+    assert faults and set(faults) == {"no_safe_velocity"}, causes
+    # num_brakes counts the times running turned into a stop: at most one per run of
+    # braked steps in one process.
+    braked = [s.braked for s in reference.steps]
+    episodes = sum(b and (i == 0 or not braked[i - 1]) for i, b in enumerate(braked))
+    brakes = summary["supervisor_brakes"]
+    assert isinstance(brakes, int) and 1 <= brakes <= episodes, summary
 
 
 def test_realtime_over_processes_reaches_the_goal(tmp_path: Path) -> None:

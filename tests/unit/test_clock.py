@@ -157,3 +157,22 @@ def test_pacer_with_an_explicit_start_and_bad_periods() -> None:
     for bad in (0.0, -1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="period_s"):
             Pacer(bad, clock=clock)
+
+
+def test_pacer_poll_never_sleeps_and_keeps_the_phase() -> None:
+    # For an event loop waiting on its own queue: poll says whether a deadline came.
+    clock = FakeClock()
+    pacer = Pacer(0.05, clock=clock)
+    start = pacer.next_deadline_ns
+    assert not pacer.poll()
+    clock.advance(50_000_000)
+    assert pacer.poll() and pacer.last_overrun is None
+    assert pacer.next_deadline_ns == start + pacer.period_ns
+    assert not pacer.poll()  # the same deadline is not taken twice
+    clock.advance(175_000_000)  # 0.125 s past the next deadline: 2 whole ticks gone
+    assert pacer.poll()
+    overrun = pacer.last_overrun
+    assert overrun is not None and overrun.missed_ticks == 2
+    assert pacer.next_deadline_ns == start + 4 * pacer.period_ns
+    assert pacer.overruns == 1
+    assert clock.now_ns() == start + 3 * pacer.period_ns + 25_000_000  # never slept
