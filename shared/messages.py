@@ -29,6 +29,11 @@ float32); a grid with 4 % of its cells occupied and the rest seen free, about
 0.11 MB (the histograms sent sparse, as the cells that carry one, when that
 saves at least two thirds of their bytes). What the planner reads comes back
 within :func:`grid_mass_error_bound`.
+
+One module: this is the wire contract. Every message type, its limits and the
+grid's quantisation (which decides the grid's bytes on the wire) are versioned
+together, and :data:`MESSAGE_TYPES` and :func:`decode` serve them all; a reader
+checking what goes over the bus reads one file.
 """
 
 from __future__ import annotations
@@ -539,9 +544,10 @@ likely occupied than this is not sent (it decodes as uniform)."""
 OCCUPANCY_ERROR_BOUND = 0.5 * UNIT_CODE_STEP
 """:func:`quantise_occupancy` moves a value by at most this (``2**-16``)."""
 
-# A grid may stand for no more velocity codes than the largest v2 grid could carry
-# (one byte each within the size limit), whatever few bytes a payload has.
-_MAX_GRID_CODES = 16 * _MIB
+# A grid may stand for no more velocity codes than its size limit holds at one byte each
+# (a 512 x 512 x 81 grid: 21.2 M), whatever few bytes a payload has.
+_GRID_LIMIT_BYTES = 32 * _MIB
+_MAX_GRID_CODES = _GRID_LIMIT_BYTES
 # The histograms travel sparse when that takes at most this share of the dense
 # bytes. Sparse saves copying and hashing bytes (both ends SHA-256 a sealed grid)
 # but costs a scatter on decode that a dense payload, viewed in place, does not.
@@ -681,8 +687,8 @@ class GridMsg(MessageBase):
     type_tag: ClassVar[str] = "GridMsg"
     schema_version: ClassVar[int] = 3
     # All 16,384 histograms of 128 x 128 x 81 weigh ~1.4 MB; the limit leaves room
-    # for 256 x 256 grids.
-    max_payload_bytes: ClassVar[int] = 16 * _MIB
+    # for a dense 512 x 512 grid (21.5 MB).
+    max_payload_bytes: ClassVar[int] = _GRID_LIMIT_BYTES
     wire_fields: ClassVar[Mapping[str, Field]] = _spec(
         **_GRID_COMMON,
         occupancy=UnitArrayField(ndim=2),

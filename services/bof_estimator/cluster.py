@@ -21,12 +21,17 @@ Component labelling is sequential (union-find) and has no torch kernel, so it
 runs on the CPU with ``scipy.sparse.csgraph.connected_components``: only the
 ``[X, Y]`` mask and the object cells' mean velocities leave the device, and a
 grid of 256 x 256 cells labels in well under a millisecond.
+
+What it reads of the filter's state and parameters is named here as two
+protocols (:class:`Belief`, :class:`ClusterParams`), which ``filter.BofState``
+and ``filter.BofParams`` satisfy: the filter calls this module, never the
+other way round.
 """
 
 from __future__ import annotations
 
 from functools import lru_cache
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -38,12 +43,33 @@ from torch import Tensor
 from shared.geometry import GridGeometry
 from shared.grid import LABEL_FREE, LABEL_UNKNOWN
 
-if TYPE_CHECKING:
-    from services.bof_estimator.filter import BofParams, BofState
-
-__all__ = ["cluster", "robot_mask"]
+__all__ = ["Belief", "ClusterParams", "cluster", "robot_mask"]
 
 _NOT_SEEN = 0.5
+
+
+class Belief(Protocol):
+    """The part of the filter's state that labelling reads (``filter.BofState``)."""
+
+    @property
+    def occupancy(self) -> Tensor:
+        """``(Tensor[X, Y], float32)`` P(Occ) per cell."""
+        ...
+
+    @property
+    def velocity_pdf(self) -> Tensor:
+        """``(Tensor[N, X, Y], float32)`` each cell's velocity histogram given occupied."""
+        ...
+
+
+class ClusterParams(Protocol):
+    """The clustering's parameters (``filter.BofParams``; ranges checked there)."""
+
+    @property
+    def occupied_threshold(self) -> float: ...
+
+    @property
+    def velocity_split_cells_per_step(self) -> float: ...
 
 
 @lru_cache(maxsize=16)
@@ -123,11 +149,11 @@ def _components(
 
 
 def cluster(
-    state: BofState,
+    state: Belief,
     *,
     observed_occupancy: Tensor,
     geometry: GridGeometry,
-    params: BofParams,
+    params: ClusterParams,
     robot_radius_cells: float,
 ) -> tuple[Tensor, int]:
     """Label every cell: unknown, free, object ``1..K`` or robot ``K + 1``.

@@ -3,6 +3,10 @@
 The grid's geometry and the robot's radius come from the scenario (the
 robot's and mission's description, ``--scenario``); this file holds the
 filter's own parameters.
+
+A device name is checked in two steps: its form here, wherever the file is read
+(``pvonav up`` also reads the configs of services that run on other hosts), and
+whether this machine has it when the service starts (:mod:`shared.devices`).
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ import math
 from dataclasses import dataclass
 
 from services.bof_estimator.filter import BofParams
+from shared.devices import parse_device
 
 __all__ = ["EstimatorConfig"]
 
@@ -46,6 +51,7 @@ class EstimatorConfig:
     def __post_init__(self) -> None:
         if not self.device:
             raise ValueError("device must be a torch device name, e.g. 'cpu'")
+        parse_device(self.device)
         if not (math.isfinite(self.odometry_wait_s) and 0.0 <= self.odometry_wait_s <= 1.0):
             raise ValueError(f"odometry_wait_s must be in [0, 1] s, got {self.odometry_wait_s}")
         self.params()  # BofParams checks its own ranges, naming the field

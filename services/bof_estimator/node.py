@@ -22,6 +22,7 @@ from services.bof_estimator.filter import BayesianOccupancyFilter
 from shared.bus import Sample
 from shared.clock import NS_PER_S
 from shared.config import load_config_file
+from shared.devices import usable_device
 from shared.messages import CodecError, GridMsg, LaserScan, Odometry, decode, encode
 from shared.ordering import SeqBaseline
 from shared.scenario import Scenario, load_scenario
@@ -130,7 +131,14 @@ def estimate(ctx: ServiceContext, *, scenario: Scenario, config: EstimatorConfig
                 scan_seq=scan.seq,
                 scan_stamp_ns=scan.stamp_ns,
             )
-            ctx.publish(grid_pub, encode(message))
+            try:
+                payload = encode(message)
+            except CodecError as error:
+                # A grid the wire cannot carry (over GridMsg's size limit): a fault of this
+                # service's configuration, counted and logged; the filter goes on.
+                ctx.counters.fault("grid_not_encodable", str(error))
+                continue
+            ctx.publish(grid_pub, payload)
             grid_seq += 1
         if scans.num_dropped:
             logger.info("dropped %d scans the filter could not keep up with", scans.num_dropped)
@@ -157,6 +165,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.config,
             overrides={"device": args.device, "block_grid_when_congested": block},
         )
+        # A device this machine lacks is refused here (exit 2), not by a traceback once
+        # the filter first touches it.
+        given = "--device" if args.device is not None else f"{args.config or 'defaults'}: device"
+        usable_device(config.device, option=given)
         return load_scenario(args.scenario), config
 
     def body(ctx: ServiceContext, prepared: tuple[Scenario, EstimatorConfig]) -> None:

@@ -19,7 +19,8 @@ given in the odometry frame. A goal's ``yaw_rad`` is logged, not steered to:
 
 The navigation status (``nav/status``, :class:`~shared.messages.NavStatus`)
 goes out on every change of state or goal and at least every
-:data:`NAV_STATUS_PERIOD_S`; see :func:`nav_state` for the states.
+:data:`~services.pvo_planner.navigation.NAV_STATUS_PERIOD_S`; the states, the
+status and the goal rule are :mod:`services.pvo_planner.navigation`'s.
 """
 
 from __future__ import annotations
@@ -35,17 +36,23 @@ import numpy as np
 import torch
 
 from services.pvo_planner.config import PlannerConfig
-from services.pvo_planner.planner import Planner, applied_diagnostics
+from services.pvo_planner.navigation import (
+    SCENARIO_GOAL_SEQ,
+    NavReporter,
+    nav_state,
+    newer_goal,
+)
+from services.pvo_planner.planner import Planner, applied_diagnostics, planner_device
 from shared.bus import Sample, Subscriber
 from shared.clock import NS_PER_S, Clock
 from shared.config import load_config_file
 from shared.envelope import Origin
 from shared.grid import DynamicGrid
+from shared.map_server import load_map_server
 from shared.messages import (
     CodecError,
     Goal,
     GridMsg,
-    NavStateName,
     NavStatus,
     Proposal,
     RouteMsg,
@@ -55,19 +62,9 @@ from shared.messages import (
 from shared.ordering import SeqBaseline
 from shared.scenario import ROBOT_KINDS, Scenario, load_scenario, with_overrides
 from shared.service import ServiceContext, common_parser, run_service
-from shared.static_map import StaticMap, load_map_server
+from shared.static_map import StaticMap
 
-__all__ = [
-    "ARRIVED_HOLD",
-    "NAV_STATUS_PERIOD_S",
-    "SCENARIO_GOAL_SEQ",
-    "NavReporter",
-    "main",
-    "nav_state",
-    "nav_status",
-    "newer_goal",
-    "plan",
-]
+__all__ = ["main", "plan"]
 
 logger = logging.getLogger(__name__)
 
@@ -76,126 +73,9 @@ SERVICE = "pvo_planner"
 ROUTE_PERIOD_S = 1.0
 """The route is published on every change and at least this often."""
 
-NAV_STATUS_PERIOD_S = 1.0
-"""The navigation status is published on every change and at least this often."""
-
-SCENARIO_GOAL_SEQ = -1
-"""``NavStatus.goal_seq`` while the planner follows the scenario's own goal."""
-
-ARRIVED_HOLD = 2.0
-"""Once arrived, the robot stays ``arrived`` until it is this many goal tolerances
-away: a robot holding position at the goal wavers by a cell or so, and the status
-should not flicker between ``arrived`` and ``moving`` with it."""
-
 _GOAL_QUEUE = 16
 
 _NOT_SENT = object()
-
-
-# --- the navigation status ---------------------------------------------------------
-
-
-def nav_state(
-    *,
-    robot_position_m: tuple[float, float] | None,
-    goal_m: tuple[float, float],
-    tolerance_m: float,
-    route_found: bool,
-    stalled: bool,
-    was_arrived: bool = False,
-) -> tuple[NavStateName, str]:
-    """The navigation state and its reason, from what the planner knows after a decision.
-
-    In this order: ``idle`` without a fresh grid (``robot_position_m`` None: no
-    grid yet, or none for the planner's ``max_grid_age_s``); ``arrived`` within
-    ``tolerance_m`` of the goal (``ARRIVED_HOLD`` times that while ``was_arrived``);
-    ``blocked`` without a route to the goal (``route_found`` False: pvonav's rule
-    found none through the known map); ``stalled`` (the planner's stall flag);
-    else ``moving``.
-    """
-    if robot_position_m is None:
-        return "idle", "no fresh grid: not planning"
-    distance_m = math.hypot(robot_position_m[0] - goal_m[0], robot_position_m[1] - goal_m[1])
-    reach_m = tolerance_m * (ARRIVED_HOLD if was_arrived else 1.0)
-    if distance_m <= reach_m:
-        return "arrived", f"within the goal tolerance ({tolerance_m:g} m)"
-    if not route_found:
-        return "blocked", "no route to the goal through the known map"
-    if stalled:
-        return "stalled", "no progress along the route: replanning round what stands still"
-    return "moving", "on the way to the goal"
-
-
-def nav_status(
-    previous: NavStatus | None,
-    *,
-    seq: int,
-    stamp_ns: int,
-    state: NavStateName,
-    reason: str,
-    goal_m: tuple[float, float],
-    goal_seq: int,
-    remaining_m: float,
-) -> NavStatus:
-    """The status at ``stamp_ns``; ``since_ns`` carries over from ``previous`` while the
-    state and the goal are the same, and is ``stamp_ns`` when either changes."""
-    same = previous is not None and (previous.state, previous.goal_seq) == (state, goal_seq)
-    return NavStatus(
-        seq=seq,
-        stamp_ns=stamp_ns,
-        state=state,
-        reason=reason,
-        goal_m=goal_m,
-        goal_seq=goal_seq,
-        remaining_m=remaining_m,
-        since_ns=previous.since_ns if same and previous is not None else stamp_ns,
-    )
-
-
-class NavReporter:
-    """Keeps the navigation status and says when it is due on the bus.
-
-    :meth:`update` returns the new status on a change of state or goal, and
-    again once ``period_s`` (monotonic) has passed since the last one sent;
-    None otherwise. Stamps and ``since_ns`` are the clock's wall time, the one
-    a reader in another process can compare.
-    """
-
-    def __init__(self, *, clock: Clock, period_s: float = NAV_STATUS_PERIOD_S) -> None:
-        self._clock = clock
-        self._period_ns = round(period_s * NS_PER_S)
-        self._seq = 0
-        self._sent_ns: int | None = None
-        self.latest: NavStatus | None = None
-
-    def update(
-        self,
-        *,
-        state: NavStateName,
-        reason: str,
-        goal_m: tuple[float, float],
-        goal_seq: int,
-        remaining_m: float,
-    ) -> NavStatus | None:
-        previous = self.latest
-        status = nav_status(
-            previous,
-            seq=self._seq,
-            stamp_ns=self._clock.wall_ns(),
-            state=state,
-            reason=reason,
-            goal_m=goal_m,
-            goal_seq=goal_seq,
-            remaining_m=remaining_m,
-        )
-        self.latest = status
-        now_ns = self._clock.now_ns()
-        changed = previous is None or (previous.state, previous.goal_seq) != (state, goal_seq)
-        if not changed and self._sent_ns is not None and now_ns - self._sent_ns < self._period_ns:
-            return None
-        self._sent_ns = now_ns
-        self._seq += 1
-        return status
 
 
 def _remaining_m(planner: Planner, robot_position_m: tuple[float, float] | None) -> float:
@@ -214,8 +94,12 @@ def _drain(inbox: Subscriber) -> Iterator[Sample]:
         yield sample
 
 
-def propose(planner: Planner, message: GridMsg, *, seq: int, clock: Clock) -> Proposal:
-    """The proposal answering one grid message, stamped when it is ready."""
+def propose(
+    planner: Planner, message: GridMsg, *, seq: int, clock: Clock, time_s: float | None = None
+) -> Proposal:
+    """The proposal answering one grid message, stamped when it is ready.
+
+    ``time_s``: the time of the stall timer; None for the grid's stamp (realtime)."""
     started = time.perf_counter()
     grid = message.to_grid()
     decision = planner.decide_at(
@@ -224,8 +108,9 @@ def propose(planner: Planner, message: GridMsg, *, seq: int, clock: Clock) -> Pr
         robot_yaw_rad=message.robot_yaw_rad,
         velocity_mps=message.robot_velocity_mps,
         angular_radps=message.robot_angular_radps,
-        # The stall timer runs on the grids' stamps (when each grid was ready).
-        time_s=message.stamp_ns / NS_PER_S,
+        # The stall timer runs on the grids' stamps (when each grid was ready), or on
+        # simulated time in lockstep.
+        time_s=message.stamp_ns / NS_PER_S if time_s is None else time_s,
     )
     compute_ms = (time.perf_counter() - started) * 1e3
     p_collision, t_coll_s = applied_diagnostics(decision, step_s=planner.geometry.step_s)
@@ -297,18 +182,6 @@ def _describe(goal: Goal) -> str:
     return f"({x:.2f}, {y:.2f}) m in {frame}, {heading}, from {goal.source!r}, seq {goal.seq}"
 
 
-def newer_goal(payload: bytes, *, followed_seq: int) -> Goal | None:
-    """The goal in ``payload`` if it is newer than the one followed; None for a repeat.
-
-    Raises:
-        CodecError: it does not decode, or it is older (a lower ``seq``).
-    """
-    goal = decode(Goal, payload)
-    if goal.seq < followed_seq:
-        raise CodecError(f"Goal.seq: {goal.seq} before {followed_seq}, the goal followed")
-    return None if goal.seq == followed_seq else goal
-
-
 def _check_grid(
     message: GridMsg,
     *,
@@ -334,9 +207,12 @@ def plan(
     scenario: Scenario,
     config: PlannerConfig,
     static_map: StaticMap | None = None,
+    lockstep: bool = False,
 ) -> None:
-    """The planner's loop (see the module doc)."""
-    planner = Planner(scenario, static_map=static_map)
+    """The planner's loop (see the module doc). ``lockstep``: simulated time, the
+    grid's step (``scan_seq x step_s``), for the stall timer, and no wall-clock age
+    check (the world waits for each step, so a slow step is not a stale grid)."""
+    planner = Planner(scenario, static_map=static_map, device=config.device)
     reporter = NavReporter(clock=ctx.clock)
     grid_order = SeqBaseline("GridMsg.seq")
     seq = 0
@@ -353,7 +229,8 @@ def plan(
     with (
         ctx.bus.subscriber(ctx.keys.grid, latest_only=True) as grids,
         ctx.bus.subscriber(ctx.keys.goal, capacity=_GOAL_QUEUE) as goals,
-        ctx.bus.publisher(ctx.keys.proposal) as proposals,
+        # In lockstep the world waits for each proposal: never lose one to congestion.
+        ctx.bus.publisher(ctx.keys.proposal, block_when_congested=lockstep) as proposals,
         ctx.bus.publisher(ctx.keys.route) as routes,
         ctx.bus.publisher(ctx.keys.nav_status) as statuses,
         torch.inference_mode(),
@@ -386,7 +263,7 @@ def plan(
                         message,
                         order=grid_order,
                         origin=sample.origin,
-                        age_ns=ctx.clock.wall_ns() - message.stamp_ns,
+                        age_ns=0 if lockstep else ctx.clock.wall_ns() - message.stamp_ns,
                         max_age_ns=max_age_ns,
                         planner=planner,
                     )
@@ -397,7 +274,13 @@ def plan(
                 ctx.counters.count_in()
                 assert sample is not None
                 grid_order.accept(message.seq, sample.origin)
-                proposal = propose(planner, message, seq=seq, clock=ctx.clock)
+                proposal = propose(
+                    planner,
+                    message,
+                    seq=seq,
+                    clock=ctx.clock,
+                    time_s=message.scan_seq * scenario.planner.step_s if lockstep else None,
+                )
                 ctx.publish(proposals, encode(proposal))
                 seq += 1
                 position_m = message.robot_position_m
@@ -470,7 +353,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         choices=ROBOT_KINDS,
         help="make the scenario's holonomic robot differential-drive (diff_drive)",
     )
-    parser.add_argument("--device", help="override the torch device (e.g. cpu, cuda)")
+    parser.add_argument(
+        "--device",
+        help="override the PVO's torch device (cpu, cuda, cuda:N; cuda for a holonomic "
+        "robot only); one this machine lacks is refused at start",
+    )
+    parser.add_argument(
+        "--clock",
+        choices=("realtime", "lockstep"),
+        default="realtime",
+        help="lockstep: the grids' steps are the time (stall timer, no wall-clock age "
+        "check: the world waits for each step), as in pvonav run (default realtime)",
+    )
     parser.add_argument(
         "--map",
         type=Path,
@@ -484,11 +378,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         config = load_config_file(PlannerConfig, args.config, overrides={"device": args.device})
         static_map = None if args.map is None else load_map_server(args.map)
         scenario = with_overrides(load_scenario(args.scenario), robot_kind=args.robot_kind)
+        # A device this machine lacks is refused here (exit 2), not by a traceback once
+        # the planner first touches it.
+        given = "--device" if args.device is not None else f"{args.config or 'defaults'}: device"
+        planner_device(scenario, config.device, option=given)
         return scenario, config, static_map
 
     def body(ctx: ServiceContext, prepared: Prepared) -> None:
         scenario, config, static_map = prepared
-        plan(ctx, scenario=scenario, config=config, static_map=static_map)
+        plan(
+            ctx,
+            scenario=scenario,
+            config=config,
+            static_map=static_map,
+            lockstep=ctx.args.clock == "lockstep",
+        )
 
     return run_service(
         SERVICE, parser=parser, argv=argv, prepare=prepare, body=body, uses_torch=True

@@ -25,12 +25,27 @@ world (the scenario's static obstacles, or a ``map_server`` map):
   that object's cells occupied, so the robot goes round a slow or oncoming
   obstacle instead of tailing it or waiting; the route itself (progress,
   stalls) is unchanged.
+
+On a device (``device="cuda"``, a holonomic robot): the route, the stall watch
+and the map folded into the grid work on the CPU (numpy, the map's own
+arrays); the grid they give goes to the device once per decision, where the
+PVO works on it with its tables (:mod:`services.pvo_planner.pvo`); the
+candidates stay on the CPU, where the rule sorts them, and the PVO's terms
+come back there in one copy. A differential-drive robot plans on the CPU only
+(:func:`planner_device`).
+
+One module: :class:`Planner` is one control rule whose route, stall watch,
+detour and device placement share the state of each decision; the parts that
+stand alone live beside it (:mod:`~services.pvo_planner.route`,
+:mod:`~services.pvo_planner.static_prior`,
+:mod:`~services.pvo_planner.control`,
+:mod:`~services.pvo_planner.diff_drive`).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -38,9 +53,10 @@ import torch
 
 from services.pvo_planner.control import Decision, VelocityLimits, choose_velocity
 from services.pvo_planner.diff_drive import UnicycleDecision, UnicycleLimits, choose_unicycle
-from services.pvo_planner.route import (
+from services.pvo_planner.pvo import kernel_device
+from services.pvo_planner.route import RoutePlanner
+from services.pvo_planner.route_follow import (
     Route,
-    RoutePlanner,
     lookahead_point,
     point_at_m,
     progress_along_m,
@@ -50,11 +66,19 @@ from services.pvo_planner.static_prior import (
     with_unknown_occupancy,
     without_thin_unknown,
 )
+from shared.devices import usable_device
 from shared.grid import DynamicGrid
 from shared.scenario import Scenario
 from shared.static_map import StaticMap, static_map_from_scenario
 
-__all__ = ["MIN_PROGRESS_M", "Command", "Planner", "Progress", "applied_diagnostics"]
+__all__ = [
+    "MIN_PROGRESS_M",
+    "Command",
+    "Planner",
+    "Progress",
+    "applied_diagnostics",
+    "planner_device",
+]
 
 MIN_PROGRESS_M = 0.1
 """Progress along the route smaller than this does not reset the stall timer."""
@@ -118,10 +142,21 @@ class Planner:
         scenario: the robot, the goal and the planner's parameters.
         static_map: what the robot knows of the static world; default (pvonav's
             rule) the scenario's static obstacles. The paper's rule uses none.
+        device: where the PVO runs (see the module doc and :func:`planner_device`).
+
+    Raises:
+        ValueError: a device this machine lacks, or one the robot cannot plan on.
     """
 
-    def __init__(self, scenario: Scenario, *, static_map: StaticMap | None = None) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        *,
+        static_map: StaticMap | None = None,
+        device: torch.device | str = "cpu",
+    ) -> None:
         self._scenario = scenario
+        self.device = planner_device(scenario, device)
         self.geometry = scenario.geometry
         self.rule = scenario.planner.control_rule
         cells = scenario.velocity_limits_cells_per_step()
@@ -388,7 +423,7 @@ class Planner:
             grid, position, time_s=time_s, speed_cells_per_step=math.hypot(*current_cells_per_step)
         )
         return choose_velocity(
-            planned_on,
+            self._on_device(planned_on),
             current_cells_per_step=current_cells_per_step,
             limits=self.limits,
             goal_offset_cells=(target[0] / q - ox, target[1] / q - oy),
@@ -490,6 +525,20 @@ class Planner:
             angular_radps=0.0,
         )
 
+    def _on_device(self, grid: DynamicGrid) -> DynamicGrid:
+        """The grid the rule plans on, on the planner's device: one copy of each tensor
+        per decision, none where they are there already (the CPU)."""
+        device = self.device
+        tensors = (grid.occupancy, grid.velocity_pdf, grid.labels)
+        if all(t.device == device for t in tensors):
+            return grid
+        return replace(
+            grid,
+            occupancy=grid.occupancy.to(device),
+            velocity_pdf=grid.velocity_pdf.to(device),
+            labels=grid.labels.to(device),
+        )
+
     def _prepare(
         self,
         grid: DynamicGrid,
@@ -528,6 +577,29 @@ class Planner:
             planned_on = with_unknown_occupancy(planned_on, prior=spec.unknown_occupancy)
         self._target_m = target
         return planned_on, target
+
+
+def planner_device(
+    scenario: Scenario, device: torch.device | str, *, option: str = "device"
+) -> torch.device:
+    """The device a planner for ``scenario`` runs its PVO on (``cuda`` with its index).
+
+    ``option`` says how ``device`` was given, for the message (``--device``).
+
+    Raises:
+        ValueError: this machine cannot compute on ``device`` (see
+            :func:`services.pvo_planner.config.usable_device`), or a differential-drive
+            robot on another device than the CPU: its PVO along arcs
+            (:mod:`services.pvo_planner.pvo_paths`) and its rule run on the CPU only.
+    """
+    name = str(device)
+    resolved = usable_device(name, option=option)
+    if resolved.type != "cpu" and scenario.robot.diff_drive is not None:
+        raise ValueError(
+            f"{option} {name!r}: a differential-drive robot's planner (the PVO along arcs) "
+            "runs on the CPU only; use cpu"
+        )
+    return kernel_device(resolved)
 
 
 def _route_inflation_m(scenario: Scenario) -> float:

@@ -72,6 +72,21 @@ Cells off the grid are ignored, so a search region that leaves the grid
 under-counts: size the grid to at least ``T (max |v_r| + V) + rho + 1`` cells
 from the centre in every direction, or accept that the fastest candidates see
 less than is there.
+
+Devices: a call runs on its grid's device (``cpu``, or ``cuda`` where there is
+one), with a kernel of its own there (kernels are cached per device too): the
+tables are built on the CPU and copied to the device once, the scratch lives
+there, the candidates are copied there per call (a few hundred integers), and
+the terms come back on the candidates' device. The call still asks the device
+for a few sizes on the way (non-empty groups, the number of cells a gather
+yields), each a synchronisation; the ways of taking maxima are chosen with the
+CPU's costs above, which changes a call's time on another device, never its
+answer.
+
+One module, on purpose: the tables, the ways of evaluating them (row by row, by bag,
+from the cell side, from offset starts), the cost model that chooses among them and
+their device placement change together, and each way is held to the one per-cell
+definition above; split, every piece would have to be read against the others.
 """
 
 from __future__ import annotations
@@ -81,7 +96,8 @@ import math
 import threading
 from collections import OrderedDict
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -96,9 +112,11 @@ __all__ = [
     "TOUCH_TOLERANCE_CELLS",
     "CollisionTerms",
     "PvoKernel",
+    "clear_caches",
     "collision_probability",
     "collision_terms",
     "inflated_radius_cells",
+    "kernel_device",
     "kernel_for",
     "prepare_plan",
     "search_stencil",
@@ -452,6 +470,29 @@ def _build_tables(key: _TableKey) -> _Tables:
     )
 
 
+def _padded_on(padded: _Padded, device: torch.device) -> _Padded:
+    return _Padded(
+        tables=tuple(table.to(device) for table in padded.tables),
+        bucket=padded.bucket.to(device),
+        slot=padded.slot.to(device),
+        count=padded.count.to(device),
+    )
+
+
+def _tables_on(tables: _Tables, device: torch.device) -> _Tables:
+    """``tables`` with every tensor on ``device`` (the same object on the CPU)."""
+    if device.type == "cpu":
+        return tables
+    moved: dict[str, Any] = {}  # Tensor or _Padded, by field
+    for item in fields(tables):
+        value = getattr(tables, item.name)
+        if isinstance(value, Tensor):
+            moved[item.name] = value.to(device)
+        elif isinstance(value, _Padded):
+            moved[item.name] = _padded_on(value, device)
+    return replace(tables, **moved)
+
+
 def _range_lookups(
     bag: _IntArray,
     ix: _IntArray,
@@ -537,7 +578,12 @@ class PvoKernel:
     (:attr:`table_builds` stays 1). Not safe to call from several threads at
     once without its lock, which :meth:`terms` takes (calls share a scratch).
 
+    The tables are built on the CPU (numpy) and then live on ``device``, with the
+    scratch; each call computes there and copies only its result back (see
+    :meth:`terms`).
+
     Attributes:
+        device: where the tables, the scratch and every call's work live.
         table_builds: how many times tables were built: 1 after construction, one
             more for each growth of the range (:meth:`reserve`).
         max_robot_speed_cells_per_step: the per-axis robot speed the tables cover.
@@ -550,6 +596,7 @@ class PvoKernel:
         robot_radius_cells: float,
         horizon_steps: int,
         max_robot_speed_cells_per_step: int,
+        device: torch.device | str = "cpu",
     ) -> None:
         _check_radius(robot_radius_cells)
         if horizon_steps < 1:
@@ -558,6 +605,7 @@ class PvoKernel:
             raise ValueError(
                 f"max_robot_speed_cells_per_step must be >= 0, got {max_robot_speed_cells_per_step}"
             )
+        self.device = kernel_device(device)
         self.size_cells = geometry.size_cells
         self.max_velocity_cells_per_step = geometry.max_velocity_cells_per_step
         self.robot_radius_cells = float(robot_radius_cells)
@@ -565,16 +613,16 @@ class PvoKernel:
         self.max_robot_speed_cells_per_step = 0
         self.table_builds = 0
         self._lock = threading.Lock()
-        bins = torch.from_numpy(geometry.velocity_bins())  # [N, 2] int64, vx-major
+        bins = torch.from_numpy(geometry.velocity_bins()).to(self.device)  # [N, 2] int64
         self._bins = bins
         nx, ny = self.size_cells
         self._num_cells = nx * ny
         self._num_bins = bins.shape[0]
         # J at [0, XY), a zero at XY; the look-up levels after it are allocated by
         # the first call that uses them (see _Tables).
-        self._stack = torch.zeros(1 + self._num_cells, self._num_bins)
+        self._stack = torch.zeros(1 + self._num_cells, self._num_bins, device=self.device)
         # J bin-major, each plane followed by a zero (padding and off-grid cells).
-        self._planes = torch.zeros(self._num_bins, self._num_cells + 1)
+        self._planes = torch.zeros(self._num_bins, self._num_cells + 1, device=self.device)
         self._tables = self._build(max_robot_speed_cells_per_step)
 
     def _build(self, max_robot_speed_cells_per_step: int) -> _Tables:
@@ -587,6 +635,7 @@ class PvoKernel:
                 max_robot_speed_cells_per_step=max_robot_speed_cells_per_step,
             )
         )
+        tables = _tables_on(tables, self.device)
         self.table_builds += 1
         self.max_robot_speed_cells_per_step = max_robot_speed_cells_per_step
         return tables
@@ -615,7 +664,12 @@ class PvoKernel:
         robot_offsets_cells: Tensor | None = None,
         exclusive_over_steps: bool = False,
     ) -> CollisionTerms:
-        """Eqs. (5)-(9); see :func:`collision_terms` for the arguments and the result."""
+        """Eqs. (5)-(9); see :func:`collision_terms` for the arguments and the result.
+
+        The grid and the candidates go to :attr:`device` (no copy where they are
+        there already); the terms come back on the candidates' device, in one copy
+        of ``R T (K + 1)`` floats per term.
+        """
         _check_inputs(
             occupancy,
             velocity_pdf,
@@ -629,18 +683,25 @@ class PvoKernel:
         num_r = robot_velocities.shape[0]
         horizon = self.horizon_steps
         shape = (num_r, horizon, num_objects + 1)
-        reduced = {name: torch.zeros(shape, dtype=torch.float32) for name in _REDUCTIONS}
+        reduced = {
+            name: torch.zeros(shape, dtype=torch.float32, device=self.device)
+            for name in _REDUCTIONS
+        }
         names = _REDUCTIONS if exclusive_over_steps else _REDUCTIONS[:1]
         if num_r > 0:
-            velocities = robot_velocities.detach().to("cpu", torch.int64)
-            speed = int(velocities.abs().max())
+            # The speed from the candidates where they are (the CPU, for the control
+            # rule): no round trip from the device for one integer.
+            speed = int(robot_velocities.detach().abs().max())
             if speed > self.max_robot_speed_cells_per_step:
                 self.reserve(max(speed, 2 * self.max_robot_speed_cells_per_step))
+            velocities = robot_velocities.detach().to(self.device, torch.int64)
             if robot_offsets_cells is None:
                 offsets = torch.zeros_like(velocities)
             else:
-                offsets = robot_offsets_cells.detach().to("cpu", torch.int64)
-            grid = _Grid.of(occupancy, velocity_pdf, labels, num_objects=num_objects)
+                offsets = robot_offsets_cells.detach().to(self.device, torch.int64)
+            grid = _Grid.of(
+                occupancy, velocity_pdf, labels, num_objects=num_objects, device=self.device
+            )
             with self._lock:
                 self._fill(reduced, grid, velocities=velocities, offsets=offsets, names=names)
         for value in reduced.values():
@@ -652,15 +713,20 @@ class PvoKernel:
         log_free = torch.log1p(-per_object).sum(dim=-1)  # [R, T] log(1 - P_t)
         step = torch.expm1(log_free).neg_().add_(0.0)
         cumulative = torch.expm1(torch.cumsum(log_free, dim=1)).neg_().add_(0.0)
+        # Back where the candidates are (a no-op on the CPU): the control rule sorts
+        # and picks them there.
+        home = robot_velocities.device
         if exclusive_over_steps:
             return CollisionTerms(
-                per_object=per_object,
-                step=step,
-                cumulative=cumulative,
-                per_object_prefix=reduced["prefix"],
-                per_object_suffix=reduced["suffix"],
+                per_object=per_object.to(home),
+                step=step.to(home),
+                cumulative=cumulative.to(home),
+                per_object_prefix=reduced["prefix"].to(home),
+                per_object_suffix=reduced["suffix"].to(home),
             )
-        return CollisionTerms(per_object=per_object, step=step, cumulative=cumulative)
+        return CollisionTerms(
+            per_object=per_object.to(home), step=step.to(home), cumulative=cumulative.to(home)
+        )
 
     # --- one call -----------------------------------------------------------------
 
@@ -704,7 +770,9 @@ class PvoKernel:
                 out = reduced[name]
                 out[rows, :, 0] = unknown[name]  # [rows, T]
                 if grid.present.numel():
-                    block = torch.zeros(rows.numel(), self.horizon_steps, grid.num_objects)
+                    block = torch.zeros(
+                        rows.numel(), self.horizon_steps, grid.num_objects, device=self.device
+                    )
                     block[:, :, grid.present - 1] = objects[name]  # [rows, T, Kp]
                     out[rows, :, 1:] = block
 
@@ -725,15 +793,16 @@ class PvoKernel:
         )  # [Rv, N] v' = v_r - v_n
         uses = torch.bincount(rel_code.reshape(-1), minlength=side * side)  # rows per v'
         needed_u = torch.nonzero(uses).squeeze(1)  # [Nu]
-        position = torch.full((side * side,), -1, dtype=torch.int64)
-        position[needed_u] = torch.arange(needed_u.numel())
-        bags = (needed_u[:, None] * horizon + torch.arange(horizon)).view(-1)  # [Nu * T]
+        position = torch.full((side * side,), -1, dtype=torch.int64, device=self.device)
+        position[needed_u] = torch.arange(needed_u.numel(), device=self.device)
+        steps = torch.arange(horizon, device=self.device)
+        bags = (needed_u[:, None] * horizon + steps).view(-1)  # [Nu * T]
         # Bags that hold no unknown cell have maxima 0: skipped, exactly.
         if grid.has_unknown:
             box = tables.cells_box.index_select(0, bags)
             live = _box_count(grid.unknown_sat, box, size_cells=self.size_cells) > 0
         else:
-            live = torch.zeros(bags.numel(), dtype=torch.bool)
+            live = torch.zeros(bags.numel(), dtype=torch.bool, device=self.device)
         live_bags = bags[live]
         # Cost of each way (ns): per cell of every row, or per float of every bag
         # look-up plus the level passes and a transposed J. Speed only: both ways
@@ -776,15 +845,17 @@ class PvoKernel:
         horizon = self.horizon_steps
         num_n = self._num_bins
         num_v = plan.codes.numel()
-        steps = torch.arange(horizon)
-        unknown_max = torch.zeros(num_v, num_n, horizon)
+        steps = torch.arange(horizon, device=self.device)
+        unknown_max = torch.zeros(num_v, num_n, horizon, device=self.device)
         live = torch.nonzero(plan.live).squeeze(1)
         if live.numel() and plan.by_bag:
             self._build_levels(level_y=plan.level_y, level_x=plan.level_x)
-            g = torch.zeros(plan.bags.numel(), num_n)  # [Nu * T, N] eq. (6), every bin
+            # [Nu * T, N] eq. (6), every bin
+            g = torch.zeros(plan.bags.numel(), num_n, device=self.device)
             self._bag_maxima(plan.bags.index_select(0, live), out=g, rows=live)
             g_row = plan.position.index_select(0, plan.rel_code.view(-1)).view(num_v, num_n)
-            index = (g_row[:, :, None] * horizon + steps) * num_n + torch.arange(num_n)[:, None]
+            bin_index = torch.arange(num_n, device=self.device)[:, None]
+            index = (g_row[:, :, None] * horizon + steps) * num_n + bin_index
             unknown_max = g.view(-1).index_select(0, index.view(-1)).view(num_v, num_n, horizon)
         elif live.numel():
             # rows (n, v, t): consecutive rows read one plane of J
@@ -792,8 +863,9 @@ class PvoKernel:
             row_live = plan.live.view(-1, horizon).index_select(0, g_row).view(-1)
             rows = torch.nonzero(row_live).squeeze(1)  # into [N, Rv, T]
             bags = plan.bags.view(-1, horizon).index_select(0, g_row).view(-1).index_select(0, rows)
-            bins = torch.arange(num_n).repeat_interleave(num_v * horizon).index_select(0, rows)
-            flat = torch.zeros(num_n * num_v * horizon)
+            bins = torch.arange(num_n, device=self.device).repeat_interleave(num_v * horizon)
+            bins = bins.index_select(0, rows)
+            flat = torch.zeros(num_n * num_v * horizon, device=self.device)
             flat[rows] = self._row_maxima(bags, bins)
             unknown_max = flat.view(num_n, num_v, horizon).transpose(0, 1)
         unknown = _reduce_bins(unknown_max, bin_dim=1, names=names)  # eq. (7): [Rv, T]
@@ -815,7 +887,9 @@ class PvoKernel:
         num_n = self._num_bins
         num_v = plan.codes.numel()
         num_present = grid.present.numel()
-        zeros = {name: torch.zeros(num_present, num_v, horizon) for name in names}
+        zeros = {
+            name: torch.zeros(num_present, num_v, horizon, device=self.device) for name in names
+        }
         cells = grid.object_cells
         if cells.numel() == 0:
             return zeros
@@ -824,9 +898,13 @@ class PvoKernel:
         count = tables.inverse_offsets.index_select(0, cells + 1) - start
         of_cell = torch.repeat_interleave(count)  # [E] index into cells
         entry = (start - (torch.cumsum(count, 0) - count)).index_select(0, of_cell)
-        bag = tables.inverse_bags.index_select(0, entry + torch.arange(of_cell.numel()))
-        bag_row = torch.full((tables.lookups.count.numel(),), -1, dtype=torch.int64)
-        bag_row[plan.bags] = torch.arange(plan.bags.numel())  # bag -> (position, t) row
+        entry += torch.arange(of_cell.numel(), device=self.device)
+        bag = tables.inverse_bags.index_select(0, entry)
+        bag_row = torch.full(
+            (tables.lookups.count.numel(),), -1, dtype=torch.int64, device=self.device
+        )
+        # bag -> (position, t) row
+        bag_row[plan.bags] = torch.arange(plan.bags.numel(), device=self.device)
         g_row = bag_row.index_select(0, bag)
         keep = g_row >= 0  # bags of the relative velocities this call needs
         if not bool(keep.any()):
@@ -834,7 +912,7 @@ class PvoKernel:
         of_cell = of_cell[keep]
         key = g_row[keep] * num_present + grid.object_compact.index_select(0, of_cell)
         keys, group = torch.unique(key, return_inverse=True)  # (bag, object) pairs
-        h = torch.zeros(keys.numel(), num_n)
+        h = torch.zeros(keys.numel(), num_n, device=self.device)
         h.scatter_reduce_(  # eq. (6) per (bag, object), every bin at once
             0, group[:, None].expand(-1, num_n), grid.object_j.index_select(0, of_cell), "amax"
         )
@@ -842,18 +920,18 @@ class PvoKernel:
         t = (g_row % horizon)[:, None]
         # The rows (v' + v_n, n, t) that read each pair's bin n; those that are no
         # candidate of this call go to a spare row, num_v, dropped at the end.
-        lut = torch.full((tables.speed_codes + 1,), num_v, dtype=torch.int64)
-        lut[plan.codes] = torch.arange(num_v)
+        lut = torch.full((tables.speed_codes + 1,), num_v, dtype=torch.int64, device=self.device)
+        lut[plan.codes] = torch.arange(num_v, device=self.device)
         u = plan.needed_u.index_select(0, g_row // horizon)
         r = lut.index_select(0, tables.speed_code.index_select(0, u).view(-1)).view(-1, num_n)
         if names == ("step",):
             # Sum over bins straight away: each (object, row, step) adds its bins' maxima.
-            out = torch.zeros(num_present * (num_v + 1) * horizon)
+            out = torch.zeros(num_present * (num_v + 1) * horizon, device=self.device)
             out.index_add_(0, ((k[:, None] * (num_v + 1) + r) * horizon + t).view(-1), h.view(-1))
             return {"step": out.view(num_present, num_v + 1, horizon)[:, :num_v]}
-        bins = torch.arange(num_n)
+        bins = torch.arange(num_n, device=self.device)
         target = ((bins * num_present + k[:, None]) * (num_v + 1) + r) * horizon + t
-        maxima = torch.zeros(num_n * num_present * (num_v + 1) * horizon)
+        maxima = torch.zeros(num_n * num_present * (num_v + 1) * horizon, device=self.device)
         maxima.index_put_((target.view(-1),), h.view(-1))  # one source per row but the spare
         reduced = _reduce_bins(
             maxima.view(num_n, num_present, num_v + 1, horizon), bin_dim=0, names=names
@@ -865,7 +943,7 @@ class PvoKernel:
         padded = self._tables.cells
         planes = self._planes.view(-1)
         stride = self._num_cells + 1
-        out = torch.empty(bags.numel())
+        out = torch.empty(bags.numel(), device=self.device)
         slot = padded.slot.index_select(0, bags)
         for table, part in _chunks_by_table(padded, bags, budget=_CHUNK_CELLS):
             plane = (bins.index_select(0, part) * stride).to(torch.int32)
@@ -893,7 +971,7 @@ class PvoKernel:
         nx, ny = self.size_cells
         rows = 1 + (1 + 2 * _LEVELS) * self._num_cells
         if self._stack.shape[0] < rows:
-            stack = torch.zeros(rows, self._num_bins)
+            stack = torch.zeros(rows, self._num_bins, device=self.device)
             stack[: self._stack.shape[0]] = self._stack
             self._stack = stack
         base = self._stack[: self._num_cells].view(nx, ny, -1)
@@ -975,7 +1053,8 @@ class PvoKernel:
         rel_code = (velocities[:, None, 0] - self._bins[None, :, 0] + half) * side + (
             velocities[:, None, 1] - self._bins[None, :, 1] + half
         )  # [R, N] v' = v_r - v_n
-        bag = (rel_code[:, :, None] * horizon + torch.arange(horizon)).view(-1)  # rows (r, n, t)
+        steps = torch.arange(horizon, device=self.device)
+        bag = (rel_code[:, :, None] * horizon + steps).view(-1)  # rows (r, n, t)
         per_r = num_n * horizon
         start_x = (offsets[:, 0] + nx // 2).repeat_interleave(per_r)  # [R * N * T]
         start_y = (offsets[:, 1] + ny // 2).repeat_interleave(per_r)
@@ -983,15 +1062,15 @@ class PvoKernel:
         box = box + torch.stack([start_x, start_x, start_y, start_y], dim=1)  # on the grid
         inside = (box[:, 0] >= 0) & (box[:, 1] < nx) & (box[:, 2] >= 0) & (box[:, 3] < ny)
         num_present = grid.present.numel()
-        unknown_max = torch.zeros(num_r * per_r)
-        object_max = torch.zeros(num_n * num_present * num_r * horizon)
+        unknown_max = torch.zeros(num_r * per_r, device=self.device)
+        object_max = torch.zeros(num_n * num_present * num_r * horizon, device=self.device)
         shifted = functools.partial(
             self._shifted_cells, bag=bag, start_x=start_x, start_y=start_y, inside=inside
         )
         # Rows whose box holds no unknown cell have maxima 0: skipped, exactly.
         if grid.has_unknown:
             wanted = _box_count(grid.unknown_sat, box, size_cells=self.size_cells) > 0
-            plane = (torch.arange(num_n) * (nxy + 1)).to(torch.int32)
+            plane = (torch.arange(num_n, device=self.device) * (nxy + 1)).to(torch.int32)
             planes = self._planes.view(-1)
             for part, cell in shifted(torch.nonzero(wanted).squeeze(1)):
                 n = (part // horizon) % num_n
@@ -1039,7 +1118,7 @@ class PvoKernel:
         )
         of_pair = torch.repeat_interleave(count)  # [E] index into pairs
         start = tables.relative_start.index_select(0, d_code) - (torch.cumsum(count, 0) - count)
-        entry = start.index_select(0, of_pair) + torch.arange(of_pair.numel())
+        entry = start.index_select(0, of_pair) + torch.arange(of_pair.numel(), device=self.device)
         u_x = tables.relative_ux.index_select(0, entry)
         u_y = tables.relative_uy.index_select(0, entry)
         t = tables.relative_t.index_select(0, entry)
@@ -1097,11 +1176,19 @@ class _Grid:
     object_j: Tensor  # [m, N] float32 J(o, :) of those cells
 
     @staticmethod
-    def of(occupancy: Tensor, velocity_pdf: Tensor, labels: Tensor, *, num_objects: int) -> _Grid:
+    def of(
+        occupancy: Tensor,
+        velocity_pdf: Tensor,
+        labels: Tensor,
+        *,
+        num_objects: int,
+        device: torch.device,
+    ) -> _Grid:
         num_n = velocity_pdf.shape[0]
-        occ = occupancy.detach().to("cpu", torch.float32).reshape(-1)
-        vel = velocity_pdf.detach().to("cpu", torch.float32).reshape(num_n, -1)
-        lab = labels.detach().to("cpu", torch.int64).reshape(-1)
+        # One copy each to the kernel's device, none where the grid is there already.
+        occ = occupancy.detach().to(device, torch.float32).reshape(-1)
+        vel = velocity_pdf.detach().to(device, torch.float32).reshape(num_n, -1)
+        lab = labels.detach().to(device, torch.int64).reshape(-1)
         cells = torch.nonzero((lab >= 1) & (lab <= num_objects)).squeeze(1)
         cell_label = lab.index_select(0, cells)
         present_mask = torch.bincount(cell_label, minlength=num_objects + 1) > 0
@@ -1127,7 +1214,7 @@ class _Grid:
 def _summed_area(mask: Tensor) -> Tensor:
     """``S[i, j]`` = cells of ``mask [X, Y]`` in ``[0, i) x [0, j)``, flat ``[(X+1) (Y+1)]``."""
     nx, ny = mask.shape
-    sat = torch.zeros(nx + 1, ny + 1, dtype=torch.int64)
+    sat = torch.zeros(nx + 1, ny + 1, dtype=torch.int64, device=mask.device)
     sat[1:, 1:] = mask.to(torch.int64).cumsum(0).cumsum(1)
     return sat.view(-1)
 
@@ -1165,6 +1252,11 @@ def _check_inputs(
         raise ValueError(f"velocity_pdf shape {tuple(velocity_pdf.shape)} != {(num_bins, nx, ny)}")
     if tuple(labels.shape) != (nx, ny):
         raise ValueError(f"labels shape {tuple(labels.shape)} != {(nx, ny)}")
+    if not occupancy.device == velocity_pdf.device == labels.device:
+        raise ValueError(
+            f"the grid's tensors must share a device: occupancy on {occupancy.device}, "
+            f"velocity_pdf on {velocity_pdf.device}, labels on {labels.device}"
+        )
     if robot_velocities.dim() != 2 or robot_velocities.shape[1] != 2:
         raise ValueError(f"robot_velocities must be [R, 2], got {tuple(robot_velocities.shape)}")
     if robot_offsets_cells is not None and tuple(robot_offsets_cells.shape) != tuple(
@@ -1186,14 +1278,26 @@ def _check_inputs(
 # --- the PVO --------------------------------------------------------------------------
 
 
+def kernel_device(device: torch.device | str) -> torch.device:
+    """``device`` as kernels are keyed, the way tensors on it report it: ``cuda`` with
+    the current CUDA device's index (``cuda:0``), ``cpu`` without one."""
+    resolved = torch.device(device)
+    if resolved.type == "cpu":
+        return torch.device("cpu")
+    if resolved.type == "cuda" and resolved.index is None:
+        return torch.device("cuda", torch.cuda.current_device())
+    return resolved
+
+
+_KernelKey = tuple[tuple[int, int], int, float, int, torch.device]
+
+
 class _KernelCache:
-    """The last :data:`KERNEL_CACHE_SIZE` kernels, by (grid size, V, rho, T)."""
+    """The last :data:`KERNEL_CACHE_SIZE` kernels, by (grid size, V, rho, T, device)."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._kernels: OrderedDict[tuple[tuple[int, int], int, float, int], PvoKernel] = (
-            OrderedDict()
-        )
+        self._kernels: OrderedDict[_KernelKey, PvoKernel] = OrderedDict()
 
     def get(
         self,
@@ -1203,14 +1307,17 @@ class _KernelCache:
         horizon_steps: int,
         max_robot_speed_cells_per_step: int,
         first_speed_cells_per_step: int = 0,
+        device: torch.device | str = "cpu",
     ) -> PvoKernel:
         """The kernel for this key, covering ``max_robot_speed_cells_per_step``; a new one
         also covers ``first_speed_cells_per_step`` (the first call's velocities)."""
+        on = kernel_device(device)
         key = (
             geometry.size_cells,
             geometry.max_velocity_cells_per_step,
             float(robot_radius_cells),
             horizon_steps,
+            on,
         )
         with self._lock:
             kernel = self._kernels.get(key)
@@ -1224,6 +1331,7 @@ class _KernelCache:
                         first_speed_cells_per_step,
                         _DEFAULT_SPEED_FACTOR * geometry.max_velocity_cells_per_step,
                     ),
+                    device=on,
                 )
                 self._kernels[key] = kernel
                 while len(self._kernels) > KERNEL_CACHE_SIZE:
@@ -1240,14 +1348,23 @@ class _KernelCache:
 _kernels = _KernelCache()
 
 
+def clear_caches() -> None:
+    """Forget every kernel and stencil built so far: the next call starts cold, as a
+    node's first does (for benchmarks of that first call)."""
+    _kernels.clear()
+    _stencil_cached.cache_clear()
+
+
 def kernel_for(
     geometry: GridGeometry,
     *,
     robot_radius_cells: float,
     horizon_steps: int,
     max_robot_speed_cells_per_step: int = 0,
+    device: torch.device | str = "cpu",
 ) -> PvoKernel:
-    """The kernel that :func:`collision_terms` uses for this grid, ``rho`` and ``T``.
+    """The kernel that :func:`collision_terms` uses for this grid, ``rho`` and ``T``, on
+    ``device`` (the device of the grids it will be given).
 
     Built on first use for robot speeds up to ``max(2 V, max_robot_speed_cells_per_step)``
     per axis, and grown to the latter if it was built for less. A node passes its
@@ -1261,6 +1378,7 @@ def kernel_for(
         robot_radius_cells=robot_radius_cells,
         horizon_steps=horizon_steps,
         max_robot_speed_cells_per_step=max_robot_speed_cells_per_step,
+        device=device,
     )
 
 
@@ -1271,12 +1389,14 @@ def prepare_plan(
     horizon_steps: int,
     robot_radius_cells: float,
     robot_offsets_cells: Tensor | None = None,
+    device: torch.device | str = "cpu",
 ) -> None:
     """Build the tables that later calls with these velocities (or slower ones) use.
 
     For a node's start-up: pass every velocity the robot can reach (or the
-    corners of its range). Offsets need no tables; ``robot_offsets_cells`` is
-    accepted for symmetry with :func:`collision_terms` and ignored.
+    corners of its range), and the device its grids will be on. Offsets need no
+    tables; ``robot_offsets_cells`` is accepted for symmetry with
+    :func:`collision_terms` and ignored.
     """
     del robot_offsets_cells
     kernel_for(
@@ -1286,6 +1406,7 @@ def prepare_plan(
         max_robot_speed_cells_per_step=(
             int(robot_velocities.detach().abs().max()) if robot_velocities.numel() else 0
         ),
+        device=device,
     )
 
 
@@ -1325,6 +1446,10 @@ def collision_terms(
             :class:`CollisionTerms`); eq. (9) compounds it at every step, as if a
             hidden obstacle could hit at step 3 independently of step 4.
 
+    The work is done on the grid's device, by the kernel kept for it; the terms
+    come back on the device of ``robot_velocities`` (the control rule's candidates
+    are on the CPU, where it sorts them: one copy of the terms per call).
+
     Returns:
         The terms for ``t = 1..T``.
     """
@@ -1340,6 +1465,7 @@ def collision_terms(
         first_speed_cells_per_step=(
             int(robot_velocities.detach().abs().max()) if robot_velocities.numel() else 0
         ),
+        device=occupancy.device,
     )
     return kernel.terms(
         occupancy,

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import pytest
 
 from services.pvo_planner.config import PlannerConfig
-from services.pvo_planner.node import (
+from services.pvo_planner.navigation import (
     ARRIVED_HOLD,
     NAV_STATUS_PERIOD_S,
     SCENARIO_GOAL_SEQ,
@@ -26,8 +26,8 @@ from services.pvo_planner.node import (
     nav_state,
     nav_status,
     newer_goal,
-    plan,
 )
+from services.pvo_planner.node import plan
 from services.sensor_sim.oracle import oracle_grid
 from shared.bus import InMemoryBus, Subscriber
 from shared.clock import NS_PER_S, FakeClock

@@ -917,7 +917,8 @@ def test_grid_limit_is_per_type() -> None:
 
 
 def test_encode_refuses_what_the_receiver_would_refuse() -> None:
-    huge = random_grid_msg(np.random.default_rng(0), size=(512, 512), v=4)
+    # 448 x 448 cells x 13 x 13 bins: 33.9 M codes, over the 32 Mi a grid may carry.
+    huge = random_grid_msg(np.random.default_rng(0), size=(448, 448), v=6)
     with pytest.raises(CodecError, match="over the"):
         encode(huge)
 

@@ -11,9 +11,9 @@ import pytest
 from scipy.sparse.csgraph import dijkstra as real_dijkstra
 
 import services.pvo_planner.route as route_module
-from services.pvo_planner.route import (
+from services.pvo_planner.route import RoutePlanner
+from services.pvo_planner.route_follow import (
     Route,
-    RoutePlanner,
     distance_to_route_m,
     lookahead_point,
     point_at_m,
