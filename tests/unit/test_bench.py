@@ -15,15 +15,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from services.launcher.bench import (
-    QUICK_SETTINGS,
-    SPEEDUP_TARGET,
-    SWEEP_WORST_OVER_MEDIAN_TARGET,
-    BenchRow,
-    BenchSettings,
-    format_table,
-    run_bench,
-)
+from services.launcher.bench import format_table, run_bench
+from services.launcher.bench_pvo import SWEEP_WORST_OVER_MEDIAN_TARGET
+from services.launcher.bench_rows import QUICK_SETTINGS, SPEEDUP_TARGET, BenchRow, BenchSettings
 
 ROW_KEYS = {
     "case",
