@@ -14,6 +14,10 @@ script prints P_{0:T} at both resolutions and the continuous ground truth:
 Three radius inflations are compared: none, +0.5 cell, +sqrt(2)/2 cell (the
 worst sub-cell offset; what ``pvo.inflated_radius_cells`` returns).
 
+A study of the planner's kernel, so it imports ``services.pvo_planner.pvo`` (its public
+``collision_terms``, nothing private): scripts compose cores as the launcher does and are
+outside the import contracts (pyproject.toml, ``[tool.importlinter]``).
+
     .venv/bin/python scripts/cell_size_study.py
 """
 

@@ -48,12 +48,8 @@ import numpy as np
 import numpy.typing as npt
 from scipy import ndimage
 
-from services.sensor_sim.world import (
-    ObstacleState,
-    World,
-    point_in_polygon,
-    polygon_boundary_distance_m,
-)
+from services.sensor_sim.geometry import point_in_polygon, polygon_boundary_distance_m
+from services.sensor_sim.world import ObstacleState, World
 from shared.scenario import Scenario, load_scenario, suite_scenarios
 
 LATTICE_M = 0.1

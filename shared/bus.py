@@ -25,6 +25,10 @@ both implementations:
 Every handle and bus is a context manager and ``close()`` is idempotent;
 closing a bus closes what it declared. Using a closed bus raises
 :class:`BusError`; a malformed key raises ``ValueError``.
+
+One module: the Protocol and its two implementations are held to the same
+behaviour (the list above), share :class:`Handle` and :class:`Mailbox`, and
+are read side by side whenever either changes.
 """
 
 from __future__ import annotations

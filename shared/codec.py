@@ -22,6 +22,10 @@ probabilities as uint16 multiples of ``2**-15`` when they are such
 (:class:`NarrowIntArrayField`), and per-cell code vectors as the cells that
 differ from a fill value when that is much smaller than the dense array
 (:class:`SparseCellArrayField`).
+
+One module: the field kinds are one small type system. They share the wire-type
+rules, the size limits and the array map, and a rule added to one kind (a
+dtype, a limit) is checked against the others here.
 """
 
 from __future__ import annotations

@@ -9,6 +9,9 @@ that on the machine of a local ``up`` the tools need no flag. Found
 credentials give a :class:`shared.secure_bus.SecureBus`: what the tool
 publishes is sealed, what it hears is checked. Without any (a stack run
 ``--insecure``), a plain session.
+
+The command-line side shared by the tools (their flags, this opener with its errors
+as exit statuses) is :mod:`shared.tool_cli`.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from shared.zenoh_config import ZenohOptions, build_zenoh_config
 
 __all__ = [
     "DEFAULT_ENDPOINT",
+    "DEFAULT_PORT",
     "ToolSession",
     "add_trust_arguments",
     "find_credentials",
@@ -41,7 +45,9 @@ __all__ = [
     "tool_session",
 ]
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_PORT = 7447
+"""The loopback port ``pvonav up``'s router listens on by default."""
+DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
 """Where ``pvonav up`` listens by default, and so where every tool connects by default."""
 
 _TCP = re.compile(r"^tcp/(?P<host>\[[^\]]+\]|[^:/\[\]]+):(?P<port>\d{1,5})$")

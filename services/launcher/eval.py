@@ -6,7 +6,9 @@ back a small plain dict of metrics (never the whole :class:`RunResult`). A run
 that raises becomes an error row with its message; it never ends the eval.
 :func:`run_metrics` is the one place where a run's metrics are computed, for
 the PVO planners and the navground peers alike. The tables, the JSON and the
-picture are :mod:`services.launcher.eval_report`'s.
+picture are :mod:`services.launcher.eval_report`'s; :mod:`services.launcher.eval_cmd` runs
+both (so that neither imports the other).
+The command line is checked by :mod:`services.launcher.eval_options`.
 
 Choices made here:
 
@@ -25,20 +27,17 @@ import itertools
 import logging
 import math
 import multiprocessing
-import os
 import statistics
-import sys
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
-from datetime import datetime
-from pathlib import Path
-from typing import Final, Literal, TextIO, TypedDict, cast
+from typing import Final, Literal, TypedDict
 
 import torch
 
 from services.launcher.closed_loop import RunResult, run_closed_loop
+from services.launcher.eval_options import EvalError, PlannerName
 from services.launcher.peers import (
     NAVGROUND_BEHAVIORS,
     PeerUnavailableError,
@@ -47,27 +46,19 @@ from services.launcher.peers import (
     run_navground,
 )
 from shared.scenario import (
-    INPUT_MODES,
-    SCENARIO_DIR,
     InputMode,
     Scenario,
     ScenarioError,
     load_scenario,
-    suite_scenarios,
     with_overrides,
 )
 
 __all__ = [
-    "PLANNERS",
     "STOPPED_SPEED_MPS",
-    "EvalError",
-    "EvalOptions",
     "Job",
     "Metrics",
     "Row",
     "make_jobs",
-    "parse_options",
-    "run_eval",
     "run_job",
     "run_jobs",
     "run_metrics",
@@ -77,34 +68,10 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-PlannerName = Literal[
-    "pvonav",
-    "paper",
-    "pvonav-diff-drive",
-    "paper-diff-drive",
-    "navground-hl",
-    "navground-orca",
-]
-PLANNERS: Final[tuple[PlannerName, ...]] = (
-    "pvonav",
-    "paper",
-    "pvonav-diff-drive",
-    "paper-diff-drive",
-    "navground-hl",
-    "navground-orca",
-)
-"""``*-diff-drive``: the same rule driving a differential-drive robot made from the
-scene's holonomic one (``shared.scenario.diff_drive_robot_table``)."""
-SUITE_DIR: Final = SCENARIO_DIR / "suite"
 # Below this speed (m/s) the robot counts as standing still, for collisions "while stopped".
 STOPPED_SPEED_MPS: Final = 0.05
 # ``RunResult.end_reason`` values that mean "ran out of steps".
 STEP_LIMIT_REASONS: Final = frozenset({"max_steps", "step_limit", "timeout"})
-DEFAULT_SEEDS: Final = 3
-
-
-class EvalError(ValueError):
-    """An eval that cannot start: a bad argument, a planner that cannot run here."""
 
 
 # --- one run's metrics ---------------------------------------------------------
@@ -373,124 +340,7 @@ def run_jobs(
     return [r for r in rows if r is not None]
 
 
-# --- options -----------------------------------------------------------------------
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
-class EvalOptions:
-    """A parsed ``pvonav eval`` command line (see :func:`parse_options`)."""
-
-    suite: tuple[str, ...]
-    inputs: tuple[InputMode, ...]
-    seeds: tuple[int, ...]
-    planners: tuple[PlannerName, ...]
-    jobs: int
-    out: Path
-    as_json: bool = False
-    quiet: bool = False
-
-    def command_line(self) -> list[str]:
-        """The command line that repeats this eval exactly (suite resolved, seeds listed)."""
-        return [
-            "pvonav",
-            "eval",
-            "--suite",
-            *self.suite,
-            "--inputs",
-            ",".join(self.inputs),
-            "--seed-list",
-            ",".join(str(s) for s in self.seeds),
-            "--planner",
-            ",".join(self.planners),
-            "--jobs",
-            str(self.jobs),
-            "--out",
-            str(self.out),
-        ]
-
-
-def _split(values: Sequence[str]) -> list[str]:
-    return [part.strip() for value in values for part in value.split(",") if part.strip()]
-
-
-def _suite(items: Sequence[str] | None) -> tuple[str, ...]:
-    if not items:
-        names = suite_scenarios()
-        if not names:
-            raise EvalError(f"--suite: no scenarios in {SUITE_DIR}; name files or directories")
-        return tuple(names)
-    out: list[str] = []
-    for item in items:
-        path = Path(item)
-        if path.is_dir():
-            files = sorted(path.glob("*.toml"))
-            if not files:
-                raise EvalError(f"--suite: {item} is a directory with no .toml scenario in it")
-            out += [str(f.resolve()) for f in files]
-        elif path.is_file():
-            out.append(str(path.resolve()))
-        else:
-            out.append(item)  # a name; load_scenario resolves it, or refuses it
-    return tuple(dict.fromkeys(out))
-
-
-def _seeds(count: int | None, listed: str | None) -> tuple[int, ...]:
-    if listed is not None:
-        try:
-            seeds = tuple(int(s) for s in _split([listed]))
-        except ValueError:
-            raise EvalError(
-                f"--seed-list: {listed!r} is not a comma-separated list of integers"
-            ) from None
-        if not seeds:
-            raise EvalError("--seed-list: give at least one seed")
-        return tuple(dict.fromkeys(seeds))
-    n = DEFAULT_SEEDS if count is None else count
-    if n < 1:
-        raise EvalError(f"--seeds: {n} must be >= 1")
-    return tuple(range(n))
-
-
-def parse_options(
-    *,
-    suite: Sequence[str] | None,
-    inputs: str | None,
-    seeds: int | None,
-    seed_list: str | None,
-    planners: Sequence[str] | None,
-    jobs: int | None,
-    out: Path | None,
-    as_json: bool = False,
-    quiet: bool = False,
-) -> EvalOptions:
-    """Check and normalise the command line's values.
-
-    Raises:
-        EvalError: a value out of range, with the flag in the message.
-    """
-    modes = _split([inputs]) if inputs is not None else list(INPUT_MODES)
-    for mode in modes:
-        if mode not in INPUT_MODES:
-            raise EvalError(f"--inputs: {mode!r} is not one of {', '.join(INPUT_MODES)}")
-    names = _split(planners) if planners else ["pvonav"]
-    for name in names:
-        if name not in PLANNERS:
-            raise EvalError(f"--planner: {name!r} is not one of {', '.join(PLANNERS)}")
-    workers = (os.cpu_count() or 1) if jobs is None else jobs
-    if workers < 1:
-        raise EvalError(f"--jobs: {workers} must be >= 1")
-    if not modes:
-        raise EvalError("--inputs: give at least one input mode")
-    return EvalOptions(
-        suite=_suite(suite),
-        inputs=cast(tuple[InputMode, ...], tuple(dict.fromkeys(modes))),
-        seeds=_seeds(seeds, seed_list),
-        planners=cast(tuple[PlannerName, ...], tuple(dict.fromkeys(names))),
-        jobs=workers,
-        out=out if out is not None else Path("runs") / f"eval-{datetime.now():%Y%m%d-%H%M%S}",
-        as_json=as_json,
-        quiet=quiet,
-    )
+# --- the suite -------------------------------------------------------------------
 
 
 def check_planners(planners: Sequence[PlannerName]) -> None:
@@ -550,51 +400,3 @@ def make_jobs(
                 for s in seeds
             ]
     return jobs
-
-
-def run_eval(options: EvalOptions, *, stdout: TextIO | None = None) -> int:
-    """Run the eval, write ``eval.json``, ``eval.md`` and ``eval.png`` to ``options.out``.
-
-    Prints the tables (and with ``as_json`` a last JSON line) on stdout.
-    Returns 0, or 1 when some run failed (its error row says why).
-
-    Raises:
-        ScenarioError: a scenario of the suite is refused.
-        EvalError: a planner cannot run here; two scenarios share a name.
-    """
-    from services.launcher import eval_report  # noqa: PLC0415 (matplotlib: only when writing)
-
-    out = sys.stdout if stdout is None else stdout
-    check_planners(options.planners)
-    scenes = load_suite(options.suite)
-    jobs = make_jobs(scenes, inputs=options.inputs, seeds=options.seeds, planners=options.planners)
-    bar = not options.quiet and sys.stderr.isatty()
-    progress = eval_report.Progress(len(jobs), stream=sys.stderr, bar=bar)
-    started = time.perf_counter()
-    try:
-        rows = run_jobs(
-            jobs,
-            workers=options.jobs,
-            on_done=lambda row: progress.advance(error=row["status"] == "error"),
-        )
-    finally:
-        progress.close()
-    wall_s = time.perf_counter() - started
-    rows = with_scene_routes(rows)
-    aggregates = eval_report.aggregate(rows)
-    paths = eval_report.write_outputs(
-        rows, aggregates, out_dir=options.out, command=options.command_line(), wall_s=wall_s
-    )
-    print(eval_report.markdown(aggregates), file=out)
-    errors = sum(1 for r in rows if r["status"] == "error")
-    if options.as_json:
-        print(
-            eval_report.summary_line(
-                aggregates, runs=len(rows), errors=errors, paths=paths, wall_s=wall_s
-            ),
-            file=out,
-        )
-    else:
-        for name, path in paths.items():
-            print(f"{name}: {path}", file=out)
-    return 1 if errors else 0

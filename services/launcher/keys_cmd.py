@@ -14,12 +14,10 @@ import argparse
 import sys
 from pathlib import Path
 
+from shared.exit_codes import EXIT_BAD_INPUT, EXIT_OK
 from shared.trust import IDENTITIES, make_credentials
 
 __all__ = ["add_parser", "cmd"]
-
-EXIT_OK = 0
-EXIT_BAD_ARGS = 2
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -53,7 +51,7 @@ def cmd(args: argparse.Namespace) -> int:
         folder = make_credentials(args.dir, identities=args.identity, tls_hosts=args.tls_host)
     except ValueError as error:
         print(f"pvonav keys: {error}", file=sys.stderr)
-        return EXIT_BAD_ARGS
+        return EXIT_BAD_INPUT
     names = args.identity or list(IDENTITIES)
     tls = f", TLS certificates for {', '.join(args.tls_host)}" if args.tls_host else ""
     print(f"credentials for {', '.join(names)} in {folder}{tls}")

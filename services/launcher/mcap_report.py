@@ -1,6 +1,7 @@
 """``pvonav report FILE.mcap --out DIR``: a run's report from its recording alone.
 
-From the messages recorded by ``pvonav record`` (:mod:`services.launcher.recorder`):
+From the messages recorded by ``pvonav record`` (:mod:`services.recorder`; the file's
+contract is :mod:`shared.recording`):
 
 * the trajectory picture and ``trajectory.json`` of :func:`services.launcher.report.write_report`,
   the run rebuilt from ground truth and proposals by
@@ -17,23 +18,21 @@ From the messages recorded by ``pvonav record`` (:mod:`services.launcher.recorde
   is ``null``.
 
 One run at a time: a file that holds several (the simulator starting over in
-it, :class:`services.launcher.recorder.RunTracker`; ``pvonav record`` writes
+it, :class:`shared.recording.RunTracker`; ``pvonav record`` writes
 one run a file, older recordings or other writers may not) is refused
 (:class:`MixedRunsError`, exit status 2) unless ``--run N`` picks one; runs
 are never merged.
 
 The scenario comes from ``--scenario`` or from the recording's metadata
-(``pvonav record --scenario``). The sub-command's options are declared in
-:func:`services.launcher.recorder.add_parsers`, so that ``pvonav --help`` does
-not import torch and matplotlib.
+(``pvonav record --scenario``). The sub-command (its flags, and the entry point
+that imports this module) is :mod:`services.launcher.report_cmd`, so that ``pvonav
+--help`` does not import torch and matplotlib.
 """
 
 from __future__ import annotations
 
-import argparse
 import logging
 import math
-import sys
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,38 +46,18 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from services.launcher.closed_loop import InputMode
-from services.launcher.recorder import (
-    DEFAULT_REPORT_STEPS,
-    RunTracker,
-    iter_recording,
-    read_metadata,
-)
 from services.launcher.report import strict_json, write_report
 from services.launcher.stack import StackRun
 from services.pvo_planner.planner import Planner
 from services.pvo_planner.pvo import collision_probability
 from shared.bus import Sample
-from shared.keys import DEFAULT_PREFIX, DEFAULT_ROBOT, Keys
 from shared.messages import CodecError, GridMsg, Proposal, decode
-from shared.scenario import Scenario, ScenarioError, load_scenario
+from shared.recording import RunTracker, iter_recording, read_metadata, recorded_keys
+from shared.scenario import INPUT_MODES, InputMode, Scenario
 
-__all__ = [
-    "DEFAULT_STEPS",
-    "MixedRunsError",
-    "StepMap",
-    "cmd_report",
-    "step_map",
-    "write_mcap_report",
-]
+__all__ = ["MixedRunsError", "StepMap", "step_map", "write_mcap_report"]
 
 logger = logging.getLogger(__name__)
-
-EXIT_OK = 0
-EXIT_FAILED = 1
-EXIT_BAD_ARGS = 2
-DEFAULT_STEPS = DEFAULT_REPORT_STEPS
-_INPUT_MODES: tuple[InputMode, ...] = ("perfect", "gaussian", "sensor")
 
 
 class MixedRunsError(ValueError):
@@ -226,7 +205,7 @@ def _json_float(value: float | None) -> float | None:
 
 
 def _input_mode(text: str, scenario: Scenario) -> InputMode:
-    for mode in _INPUT_MODES:
+    for mode in INPUT_MODES:
         if mode == text:
             return mode
     return scenario.input
@@ -237,7 +216,7 @@ def write_mcap_report(
     out_dir: Path,
     *,
     scenario: Scenario,
-    steps: tuple[int, ...] = DEFAULT_STEPS,
+    steps: tuple[int, ...],
     input_mode: InputMode | None = None,
     run_index: int | None = None,
 ) -> dict[str, object]:
@@ -252,9 +231,7 @@ def write_mcap_report(
     if run_index is not None and run_index < 1:
         raise ValueError(f"run_index must be >= 1, got {run_index}")
     metadata = read_metadata(path)
-    keys = Keys(
-        prefix=metadata.get("prefix", DEFAULT_PREFIX), robot=metadata.get("robot", DEFAULT_ROBOT)
-    )
+    keys = recorded_keys(metadata)
     wanted = set(steps)
     wanted_run = run_index or 1
     run = StackRun()
@@ -358,37 +335,3 @@ def write_mcap_report(
     summary["outputs"] = {**outputs, "summary": str(summary_path)}
     summary_path.write_text(strict_json(summary, indent=1))
     return summary
-
-
-def cmd_report(args: argparse.Namespace) -> int:
-    if not args.file.is_file():
-        print(f"pvonav: {args.file}: no such file", file=sys.stderr)
-        return EXIT_BAD_ARGS
-    scenario_arg = args.scenario or read_metadata(args.file).get("scenario")
-    if not scenario_arg:
-        print(
-            f"pvonav: {args.file} names no scenario (record with --scenario): give --scenario",
-            file=sys.stderr,
-        )
-        return EXIT_BAD_ARGS
-    try:
-        scenario = load_scenario(scenario_arg)
-    except ScenarioError as error:
-        print(f"pvonav: scenario refused:\n{error}", file=sys.stderr)
-        return EXIT_BAD_ARGS
-    torch.set_num_threads(args.threads)
-    try:
-        summary = write_mcap_report(
-            args.file, args.out, scenario=scenario, steps=args.steps, run_index=args.run
-        )
-    except MixedRunsError as error:
-        print(f"pvonav report: refused: {error}", file=sys.stderr)
-        return EXIT_BAD_ARGS
-    if args.json:
-        print(strict_json(summary))
-    else:
-        outputs = summary["outputs"]
-        assert isinstance(outputs, dict)
-        for name, value in outputs.items():
-            print(f"{name}: {value}")
-    return EXIT_OK

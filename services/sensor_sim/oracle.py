@@ -41,7 +41,8 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from services.sensor_sim.world import ObstacleState, World, point_in_polygon
+from services.sensor_sim.geometry import point_in_polygon
+from services.sensor_sim.world import ObstacleState, World
 from shared.geometry import GridGeometry
 from shared.grid import LABEL_FREE, DynamicGrid
 

@@ -56,6 +56,11 @@ Conventions and choices:
   (``last_step_min_clearance_m``, ``collision_during_last_step()``): exact
   for discs and for a centre that stays outside boxes and polygons, sampled
   every 1 cm of relative motion (error <= 5 mm) for the depth once inside.
+
+One module: :class:`World` is one simulator whose dynamics, sensing and
+outcome read and write the state of one run. The plane geometry it asks of
+outlines (:mod:`services.sensor_sim.geometry`) and how moving obstacles move
+(:mod:`services.sensor_sim.motion`) live apart.
 """
 
 from __future__ import annotations
@@ -69,9 +74,20 @@ from typing import Final, Literal, TypeAlias
 import numpy as np
 import numpy.typing as npt
 
+from services.sensor_sim.geometry import (
+    box_vertices,
+    centroid,
+    edges,
+    point_in_polygon,
+    point_segment_distances_m,
+    polygon_boundary_distance_m,
+    ray_disc_distances_m,
+    ray_segment_distances_m,
+    segment_polygon_signed_m,
+)
+from services.sensor_sim.motion import Motion, half_extent_m
 from shared.scenario import (
     BoxObstacle,
-    MovingObstacle,
     PolygonObstacle,
     Scenario,
     SensorSpec,
@@ -84,31 +100,15 @@ __all__ = [
     "Scan",
     "World",
     "beam_angles",
-    "point_in_polygon",
-    "polygon_boundary_distance_m",
-    "ray_disc_distances_m",
-    "ray_segment_distances_m",
 ]
 
 FloatArray: TypeAlias = npt.NDArray[np.float64]
 ObstacleShape: TypeAlias = Literal["disc", "box", "polygon"]
 
 _TWO_PI: Final = 2.0 * math.pi
-# Denominators below this are parallel rays and edges; the edges next to a
-# parallel one catch the beam instead.
-_PARALLEL_EPS: Final = 1e-12
 # A command exactly at the acceleration limit must not be shaved by the float
 # rounding of ``accel * tau`` (2.5 m/s^2 * 0.2 s is not exactly 0.5 m/s).
 _ACCEL_SLACK: Final = 1e-9
-# Time is step_index * tau, which misses a start time on paper by rounding
-# (3 * 0.2 = 0.6000000000000001): a start within this is on time.
-_TIME_EPS_S: Final = 1e-9
-# Swept clearance: the relative displacement between two samples of a centre
-# that has met a box or polygon (the error bound is half of it).
-_SWEEP_SAMPLE_M: Final = 0.01
-# Golden-section and bisection steps for when a constant-velocity shape leaves
-# the bounds: 0.618**100 and 2**-100 of the interval, far below float rounding.
-_SEARCH_ITERATIONS: Final = 100
 
 
 # eq=False: the fields hold arrays, whose ``==`` is element-wise; identity is
@@ -174,87 +174,6 @@ class ObstacleState:
     vertices_m: FloatArray | None = None
 
 
-# --- geometry kernels (vectorised, shared with the oracle) -------------------
-
-
-def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-
-
-def ray_segment_distances_m(
-    origin_m: FloatArray, directions: FloatArray, *, segments_m: FloatArray
-) -> FloatArray:
-    """Distance along each ray to each segment.
-
-    Args:
-        origin_m: ``[2]`` common origin of the rays.
-        directions: ``[B, 2]`` unit directions.
-        segments_m: ``[S, 2, 2]`` segments ``(start, end)``.
-
-    Returns:
-        ``[B, S]`` float64: ``t >= 0`` with ``origin + t * direction`` on the
-        segment, ``+inf`` where the ray misses it (or runs parallel to it).
-    """
-    start = segments_m[:, 0, :]  # [S, 2]
-    edge = segments_m[:, 1, :] - start  # [S, 2]
-    w = start - origin_m  # [S, 2]
-    d = directions[:, None, :]  # [B, 1, 2]
-    denom = _cross(d, edge[None, :, :])  # [B, S]
-    parallel = np.abs(denom) < _PARALLEL_EPS
-    safe = np.where(parallel, 1.0, denom)
-    t = _cross(w, edge)[None, :] / safe  # [B, S]
-    u = _cross(w[None, :, :], d) / safe  # [B, S]
-    hit = ~parallel & (t >= 0.0) & (u >= 0.0) & (u <= 1.0)
-    return np.where(hit, t, np.inf)
-
-
-def ray_disc_distances_m(
-    origin_m: FloatArray, directions: FloatArray, *, centers_m: FloatArray, radii_m: FloatArray
-) -> FloatArray:
-    """Distance along each ray to the first crossing of each circle.
-
-    Args:
-        origin_m: ``[2]`` common origin of the rays.
-        directions: ``[B, 2]`` unit directions.
-        centers_m: ``[D, 2]`` disc centres.
-        radii_m: ``[D]`` disc radii.
-
-    Returns:
-        ``[B, D]`` float64, ``+inf`` where the ray misses (a tangent ray hits).
-    """
-    f = origin_m[None, :] - centers_m  # [D, 2]
-    b = directions @ f.T  # [B, D]
-    c = np.sum(f * f, axis=1) - radii_m * radii_m  # [D]
-    disc = b * b - c[None, :]
-    root = np.sqrt(np.maximum(disc, 0.0))
-    near, far = -b - root, -b + root
-    t = np.where(near >= 0.0, near, far)
-    return np.where((disc >= 0.0) & (t >= 0.0), t, np.inf)
-
-
-def point_in_polygon(points_m: FloatArray, vertices_m: FloatArray) -> npt.NDArray[np.bool_]:
-    """Crossing-number test, ``[M, 2]`` points against a ``[V, 2]`` polygon -> ``[M]`` bool."""
-    a = vertices_m  # [V, 2]
-    b = np.roll(vertices_m, -1, axis=0)
-    px, py = points_m[:, 0:1], points_m[:, 1:2]  # [M, 1]
-    straddles = (a[None, :, 1] > py) != (b[None, :, 1] > py)  # [M, V]
-    dy = b[:, 1] - a[:, 1]
-    safe_dy = np.where(dy == 0.0, 1.0, dy)  # masked by `straddles` where 0
-    x_cross = a[None, :, 0] + (py - a[None, :, 1]) * (b[:, 0] - a[:, 0])[None, :] / safe_dy
-    crossings = np.count_nonzero(straddles & (px < x_cross), axis=1)
-    return (crossings % 2) == 1  # type: ignore[no-any-return]
-
-
-def polygon_boundary_distance_m(points_m: FloatArray, vertices_m: FloatArray) -> FloatArray:
-    """Distance from ``[M, 2]`` points to the outline of a ``[V, 2]`` polygon -> ``[M]``."""
-    a = vertices_m[None, :, :]  # [1, V, 2]
-    e = np.roll(vertices_m, -1, axis=0)[None, :, :] - a
-    w = points_m[:, None, :] - a  # [M, V, 2]
-    s = np.clip(np.sum(w * e, axis=2) / np.sum(e * e, axis=2), 0.0, 1.0)  # [M, V]
-    gap = w - s[:, :, None] * e
-    return np.sqrt(np.min(np.sum(gap * gap, axis=2), axis=1))  # type: ignore[no-any-return]
-
-
 def beam_angles(sensor: SensorSpec, *, forward_rad: float = math.pi / 2.0) -> tuple[float, float]:
     """``(angle_min_rad, angle_increment_rad)`` of the scan (see the module doc).
 
@@ -269,277 +188,9 @@ def beam_angles(sensor: SensorSpec, *, forward_rad: float = math.pi / 2.0) -> tu
     return forward_rad - sensor.fov_rad / 2.0, sensor.fov_rad / (sensor.beams - 1)
 
 
-def _edges(vertices_m: FloatArray) -> FloatArray:
-    """``[V, 2]`` closed outline -> ``[V, 2, 2]`` segments."""
-    return np.stack([vertices_m, np.roll(vertices_m, -1, axis=0)], axis=1)
-
-
-def _centroid(vertices_m: FloatArray) -> FloatArray:
-    x, y = vertices_m[:, 0], vertices_m[:, 1]
-    xn, yn = np.roll(x, -1), np.roll(y, -1)
-    w = x * yn - xn * y
-    area = 0.5 * np.sum(w)
-    return np.array([np.sum((x + xn) * w), np.sum((y + yn) * w)]) / (6.0 * area)
-
-
-def _box_vertices(center_m: FloatArray, size_m: tuple[float, float]) -> FloatArray:
-    hw, hh = size_m[0] / 2.0, size_m[1] / 2.0
-    corners: FloatArray = center_m + np.array([[-hw, -hh], [hw, -hh], [hw, hh], [-hw, hh]])
-    return corners
-
-
 def _frozen(a: FloatArray) -> FloatArray:
     a.setflags(write=False)
     return a
-
-
-# --- moving obstacles ----------------------------------------------------------
-
-
-@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
-class _Motion:
-    """A moving obstacle's motion, jitter applied.
-
-    Constant velocity: ``points_m`` is ``[1, 2]`` (the jittered start) and
-    ``velocity_mps`` is set. Path: ``points_m`` ``[P, 2]`` with times
-    ``times_s`` ``[P]`` (strictly increasing) measured on the path's own
-    clock, a pause being a knot repeated at a later time, and the obstacle is
-    at path time ``path_start_s`` when it starts moving. Between knots the
-    motion is linear in time. ``leave_time_s`` is the world time from which
-    the obstacle is gone (``inf``: never).
-    """
-
-    spec: MovingObstacle
-    points_m: FloatArray
-    times_s: FloatArray
-    path_start_s: float
-    velocity_mps: FloatArray | None
-    leave_time_s: float
-
-    @staticmethod
-    def build(
-        spec: MovingObstacle, *, offset_m: float, bounds_m: tuple[float, float, float, float]
-    ) -> _Motion:
-        start = np.array(spec.start_m, dtype=np.float64)
-        if spec.velocity_mps is not None:
-            v = np.array(spec.velocity_mps, dtype=np.float64)
-            speed = float(np.hypot(v[0], v[1]))
-            shift = v / speed * offset_m if speed > 0.0 else np.zeros(2)
-            start = start + shift
-            leave_s = math.inf
-            if spec.leave_at_end:
-                leave_s = spec.start_time_s + _exit_elapsed_s(spec, start, v, bounds_m=bounds_m)
-            return _Motion(
-                spec=spec,
-                points_m=start[None, :],
-                times_s=np.zeros(1),
-                path_start_s=0.0,
-                velocity_mps=v,
-                leave_time_s=leave_s,
-            )
-        points = np.array([spec.start_m, *spec.waypoints_m], dtype=np.float64)  # [P, 2]
-        speeds = np.array(spec.speeds_mps, dtype=np.float64)  # [P-1]
-        pauses = np.array(spec.pauses_s or (0.0,) * len(spec.waypoints_m), dtype=np.float64)
-        if offset_m < 0.0:
-            # Extend the path backwards along its first segment.
-            first = points[1] - points[0]
-            points = np.concatenate([points[:1] + first / np.hypot(*first) * offset_m, points])
-            speeds = np.concatenate([speeds[:1], speeds])
-            pauses = np.concatenate([[0.0], pauses])
-        knots, times, arcs = [points[0]], [0.0], [0.0]
-        for i in range(len(speeds)):
-            length = float(np.hypot(*(points[i + 1] - points[i])))
-            knots.append(points[i + 1])
-            times.append(times[-1] + length / float(speeds[i]))
-            arcs.append(arcs[-1] + length)
-            if pauses[i] > 0.0:
-                knots.append(points[i + 1])
-                times.append(times[-1] + float(pauses[i]))
-                arcs.append(arcs[-1])
-        times_s = np.array(times)
-        path_start_s = _time_at_arc(max(offset_m, 0.0), arcs=arcs, times=times)
-        leave_s = math.inf
-        if spec.leave_at_end:
-            leave_s = spec.start_time_s + max(float(times_s[-1]) - path_start_s, 0.0)
-        return _Motion(
-            spec=spec,
-            points_m=np.array(knots),
-            times_s=times_s,
-            path_start_s=path_start_s,
-            velocity_mps=None,
-            leave_time_s=leave_s,
-        )
-
-    def present(self, time_s: float) -> bool:
-        """Whether the obstacle is still in the world at ``time_s``."""
-        return time_s < self.leave_time_s - _TIME_EPS_S
-
-    def breaks_s(self) -> FloatArray:
-        """``[K]`` world times where the motion changes (it is linear between them)."""
-        start = self.spec.start_time_s
-        knots = start + self.times_s[self.times_s > self.path_start_s] - self.path_start_s
-        return np.array([start, *knots.tolist(), self.leave_time_s])
-
-    def at(self, time_s: float) -> tuple[FloatArray, FloatArray]:
-        """Position and velocity ``([2], [2])`` at ``time_s``."""
-        elapsed_s = time_s - self.spec.start_time_s
-        moving = elapsed_s >= -_TIME_EPS_S
-        if self.velocity_mps is not None:
-            position = self.points_m[0] + self.velocity_mps * max(elapsed_s, 0.0)
-            return position, self.velocity_mps.copy() if moving else np.zeros(2)
-        t = min(self.path_start_s + max(elapsed_s, 0.0), float(self.times_s[-1]))
-        position = np.array(
-            [
-                np.interp(t, self.times_s, self.points_m[:, 0]),
-                np.interp(t, self.times_s, self.points_m[:, 1]),
-            ]
-        )
-        if not moving or t >= self.times_s[-1]:
-            return position, np.zeros(2)
-        k = int(np.searchsorted(self.times_s, t, side="right")) - 1
-        velocity = (self.points_m[k + 1] - self.points_m[k]) / (
-            self.times_s[k + 1] - self.times_s[k]
-        )
-        return position, velocity
-
-
-def _time_at_arc(arc_m: float, *, arcs: Sequence[float], times: Sequence[float]) -> float:
-    """Path time at which the path first reaches arc length ``arc_m``: a start that
-    far along skips the pauses before it, and still takes one at the point itself."""
-    if arc_m <= 0.0:
-        return 0.0
-    for k in range(len(arcs) - 1):
-        if arcs[k + 1] > arcs[k] and arcs[k + 1] >= arc_m:
-            fraction = (arc_m - arcs[k]) / (arcs[k + 1] - arcs[k])
-            return times[k] + max(fraction, 0.0) * (times[k + 1] - times[k])
-    return times[-1]
-
-
-def _half_extent_m(spec: MovingObstacle) -> FloatArray:
-    """``[2]`` half the extent of a moving obstacle's shape along x and y."""
-    if spec.shape == "disc":
-        assert spec.radius_m is not None
-        return np.array([spec.radius_m, spec.radius_m], dtype=np.float64)
-    assert spec.size_m is not None
-    return np.array(spec.size_m, dtype=np.float64) / 2.0
-
-
-def _shape_gap_to_bounds_m(
-    spec: MovingObstacle, center_m: FloatArray, *, bounds_m: tuple[float, float, float, float]
-) -> float:
-    """Distance from a moving obstacle's shape to the bounds' rectangle (0: they meet)."""
-    xmin, ymin, xmax, ymax = bounds_m
-    half = _half_extent_m(spec)
-    lo, hi = np.array([xmin, ymin]), np.array([xmax, ymax])
-    if spec.shape == "box":
-        gaps = np.maximum(np.maximum(lo - (center_m + half), (center_m - half) - hi), 0.0)
-        return float(np.hypot(*gaps))
-    outside = np.maximum(np.maximum(lo - center_m, center_m - hi), 0.0)
-    return max(float(np.hypot(*outside)) - float(half[0]), 0.0)
-
-
-def _exit_elapsed_s(
-    spec: MovingObstacle,
-    start_m: FloatArray,
-    velocity_mps: FloatArray,
-    *,
-    bounds_m: tuple[float, float, float, float],
-) -> float:
-    """Time after its start at which a constant-velocity shape leaves the bounds for good.
-
-    The shape meets the bounds over one interval of time (the gap is convex in
-    time: a convex set moving on a line against a convex set); this is its end,
-    ``0`` where the shape never meets them, ``inf`` where it never leaves.
-    """
-    xmin, ymin, xmax, ymax = bounds_m
-    half = _half_extent_m(spec)
-    # The interval on each axis where the shape's extent overlaps the bounds' (an
-    # outer bound of the true interval for a disc, exact for a box).
-    t_in, t_out = 0.0, math.inf
-    for axis, (lo, hi) in enumerate(((xmin, xmax), (ymin, ymax))):
-        c, v, h = float(start_m[axis]), float(velocity_mps[axis]), float(half[axis])
-        if v == 0.0:
-            if not lo - h <= c <= hi + h:
-                return 0.0
-            continue
-        a, b = sorted(((lo - h - c) / v, (hi + h - c) / v))
-        t_in, t_out = max(t_in, a), min(t_out, b)
-    if t_in > t_out:
-        return 0.0
-    if math.isinf(t_out) or spec.shape == "box":
-        return t_out
-
-    def gap(t: float) -> float:
-        return _shape_gap_to_bounds_m(spec, start_m + velocity_mps * t, bounds_m=bounds_m)
-
-    # Convex gap: golden-section for where it is least, then bisection for its end.
-    a, b = t_in, t_out
-    for _ in range(_SEARCH_ITERATIONS):
-        m1, m2 = a + (b - a) * 0.382, a + (b - a) * 0.618
-        a, b = (a, m2) if gap(m1) <= gap(m2) else (m1, b)
-    t_min = 0.5 * (a + b)
-    if gap(t_min) > 0.0:
-        return 0.0
-    a, b = t_min, t_out
-    for _ in range(_SEARCH_ITERATIONS):
-        mid = 0.5 * (a + b)
-        a, b = (mid, b) if gap(mid) <= 0.0 else (a, mid)
-    return b
-
-
-# --- swept clearance -------------------------------------------------------------
-
-
-def _point_segment_distances_m(points_m: FloatArray, a: FloatArray, b: FloatArray) -> FloatArray:
-    """Distance from ``[M, 2]`` points to the segment ``a``-``b`` -> ``[M]``."""
-    d = b - a
-    dd = float(d @ d)
-    s = np.zeros(len(points_m)) if dd == 0.0 else np.clip((points_m - a) @ d / dd, 0.0, 1.0)
-    gap = points_m - (a + s[:, None] * d)  # [M, 2]
-    return np.hypot(gap[:, 0], gap[:, 1])
-
-
-def _segment_meets_edges(a: FloatArray, b: FloatArray, vertices_m: FloatArray) -> bool:
-    """Whether the closed segment ``a``-``b`` meets any edge of a ``[V, 2]`` outline."""
-    c, e = vertices_m, np.roll(vertices_m, -1, axis=0)  # [V, 2]
-    d = b - a
-    o1 = _cross(d, c - a)  # [V]
-    o2 = _cross(d, e - a)
-    o3 = _cross(e - c, a - c)
-    o4 = _cross(e - c, b - c)
-    proper = (o1 * o2 <= 0.0) & (o3 * o4 <= 0.0)
-    # Collinear overlaps pass the test above only if the extents overlap too.
-    collinear = (o1 == 0.0) & (o2 == 0.0) & (o3 == 0.0) & (o4 == 0.0)
-    if np.any(collinear):
-        lo = np.minimum(a, b)
-        hi = np.maximum(a, b)
-        seg_lo, seg_hi = np.minimum(c, e), np.maximum(c, e)
-        overlap = np.all((seg_lo <= hi) & (lo <= seg_hi), axis=1)
-        proper = np.where(collinear, overlap, proper)
-    return bool(np.any(proper))
-
-
-def _segment_polygon_signed_m(a: FloatArray, b: FloatArray, vertices_m: FloatArray) -> float:
-    """Least signed distance from a point moving along ``a``-``b`` to a polygon.
-
-    Positive outside (exact: the segment-to-outline distance), negative inside
-    (minus the depth below the outline). Where the point meets or enters the
-    polygon the depth is sampled every ``_SWEEP_SAMPLE_M`` along the segment,
-    endpoints included, so it is within half of that of the true least value;
-    the result is then ``<= 0`` in any case.
-    """
-    ends = np.stack([a, b])  # [2, 2]
-    inside = point_in_polygon(ends, vertices_m)
-    if not inside.any() and not _segment_meets_edges(a, b, vertices_m):
-        return min(
-            float(polygon_boundary_distance_m(ends, vertices_m).min()),
-            float(_point_segment_distances_m(vertices_m, a, b).min()),
-        )
-    n = max(2, math.ceil(float(np.hypot(*(b - a))) / _SWEEP_SAMPLE_M) + 1)
-    points = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)  # [n, 2]
-    depth = polygon_boundary_distance_m(points, vertices_m)
-    signed = np.where(point_in_polygon(points, vertices_m), -depth, depth)
-    return min(0.0, float(signed.min()))
 
 
 # --- the world -----------------------------------------------------------------
@@ -568,13 +219,13 @@ class World:
             for u, m in zip(jitter, scenario.moving_obstacles, strict=True)
         )
         self._motions = tuple(
-            _Motion.build(m, offset_m=o, bounds_m=scenario.world.bounds_m)
+            Motion.build(m, offset_m=o, bounds_m=scenario.world.bounds_m)
             for m, o in zip(scenario.moving_obstacles, self.start_offsets_m, strict=True)
         )
         self._statics = tuple(_static_state(o) for o in scenario.static_obstacles)
         static_outlines = [s.vertices_m for s in self._statics if s.vertices_m is not None]
         self._static_segments_m = (
-            np.concatenate([_edges(v) for v in static_outlines])
+            np.concatenate([edges(v) for v in static_outlines])
             if static_outlines
             else np.zeros((0, 2, 2))
         )  # [S, 2, 2]
@@ -805,7 +456,7 @@ class World:
         gap = math.inf
         for s in self._statics:
             assert s.vertices_m is not None
-            gap = min(gap, _segment_polygon_signed_m(start_m, end_m, s.vertices_m) - radius)
+            gap = min(gap, segment_polygon_signed_m(start_m, end_m, s.vertices_m) - radius)
         for m in self._motions:
             if not m.present(t0_s):
                 continue
@@ -814,17 +465,17 @@ class World:
             times = np.unique(
                 np.concatenate([[t0_s, t_end], breaks[(breaks > t0_s) & (breaks < t_end)]])
             )
-            half = _half_extent_m(m.spec)
+            half = half_extent_m(m.spec)
             for ta, tb in itertools.pairwise(times.tolist()):
                 # The robot's centre relative to the obstacle's, linear over [ta, tb].
                 a = start_m + velocity_mps * (ta - t0_s) - m.at(ta)[0]
                 b = start_m + velocity_mps * (tb - t0_s) - m.at(tb)[0]
                 if m.spec.shape == "disc":
-                    d = float(_point_segment_distances_m(np.zeros((1, 2)), a, b)[0])
+                    d = float(point_segment_distances_m(np.zeros((1, 2)), a, b)[0])
                     gap = min(gap, d - float(half[0]) - radius)
                 else:
-                    outline = _box_vertices(np.zeros(2), (float(half[0]) * 2, float(half[1]) * 2))
-                    gap = min(gap, _segment_polygon_signed_m(a, b, outline) - radius)
+                    outline = box_vertices(np.zeros(2), (float(half[0]) * 2, float(half[1]) * 2))
+                    gap = min(gap, segment_polygon_signed_m(a, b, outline) - radius)
         return gap
 
     # --- obstacles -----------------------------------------------------------
@@ -855,7 +506,7 @@ class World:
             _moving_state(m, time_s=self.time_s) for m in self._motions if m.present(self.time_s)
         ]
         segments = [self._static_segments_m]
-        segments += [_edges(s.vertices_m) for s in states if s.vertices_m is not None]
+        segments += [edges(s.vertices_m) for s in states if s.vertices_m is not None]
         all_segments = np.concatenate(segments)
         if all_segments.shape[0]:
             ranges = np.minimum(
@@ -955,13 +606,13 @@ def _static_state(obstacle: StaticObstacle) -> ObstacleState:
         name=obstacle.name,
         moving=False,
         shape="polygon",
-        position_m=_frozen(_centroid(vertices)),
+        position_m=_frozen(centroid(vertices)),
         velocity_mps=_frozen(np.zeros(2)),
         vertices_m=_frozen(vertices),
     )
 
 
-def _moving_state(motion: _Motion, *, time_s: float) -> ObstacleState:
+def _moving_state(motion: Motion, *, time_s: float) -> ObstacleState:
     position, velocity = motion.at(time_s)
     spec = motion.spec
     if spec.shape == "disc":
@@ -981,5 +632,5 @@ def _moving_state(motion: _Motion, *, time_s: float) -> ObstacleState:
         position_m=_frozen(position),
         velocity_mps=_frozen(velocity),
         size_m=spec.size_m,
-        vertices_m=_frozen(_box_vertices(position, spec.size_m)),
+        vertices_m=_frozen(box_vertices(position, spec.size_m)),
     )

@@ -7,8 +7,8 @@ at once and prints where to open it::
 
 then joins the stack; a viewer started before the stack waits for it (it says
 so once) until Ctrl-C. Its channels (see
-:data:`services.viewer.channels.CHANNELS`), converted by the same
-:class:`services.viewer.channels.Scene` that ``pvonav record`` uses:
+:data:`shared.viz.channels.CHANNELS`), converted by the same
+:class:`shared.viz.channels.Scene` that ``pvonav record`` uses:
 
 * ``/pvonav/grid`` (``foxglove.Grid``): P(Occ) and cluster labels;
 * ``/pvonav/velocity_field`` (``foxglove.SceneUpdate``): mean velocity of
@@ -51,20 +51,18 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.util
 import logging
 import sys
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import ExitStack, contextmanager
-from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, TypeVar
 
+from services.viewer.config import ViewerOptions, add_viewer_arguments, options_from_args
 from shared.bus import Bus, BusError, Subscriber, ZenohBus
 from shared.clock import NS_PER_S, Pacer, SystemClock
-from shared.keys import Keys
+from shared.exit_codes import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
 from shared.logs import init_logging
 from shared.messages import (
     CodecError,
@@ -83,23 +81,16 @@ from shared.secure_bus import SecureBus
 from shared.service import Counters, StopSignals, limit_torch_threads
 from shared.tool_bus import DEFAULT_ENDPOINT, add_trust_arguments, find_credentials
 from shared.trust import zenoh_settings
-from shared.zenoh_config import (
-    ZenohOptions,
-    add_zenoh_arguments,
-    build_zenoh_config,
-    zenoh_options_from_args,
-)
+from shared.viz import foxglove_available
+from shared.zenoh_config import ZenohOptions, add_zenoh_arguments, build_zenoh_config
 
 if TYPE_CHECKING:
-    from services.viewer.channels import Out
-    from shared.scenario import Scenario
+    from shared.viz.channels import Out
 
 __all__ = [
     "SUBPROTOCOL",
-    "ViewerOptions",
     "add_parser",
     "cmd",
-    "foxglove_available",
     "main",
     "run_viewer",
 ]
@@ -109,9 +100,6 @@ logger = logging.getLogger(__name__)
 _M = TypeVar("_M", bound=Message)
 
 SERVICE = "viewer"
-EXIT_OK = 0
-EXIT_FAILED = 1
-EXIT_BAD_INPUT = 2
 # What foxglove-sdk's WebSocket server accepts (fixed in the SDK: see the module doc).
 SUBPROTOCOL = "foxglove.sdk.v1"
 DESCRIPTION = (
@@ -132,77 +120,7 @@ BUS_RETRY_S = 1.0
 Announce = Callable[[str], None]
 
 
-def foxglove_available() -> bool:
-    """Whether the optional ``foxglove-sdk`` is installed."""
-    return importlib.util.find_spec("foxglove") is not None
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
-class ViewerOptions:
-    """What the viewer serves.
-
-    Attributes:
-        keys: the robot's keys.
-        zenoh: how to join the stack.
-        credentials: credentials folder; None: a local ``pvonav up``'s, if any
-            (:mod:`shared.tool_bus`), looked for at each attempt to join.
-        identity: who the viewer joins as.
-        port: WebSocket port on 127.0.0.1 (0: any free one; the log says which).
-        record_path: MCAP file to write (must not exist), or None.
-        scenario: for the collision map's velocity window; None: no map.
-        publish_hz: how often the latest of each input is converted and sent.
-        collision_map_hz: how often the map is recomputed.
-        arrow_stride_cells: one arrow per this many world cells per axis.
-        max_trajectory_poses: the oldest poses are dropped past this.
-    """
-
-    keys: Keys
-    zenoh: ZenohOptions
-    credentials: Path | None = None
-    identity: str = "viewer"
-    port: int = 8765
-    record_path: Path | None = None
-    scenario: Scenario | None = None
-    publish_hz: float = 10.0
-    collision_map_hz: float = 2.0
-    arrow_stride_cells: int = 2
-    max_trajectory_poses: int = 5000
-
-    def __post_init__(self) -> None:
-        if not 0 <= self.port <= 65535:
-            raise ValueError(f"--port must be in [0, 65535], got {self.port}")
-        for name in ("publish_hz", "collision_map_hz"):
-            value = getattr(self, name)
-            if not 0.0 < value <= 100.0:
-                raise ValueError(f"--{name.replace('_', '-')} must be in (0, 100], got {value}")
-        if self.arrow_stride_cells < 1:
-            raise ValueError(f"--arrow-stride-cells must be >= 1, got {self.arrow_stride_cells}")
-        if self.max_trajectory_poses < 2:
-            raise ValueError(f"max_trajectory_poses must be >= 2, got {self.max_trajectory_poses}")
-        if self.record_path is not None and self.record_path.exists():
-            raise ValueError(
-                f"--record {self.record_path}: the file exists (refusing to overwrite)"
-            )
-
-
 # --- arguments -------------------------------------------------------------------------
-
-
-def _add_viewer_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--port", type=int, default=8765, help="WebSocket port on 127.0.0.1")
-    parser.add_argument("--record", type=Path, metavar="OUT.mcap", help="also write an MCAP file")
-    parser.add_argument(
-        "--scenario",
-        help="scenario name or TOML path: its velocity window for the collision map "
-        "(without it, no map)",
-    )
-    parser.add_argument("--publish-hz", type=float, default=10.0, help="view update rate")
-    parser.add_argument(
-        "--collision-map-hz", type=float, default=2.0, help="collision map recompute rate"
-    )
-    parser.add_argument(
-        "--arrow-stride-cells", type=int, default=2, help="one velocity arrow per N cells per axis"
-    )
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -215,30 +133,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--robot", default="r0", help="robot name in the keys (default r0)")
     p.add_argument("--prefix", default="pvonav", help="key prefix (default pvonav)")
     p.add_argument("--threads", type=int, default=1, help="torch threads for the collision map")
-    _add_viewer_arguments(p)
+    add_viewer_arguments(p)
     add_zenoh_arguments(p)
     add_trust_arguments(p, identity="viewer")
     p.set_defaults(mode="client")
-
-
-def _options_from_args(args: argparse.Namespace) -> ViewerOptions:
-    scenario = None
-    if args.scenario is not None:
-        from shared.scenario import load_scenario  # noqa: PLC0415
-
-        scenario = load_scenario(args.scenario)
-    return ViewerOptions(
-        keys=Keys(prefix=args.prefix, robot=args.robot),
-        zenoh=zenoh_options_from_args(args),
-        credentials=args.credentials,
-        identity=args.identity,
-        port=args.port,
-        record_path=args.record,
-        scenario=scenario,
-        publish_hz=args.publish_hz,
-        collision_map_hz=args.collision_map_hz,
-        arrow_stride_cells=args.arrow_stride_cells,
-    )
 
 
 def _print_line(text: str) -> None:
@@ -251,7 +149,7 @@ def cmd(args: argparse.Namespace) -> int:
         print(MISSING_SDK, file=sys.stderr)
         return EXIT_BAD_INPUT
     try:
-        options = _options_from_args(args)
+        options = options_from_args(args)
         if options.scenario is not None:
             limit_torch_threads(args.threads)
     except ValueError as error:  # ScenarioError is a ValueError
@@ -265,14 +163,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     from shared.service import common_parser  # noqa: PLC0415
 
     parser = common_parser(SERVICE, description=DESCRIPTION)
-    _add_viewer_arguments(parser)
+    add_viewer_arguments(parser)
     args = parser.parse_args(argv)
     init_logging(SERVICE, level=str(args.log_level).upper())
     if not foxglove_available():
         logger.error("%s", MISSING_SDK)
         return EXIT_BAD_INPUT
     try:
-        options = _options_from_args(args)
+        options = options_from_args(args)
         if options.scenario is not None:
             limit_torch_threads(args.threads)
     except ValueError as error:
@@ -290,7 +188,7 @@ class _Channels:
     def __init__(self) -> None:
         import foxglove  # noqa: PLC0415
 
-        from services.viewer.channels import CHANNELS  # noqa: PLC0415
+        from shared.viz.channels import CHANNELS  # noqa: PLC0415
 
         self.context = foxglove.Context()
         self._by_name = {
@@ -310,17 +208,16 @@ class _Channels:
 
 
 class _View:
-    """Converts the newest input of each kind (:class:`~services.viewer.channels.Scene`) and
+    """Converts the newest input of each kind (:class:`~shared.viz.channels.Scene`) and
     logs it on its channel."""
 
     def __init__(self, options: ViewerOptions, *, channels: _Channels, counters: Counters) -> None:
-        from services.viewer import channels as conv  # noqa: PLC0415
+        from shared.viz.channels import Scene  # noqa: PLC0415
 
-        self._conv = conv
         self._options = options
         self._ch = channels
         self._counters = counters
-        self._scene = conv.Scene(
+        self._scene = Scene(
             arrow_stride_cells=options.arrow_stride_cells,
             max_trajectory_poses=options.max_trajectory_poses,
             trajectory_min_step_m=TRAJECTORY_MIN_STEP_M,
@@ -392,8 +289,10 @@ class _View:
         scenario = self._options.scenario
         if scenario is None:
             return
-        conv = self._conv
-        window = conv.velocity_window(scenario)
+        from services.viewer import collision_map as cmaps  # noqa: PLC0415
+        from shared.viz.channels import Out  # noqa: PLC0415
+
+        window = cmaps.velocity_window(scenario)
         period_s = 1.0 / self._options.collision_map_hz
         seen = 0
         while not stop.is_set():
@@ -404,11 +303,11 @@ class _View:
                 continue
             started = time.monotonic()
             try:
-                cmap = conv.collision_map(grid, window=window)
+                cmap = cmaps.collision_map(grid, window=window)
             except ValueError as error:  # a grid that does not fit the scenario's window
                 self._counters.fault("collision_map", str(error))
             else:
-                out = conv.Out("collision_map", conv.collision_map_grid(cmap))
+                out = Out("collision_map", cmaps.collision_map_grid(cmap))
                 self._ch.log(out, log_time=time.time_ns())
                 self._counters.count_out()
             stop.wait(max(0.0, period_s - (time.monotonic() - started)))

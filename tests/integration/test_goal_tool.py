@@ -15,10 +15,12 @@ from collections.abc import Iterator
 
 import pytest
 
-from services.launcher.tools import TOOL_COMMANDS, build_parser, resolve_key, send_goal
+from services.launcher.tools import TOOL_COMMANDS, build_parser
+from services.launcher.tools.goal import send_goal
 from shared.bus import Bus, Sample, ZenohBus
 from shared.keys import Keys
 from shared.messages import Goal, NavStatus, decode, encode
+from shared.tool_cli import resolve_key
 from shared.zenoh_config import ZenohOptions, build_zenoh_config
 
 from .conftest import DEADLINE_S, free_port, wait_until

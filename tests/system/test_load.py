@@ -32,7 +32,7 @@ import numpy as np
 import pytest
 
 from services.launcher.stack import Stack, StackOptions
-from services.sensor_sim.node import scan_message
+from services.sensor_sim.robot_io import scan_message
 from services.sensor_sim.world import Scan, World
 from shared.bus import Publisher, Sample
 from shared.clock import NS_PER_S, Pacer, SystemClock

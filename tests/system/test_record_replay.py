@@ -27,13 +27,13 @@ import pytest
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 
-from services.launcher.recorder import iter_recording, read_metadata
 from services.launcher.stack import Stack, StackOptions, monitored
 from shared.auth import load_key
 from shared.bus import Sample
 from shared.command_gate import HEADER_BYTES, CommandVerifier
 from shared.keys import Keys
 from shared.messages import GroundTruth, Proposal, Twist, decode
+from shared.recording import iter_recording, read_metadata
 from shared.scenario import Scenario, load_scenario
 
 pytestmark = pytest.mark.system
@@ -60,8 +60,7 @@ def _recorder(
     argv = [
         sys.executable,
         "-m",
-        "services.launcher.recorder",
-        "record",
+        "services.recorder",
         str(out),
         "--connect",
         endpoint,
@@ -252,7 +251,7 @@ def test_lockstep_replay_reproduces_the_proposals(recorded: Recorded, tmp_path: 
             [
                 sys.executable,
                 "-m",
-                "services.launcher.recorder",
+                "services.launcher",
                 "replay",
                 str(recorded.full),
                 "--lockstep",

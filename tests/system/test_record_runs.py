@@ -18,11 +18,11 @@ from uuid import uuid4
 import pytest
 from mcap.reader import make_reader
 
-from services.launcher.recorder import iter_recording, read_metadata, run_path
 from services.launcher.stack import Stack, StackOptions, monitored
-from services.viewer.node import foxglove_available
 from shared.messages import GroundTruth, decode
+from shared.recording import iter_recording, read_metadata, run_path
 from shared.scenario import load_scenario
+from shared.viz import foxglove_available
 
 from .test_record_replay import CROSSROAD, _kill, _recorder, _wait_for_line
 

@@ -5,7 +5,7 @@
   a long corridor (ground-truth velocity 0, and it stays there) and let it go
   (the supervisor leaves ``estop``, and the robot is driven again).
 * ``pvonav list``, ``echo`` and ``hz`` see the running stack as it is.
-* ``python -m services.launcher.example_publisher``, in the simulator's place,
+* ``python -m services.example_driver``, in the simulator's place,
   is a robot the stack can drive: its scans and odometry feed the estimator,
   and it moves on the supervisor's signed commands, never on unsigned, forged
   or replayed ones.
@@ -223,7 +223,7 @@ def test_the_example_publisher_is_a_robot_the_stack_drives(tmp_path: Path) -> No
         driver_log_path = tmp_path / "driver.log"
         driver_log = driver_log_path.open("w")
         driver = subprocess.Popen(
-            [sys.executable, "-m", "services.launcher.example_publisher",
+            [sys.executable, "-m", "services.example_driver",
              "--connect", stack.endpoint, "--prefix", stack.options.prefix,
              "--scenario", str(scenario_path), "--command-key-file", str(stack.key_file),
              "--duration-s", "60"],

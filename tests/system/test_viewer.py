@@ -23,10 +23,13 @@ from uuid import uuid4
 import numpy as np
 import pytest
 
+# tests/unit's reader of protobuf wire bytes (tests/ is on the path of this package's tests).
+from unit.protobuf_wire import ProtoFields
+
 from services.launcher.stack import Stack, StackOptions, free_port
-from services.viewer.node import foxglove_available
 from shared.messages import NAV_STATES, SUPERVISOR_STATES
 from shared.scenario import SCENARIO_DIR, load_scenario
+from shared.viz import foxglove_available
 
 pytestmark = [
     pytest.mark.system,
@@ -132,7 +135,7 @@ class FoxgloveWsClient:
             self.sock.close()
 
 
-def _check_message(schema_name: str, topic: str, payload: bytes, conv: Any) -> dict[str, Any]:
+def _check_message(schema_name: str, topic: str, payload: bytes) -> dict[str, Any]:
     """Decode one message of a viewer channel and check its content; a summary of it."""
     if topic.endswith(("supervisor_state", "proposal", "nav_status")):
         body = json.loads(payload)
@@ -147,7 +150,7 @@ def _check_message(schema_name: str, topic: str, payload: bytes, conv: Any) -> d
             assert 0.0 <= body["p_collision"] <= 1.0
             assert isinstance(body["evasive"], bool) and isinstance(body["stalled"], bool)
         return {"json": body}
-    f = conv.ProtoFields(payload)
+    f = ProtoFields(payload)
     if schema_name == "foxglove.Grid":
         columns, row_stride = f.fixed32(4), f.fixed32(6)
         data = f.raw(9)
@@ -201,7 +204,7 @@ def _crossroad_with_pvonav_rule(directory: Path) -> Path:
 
 def test_viewer_streams_every_channel_and_records_them(tmp_path: Path) -> None:
     mcap_reader = pytest.importorskip("mcap.reader", reason="the mcap reader: pip install mcap")
-    from services.viewer import channels as conv
+    from shared.viz import channels as conv
 
     started = time.monotonic()
     deadline = started + TEST_BUDGET_S - 10.0  # leaves time to stop everything
@@ -263,7 +266,7 @@ def test_viewer_streams_every_channel_and_records_them(tmp_path: Path) -> None:
                 sub_id, _log_time_ns = struct.unpack_from("<IQ", payload, 1)
                 channel = by_subscription[sub_id]
                 summary = _check_message(
-                    channel.get("schemaName", ""), channel["topic"], payload[13:], conv
+                    channel.get("schemaName", ""), channel["topic"], payload[13:]
                 )
                 seen.setdefault(channel["topic"], summary)
                 arrows = max(arrows, summary.get("arrows", 0))
@@ -284,7 +287,7 @@ def test_viewer_streams_every_channel_and_records_them(tmp_path: Path) -> None:
         for schema, channel, message in reader.iter_messages():
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
             if counts[channel.topic] == 1:
-                _check_message(schema.name if schema else "", channel.topic, message.data, conv)
+                _check_message(schema.name if schema else "", channel.topic, message.data)
     assert required <= set(counts) <= topics
     assert recorded[conv.TOPICS["grid"]] == "foxglove.Grid"
     assert recorded[conv.TOPICS["pose"]] == "foxglove.PoseInFrame"

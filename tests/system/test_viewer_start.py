@@ -36,11 +36,12 @@ from uuid import uuid4
 import pytest
 
 from services.launcher.stack import Stack, StackOptions, free_port
-from services.viewer.node import SUBPROTOCOL, foxglove_available
+from services.viewer.node import SUBPROTOCOL
 from shared.keys import Keys
 from shared.messages import Goal, NavStatus, Odometry, encode, quaternion_from_yaw
 from shared.scenario import load_scenario
 from shared.trust import stack_credentials_dir
+from shared.viz import foxglove_available
 
 from .conftest import identity_bus
 from .test_viewer import OP_BINARY, OP_TEXT, FoxgloveWsClient

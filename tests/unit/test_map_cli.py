@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from services.launcher.cli import main
+from shared.map_server import load_map_server
 from shared.scenario import load_scenario, parse_scenario, scenario_to_dict
-from shared.static_map import StaticMap, load_map_server, static_map_from_scenario
+from shared.static_map import StaticMap, static_map_from_scenario
 
 
 def write_map_server(static_map: StaticMap, folder: Path) -> Path:

@@ -16,18 +16,11 @@ import pytest
 from mcap.reader import make_reader
 
 from services.launcher.mcap_report import write_mcap_report
-from services.launcher.recorder import (
-    LEGACY_PREFIX_BYTES,
-    METADATA_NAME,
-    SIGNED_MESSAGE_ENCODING,
-    Recorder,
-    command_payload,
-    iter_recording,
-    read_metadata,
-    remap_key,
-)
+from services.launcher.replay import remap_key
 from services.pvo_planner.node import propose
 from services.pvo_planner.planner import Planner
+from services.recorder.config import RecorderConfig
+from services.recorder.writer import Recorder
 from services.sensor_sim.node import _ground_truth
 from services.sensor_sim.oracle import oracle_grid
 from services.sensor_sim.world import World
@@ -37,6 +30,14 @@ from shared.clock import FakeClock
 from shared.command_gate import HEADER_BYTES, CommandSealer, CommandVerifier
 from shared.keys import Keys
 from shared.messages import GridMsg, Proposal, Twist, decode, encode
+from shared.recording import (
+    LEGACY_PREFIX_BYTES,
+    METADATA_NAME,
+    SIGNED_MESSAGE_ENCODING,
+    command_payload,
+    iter_recording,
+    read_metadata,
+)
 from shared.scenario import load_scenario
 
 STEPS = 12
@@ -193,7 +194,10 @@ def test_command_payload_reads_pvc2_and_the_older_bare_tag() -> None:
 def test_queue_bound_drops_and_counts(tmp_path: Path) -> None:
     with (tmp_path / "small.mcap").open("wb") as stream:
         recorder = Recorder(
-            stream, keys=KEYS, metadata={}, max_queue_messages=3, max_queue_bytes=1 << 20
+            stream,
+            keys=KEYS,
+            metadata={},
+            config=RecorderConfig(max_queue_messages=3, max_queue_bytes=1 << 20),
         )
         # Writer thread not started yet: the queue fills and the rest is dropped.
         for i in range(5):
@@ -245,7 +249,7 @@ def test_timed_replay_keeps_the_recorded_timing_scaled_by_rate_and_only_the_keys
     recording: tuple[Path, dict[int, Proposal]],
 ) -> None:
     """``pvonav replay --rate 2 --only grid``: grids only, at half the recorded intervals."""
-    from services.launcher.recorder import iter_recording, replay_timed
+    from services.launcher.replay import replay_timed
     from shared.bus import InMemoryBus
 
     path, _ = recording

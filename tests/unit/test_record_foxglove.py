@@ -27,19 +27,13 @@ from mcap.reader import make_reader
 from mcap.records import Schema
 from mcap.writer import Writer
 
-from services.launcher.recorder import (
-    PVONAV_ENCODINGS,
-    PvonavDecoderFactory,
-    Recorder,
-    channel_spec,
-    command_payload,
-    iter_recording,
-    json_schema,
-)
-from services.sensor_sim.node import _ground_truth, _odometry, scan_message
+from services.recorder.config import RecorderConfig
+from services.recorder.schema import channel_spec, json_schema
+from services.recorder.writer import Recorder
+from services.sensor_sim.node import _ground_truth
 from services.sensor_sim.oracle import oracle_grid
+from services.sensor_sim.robot_io import odometry_message, scan_message
 from services.sensor_sim.world import World
-from services.viewer.node import foxglove_available
 from shared.bus import Sample
 from shared.clock import FakeClock
 from shared.command_gate import CommandSealer
@@ -56,7 +50,14 @@ from shared.messages import (
     decode,
     encode,
 )
+from shared.recording import (
+    PVONAV_ENCODINGS,
+    PvonavDecoderFactory,
+    command_payload,
+    iter_recording,
+)
 from shared.scenario import load_scenario
+from shared.viz import foxglove_available
 
 KEYS = Keys(prefix="fox", robot="r3")
 SEALER = CommandSealer(b"k" * 32, key_expr=KEYS.cmd_vel)  # the supervisor's PVC2 seal
@@ -154,7 +155,7 @@ def _step_samples(world: World, k: int, *, stamp_ns: int, done: bool) -> list[Sa
         reason="",
     )
     messages: list[tuple[str, MessageBase]] = [
-        (KEYS.odometry, _odometry(world, seq=k, stamp_ns=stamp_ns)),
+        (KEYS.odometry, odometry_message(world, seq=k, stamp_ns=stamp_ns)),
         (KEYS.scan, scan),
         (KEYS.grid, grid),
         (KEYS.ground_truth, truth),
@@ -194,7 +195,7 @@ def _record(path: Path, *, foxglove: bool) -> None:
             keys=KEYS,
             metadata={"prefix": KEYS.prefix, "robot": KEYS.robot},
             clock=clock,
-            foxglove=foxglove,
+            config=RecorderConfig(foxglove=foxglove),
         ) as recorder,
     ):
         recorder.offer(Sample(key=KEYS.goal, payload=encode(goal)))
@@ -249,7 +250,7 @@ def _decoded(path: Path) -> dict[str, list[tuple[Any, Any]]]:
 
 @needs_sdk
 def test_every_channel_decodes_with_the_standard_reader_and_its_plugins(recording: Path) -> None:
-    from services.viewer.channels import CHANNELS
+    from shared.viz.channels import CHANNELS
 
     with recording.open("rb") as stream:
         summary = make_reader(stream).get_summary()
@@ -362,7 +363,7 @@ def test_without_the_view_the_file_holds_the_pvonav_channels_only(tmp_path: Path
 def test_an_undecodable_message_is_recorded_but_left_out_of_the_view(tmp_path: Path) -> None:
     with (
         (tmp_path / "bad.mcap").open("wb") as stream,
-        Recorder(stream, keys=KEYS, metadata={}, foxglove=True) as recorder,
+        Recorder(stream, keys=KEYS, metadata={}, config=RecorderConfig(foxglove=True)) as recorder,
     ):
         recorder.offer(Sample(key=KEYS.grid, payload=b"not a grid"))
     stats = recorder.stats()
@@ -431,14 +432,14 @@ def test_goal_and_nav_status_are_recorded_with_their_schemas() -> None:
 
 
 def test_the_view_needs_the_sdk(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    from services.launcher import recorder
+    from services.recorder import foxglove_view
 
-    monkeypatch.setattr(recorder, "foxglove_available", lambda: False)
+    monkeypatch.setattr(foxglove_view, "foxglove_available", lambda: False)
     with (
         (tmp_path / "x.mcap").open("wb") as stream,
         pytest.raises(ValueError, match=r"pvonav\[viz\]"),
     ):
-        Recorder(stream, keys=KEYS, metadata={}, foxglove=True)
+        Recorder(stream, keys=KEYS, metadata={}, config=RecorderConfig(foxglove=True))
 
 
 def test_record_without_the_sdk_says_so_and_records_the_pvonav_channels(
@@ -446,14 +447,14 @@ def test_record_without_the_sdk_says_so_and_records_the_pvonav_channels(
 ) -> None:
     import argparse
 
-    from services.launcher import recorder
+    from services.recorder import foxglove_view, node
 
     parser = argparse.ArgumentParser()
-    recorder.add_parsers(parser.add_subparsers(dest="command"))
+    node.add_parser(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["record", "out.mcap"])
     assert (args.new_run, args.no_foxglove) == ("split", False)
     assert parser.parse_args(["record", "o.mcap", "--new-run", "stop"]).new_run == "stop"
-    assert recorder._foxglove_wanted(parser.parse_args(["record", "o", "--no-foxglove"])) is False
-    monkeypatch.setattr(recorder, "foxglove_available", lambda: False)
-    assert recorder._foxglove_wanted(args) is False
+    assert node._foxglove_wanted(parser.parse_args(["record", "o", "--no-foxglove"])) is False
+    monkeypatch.setattr(foxglove_view, "foxglove_available", lambda: False)
+    assert node._foxglove_wanted(args) is False
     assert "install pvonav[viz] for the Foxglove topics" in capsys.readouterr().err

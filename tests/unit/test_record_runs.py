@@ -20,26 +20,20 @@ from typing import IO, Any
 import pytest
 from mcap.writer import CompressionType
 
+from services.launcher.cli import main
 from services.launcher.mcap_report import MixedRunsError, write_mcap_report
-from services.launcher.recorder import (
-    RUN_SERVICES,
-    Recorder,
-    RunTracker,
-    _RunFile,
-    iter_recording,
-    main,
-    read_metadata,
-    run_path,
-)
 from services.pvo_planner.node import propose
 from services.pvo_planner.planner import Planner
-from services.sensor_sim.node import _ground_truth, _odometry
+from services.recorder.writer import Recorder, RunFile
+from services.sensor_sim.node import _ground_truth
 from services.sensor_sim.oracle import oracle_grid
+from services.sensor_sim.robot_io import odometry_message
 from services.sensor_sim.world import World
 from shared.bus import Sample
 from shared.clock import FakeClock
 from shared.keys import Keys
 from shared.messages import GridMsg, GroundTruth, Odometry, decode, encode
+from shared.recording import RUN_SERVICES, RunTracker, iter_recording, read_metadata, run_path
 from shared.scenario import load_scenario
 
 KEYS = Keys(prefix="runs", robot="r1")
@@ -54,7 +48,11 @@ def _run(sink: Sink, *, steps: int, clock: FakeClock, clearance_m: float | None 
     for k in range(steps + 1):
         stamp_ns = clock.wall_ns()
         done = k == steps
-        sink(Sample(key=KEYS.odometry, payload=encode(_odometry(world, seq=k, stamp_ns=stamp_ns))))
+        sink(
+            Sample(
+                key=KEYS.odometry, payload=encode(odometry_message(world, seq=k, stamp_ns=stamp_ns))
+            )
+        )
         truth = _ground_truth(world, seq=k, stamp_ns=stamp_ns, done=done)
         if clearance_m is not None:
             truth = dataclasses.replace(truth, clearance_m=clearance_m)
@@ -111,7 +109,7 @@ def _truth(step: int, *, done: bool = False) -> bytes:
 
 def _odom(seq: int) -> bytes:
     world = World(load_scenario("crossroad"), seed=1)
-    return encode(_odometry(world, seq=seq, stamp_ns=1))
+    return encode(odometry_message(world, seq=seq, stamp_ns=1))
 
 
 def test_a_new_run_begins_when_the_stack_comes_back_after_it_all_left() -> None:
@@ -293,7 +291,7 @@ def _mixed_file(path: Path) -> None:
     """Two runs in one file, as an older recorder left them: one writer for everything."""
     clock = FakeClock()
     with path.open("wb") as stream:
-        file = _RunFile(
+        file = RunFile(
             stream,
             keys=KEYS,
             metadata={"prefix": KEYS.prefix, "robot": KEYS.robot, "scenario": "crossroad"},

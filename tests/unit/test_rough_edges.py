@@ -19,7 +19,8 @@ from typing import Any
 
 import pytest
 
-from services.launcher import cli
+from services.launcher import cli, up_cmd
+from services.launcher.args import print_summary
 from services.launcher.closed_loop import ObstacleRecord, RunResult, StepRecord
 from services.launcher.report import run_title, strict_json, write_report
 from services.launcher.stack import Stack, StackOptions, StackRun, port_in_use
@@ -148,7 +149,7 @@ def test_trajectory_json_is_strict_json_with_null_for_non_finite(tmp_path: Path)
 
 def test_the_json_summary_line_is_strict_json(capsys: pytest.CaptureFixture[str]) -> None:
     summary = run_with_non_finite_values().summary()
-    cli._print_summary(summary, as_json=True)
+    print_summary(summary, as_json=True)
     line = capsys.readouterr().out.strip()
     parsed = strict_loads(line)
     assert isinstance(parsed, dict)
@@ -310,7 +311,7 @@ def test_wait_alive_returns_once_every_service_holds_its_token(tmp_path: Path) -
 
 
 def test_the_ready_line_names_every_service(capsys: pytest.CaptureFixture[str]) -> None:
-    cli._print_ready(("supervisor", "pvo_planner", "sensor_sim"))
+    up_cmd._print_ready(("supervisor", "pvo_planner", "sensor_sim"))
     captured = capsys.readouterr()
     assert captured.out == ""
     assert captured.err == "stack ready: supervisor, pvo_planner, sensor_sim\n"

@@ -2,7 +2,7 @@
 ``evasive``/``stalled`` fields on the viewer's JSON channels.
 
 Foxglove messages are read back from their protobuf wire bytes
-(:class:`~services.viewer.channels.ProtoFields`; field numbers from
+(:class:`protobuf_wire.ProtoFields`; field numbers from
 ``foxglove/PosesInFrame.proto`` and ``foxglove/Pose.proto``).
 """
 
@@ -15,14 +15,19 @@ from typing import Any
 
 import numpy as np
 import pytest
+from protobuf_wire import ProtoFields
 
-from services.launcher import recorder, tools
+from services.launcher import replay
+from services.recorder.schema import channel_spec
 from services.viewer import node
+from services.viewer.config import ViewerOptions
 from shared.bus import InMemoryBus
 from shared.clock import NS_PER_S, FakeClock
 from shared.keys import Keys
 from shared.messages import Proposal, RouteMsg, SupervisorState, encode
 from shared.service import Counters
+from shared.tool_cli import resolve_key
+from shared.viz import foxglove_available
 from shared.zenoh_config import ZenohOptions
 
 POSES_FRAME_ID, POSES_POSES = 2, 3
@@ -31,9 +36,18 @@ POSE_POSITION, POSE_ORIENTATION = 1, 2
 
 @pytest.fixture
 def conv() -> ModuleType:
-    if not node.foxglove_available():
+    if not foxglove_available():
         pytest.skip("foxglove-sdk not installed: install pvonav[viz]")
-    from services.viewer import channels
+    from shared.viz import convert
+
+    return convert
+
+
+@pytest.fixture
+def channels() -> ModuleType:
+    if not foxglove_available():
+        pytest.skip("foxglove-sdk not installed: install pvonav[viz]")
+    from shared.viz import channels
 
     return channels
 
@@ -50,8 +64,8 @@ def _route(points_m: list[list[float]], *, seq: int = 0) -> RouteMsg:
     )
 
 
-def _positions_and_yaws(conv: ModuleType, data: bytes) -> tuple[list[Any], list[float]]:
-    f = conv.ProtoFields(data)
+def _positions_and_yaws(data: bytes) -> tuple[list[Any], list[float]]:
+    f = ProtoFields(data)
     assert f.string(POSES_FRAME_ID) == "odom"
     positions, yaws = [], []
     for pose in f.messages(POSES_POSES):
@@ -67,22 +81,22 @@ def _positions_and_yaws(conv: ModuleType, data: bytes) -> tuple[list[Any], list[
 
 def test_route_is_one_pose_per_point_each_facing_the_next(conv: ModuleType) -> None:
     msg = _route([[0.0, -4.0], [0.0, -1.0], [2.0, 1.0]])
-    positions, yaws = _positions_and_yaws(conv, conv.route(msg).encode())
+    positions, yaws = _positions_and_yaws(conv.route(msg).encode())
     assert positions == [(0.0, -4.0), (0.0, -1.0), (2.0, 1.0)]
     # north, then north-east; the goal keeps the last leg's heading
     assert yaws == pytest.approx([math.pi / 2, math.pi / 4, math.pi / 4])
-    ts = conv.ProtoFields(conv.route(msg).encode()).message(1)
+    ts = ProtoFields(conv.route(msg).encode()).message(1)
     assert (ts.varint(1), ts.varint(2)) == (3, 7)
 
 
 def test_no_route_is_no_poses(conv: ModuleType) -> None:
-    positions, _yaws = _positions_and_yaws(conv, conv.route(_route([])).encode())
+    positions, _yaws = _positions_and_yaws(conv.route(_route([])).encode())
     assert positions == []
 
 
-def test_route_has_its_own_topic(conv: ModuleType) -> None:
-    assert conv.TOPICS["route"] == "/pvonav/route"
-    assert len(set(conv.TOPICS.values())) == len(conv.TOPICS)
+def test_route_has_its_own_topic(channels: ModuleType) -> None:
+    assert channels.TOPICS["route"] == "/pvonav/route"
+    assert len(set(channels.TOPICS.values())) == len(channels.TOPICS)
 
 
 # --- the viewer's loop: new routes at once, the held one again every refresh -------------
@@ -102,7 +116,7 @@ def test_viewer_logs_a_new_route_at_once_and_repeats_the_held_one(conv: ModuleTy
     clock = FakeClock()
     channel = _Log()
     view = node._View(
-        node.ViewerOptions(keys=keys, zenoh=ZenohOptions(mode="client")),
+        ViewerOptions(keys=keys, zenoh=ZenohOptions(mode="client")),
         channels=channel,  # type: ignore[arg-type]
         counters=Counters(service="viewer", clock=clock),
     )
@@ -128,7 +142,7 @@ def test_viewer_logs_a_new_route_at_once_and_repeats_the_held_one(conv: ModuleTy
         publisher.put(encode(_route([[0.0, 0.0], [0.0, 1.0]], seq=1)))
         tick()
         assert len(channel.messages) == 3  # a change goes out at once
-        positions, _yaws = _positions_and_yaws(conv, channel.messages[2][0])
+        positions, _yaws = _positions_and_yaws(channel.messages[2][0])
         assert positions == [(0.0, 0.0), (0.0, 1.0)]
         publisher.put(b"not a route")
         tick()
@@ -139,7 +153,9 @@ def test_viewer_logs_a_new_route_at_once_and_repeats_the_held_one(conv: ModuleTy
 # --- JSON channels: the new flags ------------------------------------------------------
 
 
-def test_proposal_and_supervisor_state_json_carry_evasive_and_stalled(conv: ModuleType) -> None:
+def test_proposal_and_supervisor_state_json_carry_evasive_and_stalled(
+    channels: ModuleType,
+) -> None:
     proposal = Proposal(
         seq=1,
         stamp_ns=2,
@@ -170,9 +186,9 @@ def test_proposal_and_supervisor_state_json_carry_evasive_and_stalled(conv: Modu
         stalled=True,
     )
     for message, flags in ((proposal, ("evasive", "stalled")), (state, ("stalled",))):
-        schema = conv.json_schema_of(type(message))
+        schema = channels.json_schema_of(type(message))
         props = schema["properties"]
-        body = json.loads(json.dumps(conv.message_json(message)))
+        body = json.loads(json.dumps(channels.message_json(message)))
         assert set(props) == set(body)
         for name in flags:
             assert props[name] == {"type": "boolean"}
@@ -184,14 +200,14 @@ def test_proposal_and_supervisor_state_json_carry_evasive_and_stalled(conv: Modu
 
 def test_route_short_name_for_echo_hz_and_replay() -> None:
     keys = Keys(prefix="p", robot="r7")
-    assert tools.resolve_key(keys, "route") == keys.route == "p/r7/planner/route"
-    assert recorder._resolve_only("route,scan", keys) == [keys.route, keys.scan]
+    assert resolve_key(keys, "route") == keys.route == "p/r7/planner/route"
+    assert replay.only_keys("route,scan", keys) == [keys.route, keys.scan]
 
 
 def test_record_writes_the_route_with_its_schema() -> None:
     # `pvonav record` subscribes to keys.all; each key's channel comes from its message type.
     keys = Keys()
-    spec = recorder.channel_spec(keys, keys.route)
+    spec = channel_spec(keys, keys.route)
     assert spec.schema_name == "RouteMsg"
     schema = json.loads(spec.schema_data)
     assert {"frame_id", "points_m", "length_m", "goal_m"} <= set(schema["properties"])

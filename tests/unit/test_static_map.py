@@ -12,14 +12,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from shared.map_server import MapError, load_map_server, load_map_server_grid
 from shared.scenario import BoxObstacle, PolygonObstacle, Scenario, WorldSpec, load_scenario
-from shared.static_map import (
-    MapError,
-    StaticMap,
-    load_map_server,
-    load_map_server_grid,
-    static_map_from_scenario,
-)
+from shared.static_map import StaticMap, static_map_from_scenario
 
 MAP_DIR = Path(__file__).resolve().parents[1] / "data" / "maps"
 

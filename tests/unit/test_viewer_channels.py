@@ -1,7 +1,8 @@
-"""The viewer's pure conversions: pvonav messages -> Foxglove schema messages.
+"""The viewer's pure conversions: pvonav messages -> Foxglove schema messages
+(:mod:`shared.viz.convert`, the viewer's collision map in :mod:`services.viewer.collision_map`).
 
 Each Foxglove message is read back from its protobuf wire bytes
-(:class:`ProtoFields`, field numbers from the Foxglove schemas), so these
+(:class:`protobuf_wire.ProtoFields`, field numbers from the Foxglove schemas), so these
 tests check what a Foxglove client receives, not only what was computed.
 """
 
@@ -16,8 +17,10 @@ from typing import Any
 
 import numpy as np
 import pytest
+from protobuf_wire import ProtoFields
 
 from services.viewer import node
+from services.viewer.config import ViewerOptions
 from shared.geometry import GridGeometry
 from shared.keys import Keys
 from shared.messages import (
@@ -28,10 +31,11 @@ from shared.messages import (
     quantise_velocity_pdf,
     quaternion_from_yaw,
 )
+from shared.viz import foxglove_available
 from shared.zenoh_config import ZenohOptions
 
 needs_sdk = pytest.mark.skipif(
-    not node.foxglove_available(), reason="foxglove-sdk not installed: install pvonav[viz]"
+    not foxglove_available(), reason="foxglove-sdk not installed: install pvonav[viz]"
 )
 
 # Foxglove schema field numbers (foxglove/*.proto).
@@ -44,11 +48,29 @@ FLOAT32, INT16 = 7, 4
 
 @pytest.fixture
 def conv() -> ModuleType:
-    if not node.foxglove_available():
+    if not foxglove_available():
         pytest.skip("foxglove-sdk not installed: install pvonav[viz]")
-    from services.viewer import channels
+    from shared.viz import convert
+
+    return convert
+
+
+@pytest.fixture
+def channels() -> ModuleType:
+    if not foxglove_available():
+        pytest.skip("foxglove-sdk not installed: install pvonav[viz]")
+    from shared.viz import channels
 
     return channels
+
+
+@pytest.fixture
+def cmaps() -> ModuleType:
+    if not foxglove_available():
+        pytest.skip("foxglove-sdk not installed: install pvonav[viz]")
+    from services.viewer import collision_map
+
+    return collision_map
 
 
 def _xyz(fields: Any) -> tuple[float, float, float]:
@@ -108,7 +130,7 @@ def test_occupancy_grid_is_row_major_over_y_with_occupancy_and_label_per_cell(
     labels = rng.integers(-1, 4, size=(nx, ny))
     msg = _grid_msg(occupancy=occupancy, labels=labels, pdf=_uniform_pdf(9, nx, ny))
 
-    g = conv.ProtoFields(conv.occupancy_grid(msg).encode())
+    g = ProtoFields(conv.occupancy_grid(msg).encode())
 
     assert g.string(GRID["frame_id"]) == "odom"
     ts = g.message(GRID["timestamp"])
@@ -203,7 +225,7 @@ def test_velocity_arrows_are_mean_velocities_of_occupied_object_cells(conv: Modu
 def test_velocity_scene_draws_one_arrow_per_cell_along_its_velocity(conv: ModuleType) -> None:
     msg, _cells = _field_msg()
     arrows = conv.velocity_arrows(msg, stride_cells=1)
-    update = conv.ProtoFields(conv.velocity_scene(arrows, stamp_ns=7).encode())
+    update = ProtoFields(conv.velocity_scene(arrows, stamp_ns=7).encode())
     (entity,) = update.messages(2)  # SceneUpdate.entities
     assert entity.string(2) == "odom"  # SceneEntity.frame_id
     assert entity.string(3) == "velocity_field"  # SceneEntity.id
@@ -262,7 +284,7 @@ def test_laser_scan_is_placed_at_the_robot_pose_and_drops_invalid_ranges(
         linear_mps=(0.0, 0.0, 0.0),
         angular_radps=(0.0, 0.0, 0.0),
     )
-    f = conv.ProtoFields(conv.laser_scan(scan, robot=robot).encode())
+    f = ProtoFields(conv.laser_scan(scan, robot=robot).encode())
     assert f.string(2) == "odom"
     pose = f.message(3)
     assert _xyz(pose.message(POSE_POSITION))[:2] == (1.5, -2.0)
@@ -276,7 +298,7 @@ def test_laser_scan_is_placed_at_the_robot_pose_and_drops_invalid_ranges(
 def test_trajectory_holds_every_pose_in_order(conv: ModuleType) -> None:
     path = np.array([[0.0, -4.0], [0.1, -3.9], [0.3, -3.5]])
     yaws = np.array([0.0, 0.1, 0.2])
-    f = conv.ProtoFields(conv.trajectory(path, yaws_rad=yaws, stamp_ns=1).encode())
+    f = ProtoFields(conv.trajectory(path, yaws_rad=yaws, stamp_ns=1).encode())
     assert f.string(2) == "odom"
     poses = f.messages(3)
     assert [_xyz(p.message(POSE_POSITION))[:2] for p in poses] == [tuple(p) for p in path]
@@ -287,10 +309,10 @@ def test_trajectory_holds_every_pose_in_order(conv: ModuleType) -> None:
 
 
 @needs_sdk
-def test_velocity_window_of_the_crossroad_is_the_robots_whole_box(conv: ModuleType) -> None:
+def test_velocity_window_of_the_crossroad_is_the_robots_whole_box(cmaps: ModuleType) -> None:
     from shared.scenario import load_scenario
 
-    window = conv.velocity_window(load_scenario("crossroad"))
+    window = cmaps.velocity_window(load_scenario("crossroad"))
     assert window.min_cells_per_step == (-5, 0)
     assert window.max_cells_per_step == (5, 5)
     assert window.shape == (11, 6)
@@ -303,7 +325,7 @@ def test_velocity_window_of_the_crossroad_is_the_robots_whole_box(conv: ModuleTy
 
 
 @needs_sdk
-def test_collision_map_matches_the_pvo_velocity_by_velocity(conv: ModuleType) -> None:
+def test_collision_map_matches_the_pvo_velocity_by_velocity(cmaps: ModuleType) -> None:
     import torch
 
     from services.pvo_planner.pvo import collision_probability
@@ -323,13 +345,13 @@ def test_collision_map_matches_the_pvo_velocity_by_velocity(conv: ModuleType) ->
     msg = _grid_msg(
         occupancy=occupancy, labels=labels, pdf=pdf, origin_cell=(0, 0), v=v, num_objects=1
     )
-    window = conv.VelocityWindow(
+    window = cmaps.VelocityWindow(
         min_cells_per_step=(-2, -1),
         max_cells_per_step=(2, 2),
         horizon_steps=3,
         robot_radius_cells=1.0,
     )
-    cmap = conv.collision_map(msg, window=window)
+    cmap = cmaps.collision_map(msg, window=window)
     assert cmap.p_collision.shape == (4, 5)  # rows vy -1..2, columns vx -2..2
 
     grid = msg.to_grid()
@@ -350,7 +372,7 @@ def test_collision_map_matches_the_pvo_velocity_by_velocity(conv: ModuleType) ->
     assert cmap.p_collision[3, 2] > 0.5  # (0, 2)
     assert cmap.p_collision[0, 2] < 0.01  # (0, -1)
 
-    g = conv.ProtoFields(conv.collision_map_grid(cmap).encode())
+    g = ProtoFields(cmaps.collision_map_grid(cmap).encode())
     assert g.string(GRID["frame_id"]) == "pvo_velocity"
     assert g.fixed32(GRID["column_count"]) == 5
     assert g.fixed32(GRID["row_stride"]) == 20
@@ -362,9 +384,9 @@ def test_collision_map_matches_the_pvo_velocity_by_velocity(conv: ModuleType) ->
 
 
 @needs_sdk
-def test_velocity_window_refuses_an_empty_box(conv: ModuleType) -> None:
+def test_velocity_window_refuses_an_empty_box(cmaps: ModuleType) -> None:
     with pytest.raises(ValueError, match="min"):
-        conv.VelocityWindow(
+        cmaps.VelocityWindow(
             min_cells_per_step=(1, 0),
             max_cells_per_step=(0, 0),
             horizon_steps=1,
@@ -376,7 +398,7 @@ def test_velocity_window_refuses_an_empty_box(conv: ModuleType) -> None:
 
 
 @needs_sdk
-def test_supervisor_state_json_matches_its_schema(conv: ModuleType) -> None:
+def test_supervisor_state_json_matches_its_schema(channels: ModuleType) -> None:
     state = SupervisorState(
         seq=4,
         stamp_ns=9,
@@ -389,21 +411,20 @@ def test_supervisor_state_json_matches_its_schema(conv: ModuleType) -> None:
         num_stale=1,
         num_brakes=1,
     )
-    body = json.loads(json.dumps(conv.message_json(state)))
+    body = json.loads(json.dumps(channels.message_json(state)))
     assert body["state"] == "braking"
     assert body["reason"] == "stale proposal"
     assert body["num_stale"] == 1
-    schema = conv.json_schema_of(SupervisorState)
+    schema = channels.json_schema_of(SupervisorState)
     props = schema["properties"]
     assert set(props) == set(body)
     assert props["state"] == {"type": "string"}
     assert props["num_commands"] == {"type": "integer"}
 
 
-@needs_sdk
-def test_proto_fields_refuses_truncated_bytes(conv: ModuleType) -> None:
+def test_proto_fields_refuses_truncated_bytes() -> None:
     with pytest.raises(ValueError, match=r"truncated|past the end"):
-        conv.ProtoFields(b"\x4a\x10abc")  # field 9, 16 bytes announced, 3 there
+        ProtoFields(b"\x4a\x10abc")  # field 9, 16 bytes announced, 3 there
 
 
 # --- the command without the SDK, and its options ---------------------------------------
@@ -426,13 +447,13 @@ def test_viewer_options_refuse_bad_values(tmp_path: Path) -> None:
     existing = tmp_path / "old.mcap"
     existing.write_bytes(b"")
     with pytest.raises(ValueError, match="exists"):
-        node.ViewerOptions(**base, record_path=existing)
+        ViewerOptions(**base, record_path=existing)
     with pytest.raises(ValueError, match="--port"):
-        node.ViewerOptions(**base, port=70000)
+        ViewerOptions(**base, port=70000)
     with pytest.raises(ValueError, match="--collision-map-hz"):
-        node.ViewerOptions(**base, collision_map_hz=0.0)
+        ViewerOptions(**base, collision_map_hz=0.0)
     with pytest.raises(ValueError, match="--arrow-stride-cells"):
-        node.ViewerOptions(**base, arrow_stride_cells=0)
+        ViewerOptions(**base, arrow_stride_cells=0)
 
 
 @needs_sdk
@@ -446,7 +467,7 @@ def test_viewer_exits_1_when_its_websocket_port_is_taken(
     with socket.socket() as taken, InMemoryBus() as bus:
         taken.bind(("127.0.0.1", 0))
         taken.listen()
-        options = node.ViewerOptions(
+        options = ViewerOptions(
             keys=Keys(), zenoh=ZenohOptions(mode="client"), port=taken.getsockname()[1]
         )
         assert node.run_viewer(options, bus=bus) == 1

@@ -1,9 +1,9 @@
-"""The viewer's and the recorder's one conversion (:class:`~services.viewer.channels.Scene`):
+"""The viewer's and the recorder's one conversion (:class:`~shared.viz.channels.Scene`):
 the robot's pose, the navigation status, the goal marker and the log lines, and the viewer
 sending the goal again for clients that connect later.
 
 Foxglove messages are read back from their protobuf wire bytes
-(:class:`~services.viewer.channels.ProtoFields`; field numbers from
+(:class:`protobuf_wire.ProtoFields`; field numbers from
 ``foxglove/*.proto``).
 """
 
@@ -15,8 +15,10 @@ from types import ModuleType
 from typing import Any
 
 import pytest
+from protobuf_wire import ProtoFields
 
 from services.viewer import node
+from services.viewer.config import ViewerOptions
 from shared.bus import InMemoryBus
 from shared.clock import NS_PER_S, FakeClock
 from shared.keys import Keys
@@ -30,6 +32,7 @@ from shared.messages import (
     quaternion_from_yaw,
 )
 from shared.service import Counters
+from shared.viz import foxglove_available
 from shared.zenoh_config import ZenohOptions
 
 # foxglove/Log.proto, SceneUpdate.proto, SceneEntity.proto, PoseInFrame.proto, FrameTransform.proto
@@ -42,9 +45,9 @@ TF_PARENT, TF_CHILD, TF_TRANSLATION = 2, 3, 4
 
 @pytest.fixture
 def conv() -> ModuleType:
-    if not node.foxglove_available():
+    if not foxglove_available():
         pytest.skip("foxglove-sdk not installed: install pvonav[viz]")
-    from services.viewer import channels
+    from shared.viz import channels
 
     return channels
 
@@ -104,11 +107,11 @@ def test_odometry_is_the_pose_and_the_transform_to_base_link(conv: ModuleType) -
     scene = conv.Scene()
     outs = _by_channel(scene.convert(_odometry(1.5, -0.5)))
     assert set(outs) == {"pose", "tf"}
-    pose = conv.ProtoFields(outs["pose"].payload())
+    pose = ProtoFields(outs["pose"].payload())
     assert pose.string(POSE_IN_FRAME_FRAME) == "odom"
     position = pose.message(POSE_IN_FRAME_POSE).message(1)
     assert (position.double(1), position.double(2)) == (1.5, -0.5)
-    tf = conv.ProtoFields(outs["tf"].payload())
+    tf = ProtoFields(outs["tf"].payload())
     assert (tf.string(TF_PARENT), tf.string(TF_CHILD)) == ("odom", "base_link")
     assert tf.message(TF_TRANSLATION).double(1) == 1.5
 
@@ -120,7 +123,7 @@ def test_the_path_grows_by_a_centimetre_and_goes_out_when_it_grew(conv: ModuleTy
     scene.convert(_odometry(0.001, 0.0))  # under a centimetre: the same pose
     scene.convert(_odometry(0.5, 0.0))
     (out,) = scene.trajectory(stamp_ns=1)
-    assert len(conv.ProtoFields(out.payload()).messages(3)) == 2
+    assert len(ProtoFields(out.payload()).messages(3)) == 2
     assert scene.trajectory(stamp_ns=2) == []  # nothing new
 
 
@@ -156,14 +159,14 @@ def test_nav_status_is_json_with_a_log_line_on_change_and_the_goal_it_follows(
     body = json.loads(first["nav_status"].payload())
     assert body["state"] == "idle" and body["remaining_m"] is None  # +inf
     assert body["goal_m"] == [3.0, 4.0]
-    line = conv.ProtoFields(first["log"].payload())
+    line = ProtoFields(first["log"].payload())
     assert line.string(LOG_MESSAGE).startswith("nav idle: idle now (goal (3.00, 4.00)")
     assert (line.varint(LOG_LEVEL), line.string(LOG_NAME)) == (INFO, "pvo_planner")
     # The same state and goal: JSON only.
     assert [o.channel for o in scene.convert(_status("idle", seq=1))] == ["nav_status"]
     blocked = _by_channel(scene.convert(_status("blocked", seq=2)))
     assert set(blocked) == {"nav_status", "log"}
-    assert conv.ProtoFields(blocked["log"].payload()).varint(LOG_LEVEL) == ERROR
+    assert ProtoFields(blocked["log"].payload()).varint(LOG_LEVEL) == ERROR
     moved = _by_channel(scene.convert(_status("blocked", goal=(0.0, 1.0), seq=3)))
     assert set(moved) == {"nav_status", "goal"}
 
@@ -171,13 +174,13 @@ def test_nav_status_is_json_with_a_log_line_on_change_and_the_goal_it_follows(
 def test_a_goal_is_a_marker_in_the_odometry_frame(conv: ModuleType) -> None:
     scene = conv.Scene()
     (out,) = scene.convert(_goal(yaw=0.3))
-    (entity,) = conv.ProtoFields(out.payload()).messages(UPDATE_ENTITIES)
+    (entity,) = ProtoFields(out.payload()).messages(UPDATE_ENTITIES)
     assert (entity.string(ENTITY_ID), entity.string(ENTITY_FRAME)) == ("goal", "odom")
     disc = entity.messages(ENTITY_CYLINDERS)[0].message(1).message(1)  # pose.position
     assert (disc.double(1), disc.double(2)) == (1.0, -2.0)
     assert len(entity.messages(ENTITY_ARROWS)) == 1  # the heading asked for
     (no_heading,) = conv.Scene().convert(_goal(yaw=None))
-    (entity,) = conv.ProtoFields(no_heading.payload()).messages(UPDATE_ENTITIES)
+    (entity,) = ProtoFields(no_heading.payload()).messages(UPDATE_ENTITIES)
     assert entity.messages(ENTITY_ARROWS) == []
     # The navigation status that follows that goal draws nothing new.
     assert "goal" not in _by_channel(scene.convert(_status("moving", goal=(1.0, -2.0))))
@@ -191,7 +194,7 @@ def test_supervisor_state_changes_are_log_lines(conv: ModuleType) -> None:
     ]
     assert [o.channel for o in scene.convert(_supervisor("running"))] == ["supervisor_state"]
     braking = _by_channel(scene.convert(_supervisor("braking")))
-    line = conv.ProtoFields(braking["log"].payload())
+    line = ProtoFields(braking["log"].payload())
     assert line.string(LOG_MESSAGE) == "supervisor braking: why"
     assert line.varint(LOG_LEVEL) == WARNING
 
@@ -230,7 +233,7 @@ def test_viewer_sends_the_goal_again_for_clients_that_connect_later(conv: Module
     clock = FakeClock()
     channels = _Log()
     view = node._View(
-        node.ViewerOptions(keys=keys, zenoh=ZenohOptions(mode="client")),
+        ViewerOptions(keys=keys, zenoh=ZenohOptions(mode="client")),
         channels=channels,  # type: ignore[arg-type]
         counters=Counters(service="viewer", clock=clock),
     )

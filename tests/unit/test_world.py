@@ -10,15 +10,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.sensor_sim.world import (
-    _ACCEL_SLACK,
-    World,
-    beam_angles,
+from services.sensor_sim.geometry import (
     point_in_polygon,
     polygon_boundary_distance_m,
     ray_disc_distances_m,
     ray_segment_distances_m,
 )
+from services.sensor_sim.world import _ACCEL_SLACK, World, beam_angles
 from shared.scenario import Scenario, load_scenario, parse_scenario, scenario_to_dict
 
 

@@ -1,0 +1,5 @@
+import sys
+
+from services.launcher.tools import main
+
+sys.exit(main())
