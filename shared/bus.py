@@ -113,6 +113,12 @@ class Publisher(Declaration, Protocol):
         """Publish ``payload``; raises :class:`BusError` once closed."""
         ...
 
+    def matched(self) -> bool:
+        """Whether this session knows a subscriber the key reaches (Zenoh's matching
+        status): a put now goes out to it. A new session learns the router's
+        subscriptions shortly after it opens; a put before that may go nowhere."""
+        ...
+
 
 class Subscriber(Declaration, Protocol):
     @property
@@ -319,6 +325,13 @@ class _ZenohPublisher(Handle):
         except zenoh.ZError as exc:
             raise BusError(f"put on {self._key!r} failed: {exc}") from None
 
+    def matched(self) -> bool:
+        if self.closed:
+            return False
+        # A MatchingStatus at run time (its .matching), a bool in zenoh's type stubs.
+        status: object = self._publisher.matching_status
+        return bool(getattr(status, "matching", status))
+
 
 class ZenohBus:
     """A :class:`Bus` over one Zenoh session (see :mod:`shared.zenoh_config`).
@@ -505,6 +518,10 @@ class MemoryNetwork:
         for deliver in targets:
             deliver(sample)
 
+    def _has_subscriber(self, key: str) -> bool:
+        with self._lock:
+            return any(key_expr_intersects(key, expr) for expr, _ in self._subscribers.values())
+
     # -- liveliness --
 
     def _count(self, key: str) -> int:
@@ -580,6 +597,9 @@ class _MemoryPublisher(Handle):
             raise BusError(f"publisher on {self._key!r} is closed")
         self._bus._check_open()
         self._bus.network._publish(self._key, bytes(payload))
+
+    def matched(self) -> bool:
+        return not self.closed and self._bus.network._has_subscriber(self._key)
 
 
 class InMemoryBus:

@@ -53,6 +53,9 @@ class _SealingPublisher(Handle):
     def put(self, payload: bytes) -> None:
         self._inner.put(self._sealer.seal(self._inner.key, payload))
 
+    def matched(self) -> bool:
+        return self._inner.matched()
+
 
 class SecureBus:
     """Seals and opens for ``credentials.identity`` on ``keys``' robot (see the module doc)."""

@@ -17,7 +17,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import cast
 
-from services.launcher.stack import free_port
+from services.launcher.stack_endpoints import free_port
 from shared.bus import Declaration, ZenohBus
 from shared.keys import Keys
 from shared.secure_bus import SecureBus

@@ -5,7 +5,7 @@ contract is :mod:`shared.recording`):
 
 * the trajectory picture and ``trajectory.json`` of :func:`services.launcher.report.write_report`,
   the run rebuilt from ground truth and proposals by
-  :meth:`services.launcher.stack.StackRun.result` (the same code ``pvonav up`` uses);
+  :meth:`services.launcher.stack_run.StackRun.result` (the same code ``pvonav up`` uses);
 * for each of ``--steps``: ``step_NNNN.png`` with the recorded grid's occupancy and
   labels, and ``P_{0:T}`` over every robot velocity of the scenario's limits (not
   only the dynamic window), recomputed from the grid with
@@ -47,7 +47,7 @@ import numpy.typing as npt
 import torch
 
 from services.launcher.report import strict_json, write_report
-from services.launcher.stack import StackRun
+from services.launcher.stack_run import StackRun
 from services.pvo_planner.planner import Planner
 from services.pvo_planner.pvo import collision_probability
 from shared.bus import Sample

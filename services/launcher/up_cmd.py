@@ -363,7 +363,7 @@ def _up_options(args: argparse.Namespace, stack: StackFile) -> tuple[StackOption
 
 def _up_check_listen(options: StackOptions) -> None:
     """Refuse, before anything starts, a port in use or an address not on this machine."""
-    from services.launcher.stack import listen_problem, port_in_use, router_endpoints
+    from services.launcher.stack_endpoints import listen_problem, port_in_use, router_endpoints
 
     if options.port is None:
         listen: tuple[str, ...] = options.listen  # the loopback one: a free port, found later
@@ -382,8 +382,9 @@ def cmd(args: argparse.Namespace) -> int:
     import dataclasses
 
     from services.launcher.report import write_report
-    from services.launcher.stack import is_loopback, run_stack, tls_beyond_loopback
+    from services.launcher.stack_endpoints import is_loopback, tls_beyond_loopback
     from services.launcher.stack_file import DEFAULT_STACK, StackFileError, load_stack
+    from services.launcher.stack_run import run_stack
 
     try:
         stack = load_stack(args.stack if args.stack is not None else DEFAULT_STACK)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import queue
 import threading
@@ -54,34 +55,46 @@ def _grid_128x128x81() -> GridMsg:
     )  # fmt: skip
 
 
-def _connect(pub: Publisher, sub: Subscriber) -> None:
-    """Put warm-up samples until ``sub`` hears one: the route then exists."""
-    warm = encode(EStop(seq=0, stamp_ns=0, engaged=False, source="warm-up"))
-
-    def heard() -> bool:
-        pub.put(warm)
-        return sub.recv(0.01) is not None
-
-    assert wait_until(heard), "no route between the sessions"
-    while sub.latest() is not None:  # forget the warm-up
-        pass
+Listener = Subscriber | queue.Queue[bytes]  # a mailbox, or the queue a callback fills
 
 
-def _quiet(*subs: Subscriber) -> bool:
-    """True once no subscriber has heard anything for 100 ms."""
-    before = [sub.num_received for sub in subs]
-    time.sleep(0.1)
-    return [sub.num_received for sub in subs] == before
+def _next_payload(listener: Listener, timeout_s: float) -> bytes | None:
+    timeout_s = max(0.0, timeout_s)
+    if isinstance(listener, queue.Queue):
+        try:
+            return listener.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+    sample = listener.recv(timeout_s)
+    return None if sample is None else sample.payload
+
+
+def _connect(pub: Publisher, *listeners: Listener) -> None:
+    """Put numbered warm-ups until every listener has heard the latest one put, taking
+    what they heard: the route exists, and nothing put before is still in flight (one
+    link delivers in order, or drops)."""
+    numbers = itertools.count()
+
+    def all_heard_latest() -> bool:
+        latest = encode(EStop(seq=next(numbers), stamp_ns=0, engaged=False, source="warm-up"))
+        pub.put(latest)
+        deadline = time.monotonic() + 0.05
+        for listener in listeners:
+            while (payload := _next_payload(listener, deadline - time.monotonic())) != latest:
+                if payload is None:
+                    return False  # not yet: put the next one
+        return True
+
+    assert wait_until(all_heard_latest), "no route between the sessions"
 
 
 def test_pub_sub_delivers_across_sessions(peer_pair: tuple[ZenohBus, ZenohBus], keys: Keys) -> None:
     a, b = peer_pair
     bus: Bus = b  # ZenohBus is a Bus
     with a.publisher(keys.proposal) as pub, bus.subscriber(keys.proposal) as sub:
-        _connect(pub, sub)
         callback_seen: queue.Queue[bytes] = queue.Queue()
         with b.subscribe(keys.all, lambda s: callback_seen.put(s.payload)):
-            wait_until(lambda: True, timeout_s=0.05)  # let the new subscription propagate
+            _connect(pub, sub, callback_seen)
             sent = [_proposal(seq) for seq in range(1, 6)]
             for msg in sent:
                 pub.put(encode(msg))
@@ -101,27 +114,29 @@ def test_latest_only_keeps_only_the_newest_under_a_burst(
     burst = 500
     with (
         a.publisher(keys.grid) as pub,
+        # The burst's last, put after it on the same link: it waits for room, never dropped.
+        a.publisher(keys.grid, block_when_congested=True) as closer,
         b.subscriber(keys.grid, latest_only=True) as latest,
         b.subscriber(keys.grid, capacity=burst + 10) as witness,
     ):
-        _connect(pub, witness)
-        # Warm-up samples still in flight must land before the burst counts.
-        assert wait_until(lambda: _quiet(latest, witness))
-        latest.latest()
-        witness.latest()
+        _connect(pub, latest, witness)  # no warm-up left in flight to count
         base_received = latest.num_received
-        for seq in range(1, burst + 1):
+        for seq in range(1, burst):
             pub.put(encode(_proposal(seq)))
-        # Wait for the burst to land: the witness FIFO stops growing.
+        closer.put(encode(_proposal(burst)))
+        # The burst has landed (what was not dropped) once the witness hears its last.
         seen: list[int] = []
 
-        def settled() -> bool:
-            before = len(seen)
-            while (sample := witness.recv(0.05)) is not None:
+        def landed() -> bool:
+            while (sample := witness.recv(0.01)) is not None:
                 seen.append(decode(Proposal, sample.payload).seq)
-            return bool(seen) and len(seen) == before
+                if seen[-1] == burst:
+                    return True
+            return False
 
-        assert wait_until(settled)
+        assert wait_until(landed), f"the burst's last never came: {len(seen)} heard"
+        # Each sample goes to the session's subscribers one after the other.
+        assert wait_until(lambda: latest.num_received - base_received >= len(seen))
         newest = latest.latest()
         assert newest is not None
         # Both subscribers heard the same samples; the single slot kept the last.
@@ -163,6 +178,18 @@ def test_liveliness_token_seen_with_history_and_lost_on_close(
     service.close()  # both tokens die with the session
     lost = {events.get(timeout=DEADLINE_S), events.get(timeout=DEADLINE_S)}
     assert lost == {(planner, False), (estimator, False)}
+
+
+def test_a_publisher_is_matched_once_the_other_session_subscribes(
+    peer_pair: tuple[ZenohBus, ZenohBus], keys: Keys
+) -> None:
+    a, b = peer_pair
+    with a.publisher(keys.proposal) as pub:
+        assert not pub.matched()
+        with b.subscribe(keys.proposal, lambda _sample: None):
+            assert wait_until(pub.matched, timeout_s=DEADLINE_S), "never matched"
+        assert wait_until(lambda: not pub.matched(), timeout_s=DEADLINE_S), "still matched"
+    assert not pub.matched()  # closed
 
 
 def test_grid_sized_payload_crosses(peer_pair: tuple[ZenohBus, ZenohBus], keys: Keys) -> None:

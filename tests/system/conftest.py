@@ -15,13 +15,18 @@ all), for input that a :class:`~shared.secure_bus.SecureBus` would never send.
 The launcher's own session (``stack.bus``) is the router identity, whose puts
 every consumer refuses: tests never publish through it, unless to show that.
 
-What the tests observe, each on the launcher's own router session:
+What the tests observe, each on the launcher's own router session, in a
+:class:`MessageLog` (what a callback hears, in order, waited on with a deadline):
 
 * :class:`CommandLog`: every ``cmd_vel`` the supervisor sends, signature
   checked with the stack's key, with the monotonic time it arrived.
 * :class:`StateLog`: the supervisor's ``supervisor/state`` messages.
 * :class:`ProposalLog`: every proposal on the bus (the planner's and the test's own).
-* ground truth through ``services.launcher.stack.monitored``.
+* :class:`TruthLog`, or ground truth by step through ``services.launcher.stack_run.monitored``.
+
+Nothing here sleeps for things to settle: a new session's routes are waited
+for (:func:`warm_route`: a probe heard; :func:`wait_matched`: Zenoh's matching
+status), anything else with :func:`wait_until` or :meth:`MessageLog.wait_for`.
 """
 
 from __future__ import annotations
@@ -36,15 +41,16 @@ import time
 import uuid
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import ExitStack, contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 import pytest
 import zenoh
 
-from services.launcher.stack import Stack, StackOptions, StackRun, monitored
+from services.launcher.stack import Stack, StackOptions
+from services.launcher.stack_run import StackRun, monitored
 from services.sensor_sim.config import SensorSimConfig
 from services.supervisor.config import SupervisorConfig
 from shared.auth import AuthError, load_key
@@ -67,6 +73,10 @@ from shared.scenario import Scenario, load_scenario, scenario_to_dict
 from shared.secure_bus import RefusedCallback, SecureBus
 from shared.trust import Credentials, load_credentials, producers, zenoh_settings
 from shared.zenoh_config import ZenohOptions, build_zenoh_config
+
+# Two hosts on one machine (network namespaces), re-exported: they live in a module of their
+# own, light enough for the monitors that run inside the namespaces (this one imports torch).
+from .netns import NamespacePair, in_namespace, namespace_pair, netns_problem  # noqa: F401
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"
@@ -93,6 +103,8 @@ BLOCK_WAIT_S = (
     )
     / 1e6
 )
+
+T = TypeVar("T")
 
 _STOP_LINE = re.compile(
     r"^(?P<time>\S+ \S+) WARNING supervisor\[(?P<pid>\d+)\] \S+: stop: state (?P<state>\w+), "
@@ -319,6 +331,15 @@ def warm_route(stack: Stack, publisher: Publisher, *, timeout_s: float = 5.0) ->
         assert wait_until(heard, timeout_s=timeout_s), f"no route for {publisher.key}"
 
 
+def wait_matched(publisher: Publisher, *, timeout_s: float = 5.0) -> None:
+    """Wait until ``publisher.matched()``, for a session that cannot :func:`warm_route`: one
+    whose puts the router drops (an attacker's), or that must put only what the test
+    counts."""
+    assert wait_until(publisher.matched, timeout_s=timeout_s, poll_s=0.002), (
+        f"no subscriber matched {publisher.key} within {timeout_s} s"
+    )
+
+
 # --- scenarios -----------------------------------------------------------------------------
 
 
@@ -380,39 +401,50 @@ class Received:
     message: Any
 
 
-@dataclass(slots=True)
-class _Log:
-    items: list[Received] = field(default_factory=list)
-    rejected: list[str] = field(default_factory=list)
-    cond: threading.Condition = field(default_factory=threading.Condition)
+class MessageLog(Generic[T]):
+    """What a callback hears, in order, and waits on it with a deadline.
 
-    def add(self, message: object) -> None:
-        item = Received(time.monotonic_ns(), time.time_ns(), message)
+    The bus's thread appends (:meth:`append`, or a subclass's ``on_sample``); the
+    test reads a snapshot, or waits for the first item from an index on that
+    satisfies a predicate (:meth:`wait_for`), never for time to pass.
+    """
+
+    def __init__(self) -> None:
+        self.items: list[T] = []
+        self.rejected: list[str] = []  # what a subclass's on_sample could not take
+        self.cond = threading.Condition()
+
+    def append(self, item: T) -> None:
         with self.cond:
             self.items.append(item)
             self.cond.notify_all()
 
-    def snapshot(self) -> list[Received]:
+    def reject(self, reason: str) -> None:
+        with self.cond:
+            self.rejected.append(reason)
+
+    def snapshot(self) -> list[T]:
         with self.cond:
             return list(self.items)
 
     def mark(self) -> int:
-        """Index of the next message: ``since(mark)`` gives what came after."""
+        """Index of the next item: ``since(mark)`` gives what came after."""
         with self.cond:
             return len(self.items)
 
-    def index_of(self, item: Received) -> int:
+    def index_of(self, item: T) -> int:
         with self.cond:
             return next(i for i, x in enumerate(self.items) if x is item)
 
-    def since(self, mark: int) -> list[Received]:
+    def since(self, mark: int = 0) -> list[T]:
         with self.cond:
             return self.items[mark:]
 
     def wait_for(
-        self, predicate: Callable[[Received], bool], *, start: int = 0, timeout_s: float
-    ) -> Received | None:
-        """The first message from index ``start`` on that satisfies ``predicate``."""
+        self, predicate: Callable[[T], bool], *, start: int = 0, timeout_s: float
+    ) -> T | None:
+        """The first item from index ``start`` on that satisfies ``predicate`` (called once
+        per item, in order), waiting up to ``timeout_s`` for it; None after that."""
         deadline = time.monotonic() + timeout_s
         index = start
         with self.cond:
@@ -427,6 +459,13 @@ class _Log:
                 self.cond.wait(remaining)
 
 
+class _Log(MessageLog[Received]):
+    """Decoded messages, each with when the test's session got it."""
+
+    def add(self, message: object) -> None:
+        self.append(Received(time.monotonic_ns(), time.time_ns(), message))
+
+
 class CommandLog(_Log):
     """Every ``cmd_vel``: the seal checked with the stack's key, then decoded."""
 
@@ -438,8 +477,7 @@ class CommandLog(_Log):
         try:
             self.add(decode(Twist, self._verifier.open(sample.payload).payload))
         except (AuthError, CodecError) as error:
-            with self.cond:
-                self.rejected.append(str(error))
+            self.reject(str(error))
 
 
 class StateLog(_Log):
@@ -447,8 +485,7 @@ class StateLog(_Log):
         try:
             self.add(decode(SupervisorState, sample.payload))
         except CodecError as error:
-            with self.cond:
-                self.rejected.append(str(error))
+            self.reject(str(error))
 
 
 class ProposalLog(_Log):
@@ -456,8 +493,17 @@ class ProposalLog(_Log):
         try:
             self.add(decode(Proposal, sample.payload))
         except CodecError as error:
-            with self.cond:
-                self.rejected.append(str(error))
+            self.reject(str(error))
+
+
+class TruthLog(_Log):
+    """Ground truth as it arrives (``StackRun.truths`` keeps it by step, without times)."""
+
+    def on_sample(self, sample: Sample) -> None:
+        try:
+            self.add(decode(GroundTruth, sample.payload))
+        except CodecError as error:
+            self.reject(str(error))
 
 
 @dataclass(slots=True)

@@ -605,6 +605,9 @@ class _TappedPublisher:
         self._inner.put(self._tap.seal(payload, skip=self.skip))
         self.skip = 0
 
+    def matched(self) -> bool:
+        return self._inner.matched()
+
     def close(self) -> None:
         self._inner.close()
 

@@ -4,7 +4,7 @@ Two network namespaces, made by the test and joined by one veth pair, stand
 for two machines. Namespace A holds the robot's side: a Zenoh router
 process (listening on A's loopback and on its end of the veth), the
 simulator, the supervisor and a monitor (a client of the router that prints
-what it hears as JSON lines: this file, run as a script). Namespace B holds
+what it hears as JSON lines: this file, run as a module). Namespace B holds
 the planner alone, a client of the router across the veth. Every non-loopback
 address lives on the veth, inside the namespaces; deleting the namespaces at
 the end deletes the veth with them.
@@ -35,25 +35,24 @@ import itertools
 import json
 import math
 import os
-import shutil
 import signal
 import subprocess
 import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager, suppress
+from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
 import pytest
 
-# The monitor runs this file as a script: only light imports here (no torch), so that it
+# The monitor runs this file as a module: only light imports here (no torch), so that it
 # is listening within a second; the test's own heavy imports are in the fixture.
 from shared.auth import AuthError, load_key
-from shared.bus import BusError, Sample, ZenohBus
+from shared.bus import Sample, ZenohBus
 from shared.command_gate import CommandVerifier
 from shared.keys import Keys
 from shared.messages import CodecError, GroundTruth, Proposal, SupervisorState, Twist, decode
@@ -63,13 +62,14 @@ from shared.service import StopSignals
 from shared.trust import load_credentials, make_credentials, zenoh_settings
 from shared.zenoh_config import ZenohOptions, build_zenoh_config
 
+from .netns import NamespacePair, in_namespace, namespace_pair, netns_problem
+
 pytestmark = pytest.mark.system
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEPLOY_SERVICES = REPO_ROOT / "deploy" / "services"
 ADDRESS_A = "10.213.0.1"  # on the veth inside namespace A only
 ADDRESS_B = "10.213.0.2"  # inside namespace B only
-PREFIX_LENGTH = 30
 START_TIMEOUT_S = 45.0  # four Python processes importing torch on two cores
 MOVING_MPS = 0.4
 AT_REST_MPS = 0.01
@@ -80,76 +80,19 @@ RESUME_DEADLINE_S = 20.0  # reconnection (retries up to 1 s apart) and three fre
 STOP_GRACE_S = 3.0
 MONITOR_START_TIMEOUT_S = 15.0
 SETTLED_PROPOSALS = 3
+CONNECT_RETRY_MS = 50  # the monitor's tries to reach the router while it starts
 
 
 # --- namespaces ------------------------------------------------------------------------------
 
-
-def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=10, check=check)
-
-
-def _netns_problem() -> str | None:
-    """Why this test cannot create network namespaces here, or None if it can."""
-    if os.geteuid() != 0:
-        return "needs root to create network namespaces"
-    if shutil.which("ip") is None:
-        return "needs iproute2's `ip` for network namespaces"
-    if shutil.which("setpriv") is None:
-        return "needs util-linux's `setpriv` (children die with the test)"
-    probe = f"pvo-probe-{uuid.uuid4().hex[:8]}"
-    try:
-        made = _ip("netns", "add", probe, check=False)
-    except (OSError, subprocess.TimeoutExpired) as error:
-        return f"`ip netns add` failed: {error}"
-    _ip("netns", "del", probe, check=False)
-    if made.returncode != 0:
-        return f"`ip netns add` failed: {made.stderr.strip()}"
-    return None
+# The names test_network_faults and test_stack_split take from here.
+TwoHosts = NamespacePair
+_netns_problem = netns_problem
 
 
-@dataclass(frozen=True, slots=True)
-class TwoHosts:
-    """Namespace ``a`` (the robot) and ``b`` (the planner), joined by ``veth_a``-``veth_b``."""
-
-    a: str
-    b: str
-    veth_a: str
-    veth_b: str
-
-    def set_link(self, *, up: bool) -> None:
-        _ip("-n", self.b, "link", "set", self.veth_b, "up" if up else "down")
-
-
-def _remove(hosts: TwoHosts) -> None:
-    # A namespace's deletion destroys its end of the veth, and so the pair.
-    for ns in (hosts.a, hosts.b):
-        _ip("netns", "del", ns, check=False)
-
-
-@contextmanager
-def two_hosts() -> Iterator[TwoHosts]:
-    tag = uuid.uuid4().hex[:8]
-    hosts = TwoHosts(a=f"pvoA-{tag}", b=f"pvoB-{tag}", veth_a=f"pva{tag}", veth_b=f"pvb{tag}")
-    _remove(hosts)  # leftovers under these names
-    try:
-        for ns in (hosts.a, hosts.b):
-            _ip("netns", "add", ns)
-            _ip("-n", ns, "link", "set", "lo", "up")
-        # Both ends are made inside their namespaces: no device ever sits in the root one.
-        _ip(
-            "link", "add", hosts.veth_a, "netns", hosts.a,
-            "type", "veth", "peer", "name", hosts.veth_b, "netns", hosts.b,
-        )  # fmt: skip
-        for ns, dev, address in (
-            (hosts.a, hosts.veth_a, ADDRESS_A),
-            (hosts.b, hosts.veth_b, ADDRESS_B),
-        ):
-            _ip("-n", ns, "addr", "add", f"{address}/{PREFIX_LENGTH}", "dev", dev)
-            _ip("-n", ns, "link", "set", dev, "up")
-        yield hosts
-    finally:
-        _remove(hosts)
+def two_hosts() -> AbstractContextManager[NamespacePair]:
+    """Namespace ``a`` (the robot, ``ADDRESS_A``) and ``b`` (the planner, ``ADDRESS_B``)."""
+    return namespace_pair(address_a=ADDRESS_A, address_b=ADDRESS_B)
 
 
 # --- processes --------------------------------------------------------------------------------
@@ -165,9 +108,7 @@ class Processes:
     def start(
         self, name: str, *, ns: str, argv: Sequence[str], stdout_pipe: bool = False
     ) -> subprocess.Popen[bytes]:
-        # `ip netns exec` execs in place, so the pid is the program's; setpriv makes the
-        # kernel kill it if this test dies.
-        command = ["ip", "netns", "exec", ns, "setpriv", "--pdeathsig", "KILL", "--", *argv]
+        command = in_namespace(ns, argv)
         log = (self.log_dir / f"{name}.log").open("ab")
         try:
             popen = subprocess.Popen(
@@ -310,12 +251,12 @@ def cut_run(tmp_path_factory: pytest.TempPathFactory) -> CutRun:
     problem = _netns_problem()
     if problem is not None:
         pytest.skip(problem)
-    from services.launcher.stack import free_port
-    from services.supervisor.config import load_config
-    from shared.config import toml_text
+    from services.launcher.stack_endpoints import free_port
+    from services.supervisor.config import SupervisorConfig
+    from shared.config import load_config_file, toml_text
 
     tmp_path = tmp_path_factory.mktemp("network")
-    supervisor_config = load_config(DEPLOY_SERVICES / "supervisor.toml")
+    supervisor_config = load_config_file(SupervisorConfig, DEPLOY_SERVICES / "supervisor.toml")
     data = scenario_to_dict(load_scenario("crossroad"))
     data.update(name="crossroad_without_discs", moving_obstacles=[])
     scenario_path = tmp_path / "crossroad_without_discs.toml"
@@ -341,9 +282,9 @@ def cut_run(tmp_path_factory: pytest.TempPathFactory) -> CutRun:
                 "monitor",
                 ns=hosts.a,
                 argv=[
-                    sys.executable, __file__, "--connect", local, "--prefix", keys.prefix,
-                    "--robot", keys.robot, "--command-key-file", str(key_file),
-                    "--credentials", str(credentials),
+                    sys.executable, "-m", "tests.system.test_network", "--connect", local,
+                    "--prefix", keys.prefix, "--robot", keys.robot,
+                    "--command-key-file", str(key_file), "--credentials", str(credentials),
                 ],
                 stdout_pipe=True,
             )  # fmt: skip
@@ -485,7 +426,7 @@ def test_motion_resumes_only_on_proposals_made_after_the_link_is_back(cut_run: C
     assert len(fresh) >= run.resume_after_valid, (run.resumed, fresh)
 
 
-# --- the monitor (this file run as a script, inside namespace A) --------------------------------
+# --- the monitor (this file run as a module, inside namespace A) --------------------------------
 
 
 def _monitor(argv: Sequence[str]) -> int:
@@ -539,24 +480,28 @@ def _monitor(argv: Sequence[str]) -> int:
         emit("refused", time.monotonic_ns(), key=key, error=str(error))
 
     stop = threading.Event()
+    # The router starts beside us and a client fails at once without one (connect/timeout_ms
+    # 0): here Zenoh's open waits for it instead, trying every CONNECT_RETRY_MS until the
+    # deadline.
+    connect_wait = (
+        ("connect/timeout_ms", round(args.connect_timeout_s * 1000)),
+        ("connect/exit_on_failure", True),
+        (
+            "connect/retry",
+            {
+                "period_init_ms": CONNECT_RETRY_MS,
+                "period_max_ms": CONNECT_RETRY_MS,
+                "period_increase_factor": 1.0,
+            },
+        ),
+    )
     options = ZenohOptions(
         mode="client",
         connect=(args.connect,),
         listen=(),
-        settings=zenoh_settings(credentials, keys=keys, router=False),
+        settings=(*zenoh_settings(credentials, keys=keys, router=False), *connect_wait),
     )
-    # A client fails at once without a router, and the router starts beside us: retry.
-    deadline = time.monotonic() + args.connect_timeout_s
-    while True:
-        try:
-            bus = SecureBus(
-                ZenohBus(build_zenoh_config(options)), credentials, keys, on_refused=on_refused
-            )
-            break
-        except BusError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.1)
+    bus = SecureBus(ZenohBus(build_zenoh_config(options)), credentials, keys, on_refused=on_refused)
     with (
         StopSignals(stop),
         bus,

@@ -338,7 +338,7 @@ def two_host_stack(tmp_path: Path, wiring: Wiring) -> Iterator[TwoHostStack]:
     problem = _netns_problem()
     if problem is not None:
         pytest.skip(problem)
-    from services.launcher.stack import free_port
+    from services.launcher.stack_endpoints import free_port
 
     from .conftest import long_crossroad
 

@@ -27,7 +27,8 @@ import pytest
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 
-from services.launcher.stack import Stack, StackOptions, monitored
+from services.launcher.stack import Stack, StackOptions
+from services.launcher.stack_run import monitored
 from shared.auth import load_key
 from shared.bus import Sample
 from shared.command_gate import HEADER_BYTES, CommandVerifier

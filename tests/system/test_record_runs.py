@@ -18,7 +18,8 @@ from uuid import uuid4
 import pytest
 from mcap.reader import make_reader
 
-from services.launcher.stack import Stack, StackOptions, monitored
+from services.launcher.stack import Stack, StackOptions
+from services.launcher.stack_run import monitored
 from shared.messages import GroundTruth, decode
 from shared.recording import iter_recording, read_metadata, run_path
 from shared.scenario import load_scenario

@@ -34,7 +34,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from services.launcher.stack import Stack, StackOptions, free_port, monitored
+from services.launcher.stack import Stack, StackOptions
+from services.launcher.stack_endpoints import free_port
+from services.launcher.stack_run import monitored
 from services.ros2_bridge.config import BridgeConfig, ros_keys
 from services.ros2_bridge.ros_codec import LASER_SCAN, ODOMETRY, TWIST, RosCodec
 from services.sensor_sim.world import World

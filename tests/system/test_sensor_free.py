@@ -19,7 +19,7 @@ from typing import IO
 
 import pytest
 
-from services.launcher.stack import free_port
+from services.launcher.stack_endpoints import free_port
 from shared.bus import BusError, Sample
 from shared.keys import Keys
 from shared.trust import stack_credentials_dir

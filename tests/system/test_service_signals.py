@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from services.launcher.stack import Stack, StackOptions, free_port
+from services.launcher.stack import Stack, StackOptions
+from services.launcher.stack_endpoints import free_port
 from shared.scenario import load_scenario, with_overrides
 from shared.trust import make_credentials
 

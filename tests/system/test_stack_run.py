@@ -29,7 +29,8 @@ import pytest
 import torch
 
 from services.launcher.closed_loop import RunResult, run_closed_loop
-from services.launcher.stack import StackOptions, run_stack
+from services.launcher.stack import StackOptions
+from services.launcher.stack_run import run_stack
 from shared.scenario import Scenario, load_scenario, scenario_to_dict, with_overrides
 
 from .conftest import (

@@ -64,7 +64,10 @@ e-stop the one before left. The restarts (4), the floods (5) and the
 compromised planner (6) kill, flood or supersede a service: each has a stack of
 its own.
 
-Every wait has a deadline, every attack is bounded in count and time, every
+Every wait has a deadline and waits for something (a route matched, a probe
+heard, steps or counters reported), never for time to let things settle: the
+sleeps left pace an attack, and one waits for a stamp to grow stale on the
+supervisor's wall clock (:func:`wait_wall_clock`). Every attack is bounded in count and time, every
 session is closed by a ``with`` block. The figures each test measures are
 printed on lines starting ``TRUST`` (``-s`` shows them).
 """
@@ -79,7 +82,6 @@ import json
 import math
 import os
 import secrets
-import shutil
 import signal
 import subprocess
 import sys
@@ -98,11 +100,12 @@ import pytest
 import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
-from services.launcher.stack import Stack, StackOptions, StackRun, monitored
-from services.launcher.tools import send_estop
+from services.launcher.stack import Stack, StackOptions
+from services.launcher.stack_run import StackRun, monitored
+from services.launcher.tools.estop import send_estop
 from shared.auth import AuthError, CommandSigner, load_key, new_nonce
 from shared.bus import Bus, BusError, Publisher, Sample, ZenohBus
-from shared.clock import NS_PER_S
+from shared.clock import NS_PER_S, SystemClock
 from shared.codec import CodecError
 from shared.command_gate import CommandGate, CommandVerifier, split_sealed
 from shared.envelope import Sealer, Verifier
@@ -142,11 +145,17 @@ from .conftest import (
     START_TIMEOUT_S,
     SUPERVISOR_CONFIG,
     CommandLog,
+    MessageLog,
     StateLog,
+    TruthLog,
+    in_namespace,
     kill,
     long_crossroad,
+    namespace_pair,
+    netns_problem,
     speed_mps,
     unique_prefix,
+    wait_matched,
     wait_until,
     write_scenario,
 )
@@ -159,14 +168,19 @@ ATTACK_REPEATS = 8  # each forged variant, this many times
 GRID_REPEATS = 2  # a grid is 1.4 MB
 ATTACK_PERIOD_S = 0.02
 MARKER_TIMEOUT_S = 5.0
-SETTLE_S = 0.5  # after the marker (a liveliness token may overtake data): then nothing more
-WARM_S = 0.3  # a session that has no marker to warm up with: let the routes settle
-REST_WATCH_S = 1.0  # the robot is watched this much longer after an attack
+ROUTE_TIMEOUT_S = 5.0  # a new session's publisher matched (the routes it learns from the router)
+# The robot (or the commands) watched this much longer after an attack: in steps heard, or
+# by stamps, never by sleeping.
+REST_WATCH_S = 1.0
 STATS_TIMEOUT_S = 6.0  # counters come every second; a loaded machine is slower
 # A service takes a message within milliseconds of its arrival; a report stamped this much
 # after a moment counts every message that reached the service before it.
 STATS_FRESH_S = 0.2
 RUNNING_TIMEOUT_S = 30.0
+CAPTURED_COMMANDS = 20  # running commands captured to replay (about a second of them)
+CAPTURE_TIMEOUT_S = 10.0
+# The captured e-stop release is replayed once this much older than the supervisor's window.
+STALE_MARGIN_S = 0.2
 HOLD_RATE_HZ = 10.0  # the stand-in planner's zero proposals (the deadline is 0.5 s)
 HOLDER_MAX_S = 600.0  # the stand-in planner stops by itself after this
 FORGED_SEQ = 10**6  # forged messages number far ahead of any real producer
@@ -204,6 +218,13 @@ def report(what: str, **figures: object) -> None:
 
 def digest(payload: bytes) -> bytes:
     return hashlib.sha256(payload).digest()
+
+
+def wait_wall_clock(wall_ns: int) -> None:
+    """Wait until the wall clock reads ``wall_ns``: for a deadline that a service process
+    judges on its own wall clock (``SystemClock``, as it uses), which no test can fake."""
+    clock = SystemClock()
+    clock.sleep_until(clock.now_ns() + max(0, wall_ns - clock.wall_ns()))
 
 
 # --- sessions --------------------------------------------------------------------------------
@@ -271,72 +292,69 @@ class Heard:
     origin_epoch: str | None = None
 
 
-class Tap:
-    """Every sample on some key expressions (as it came over the wire) and token changes."""
+@dataclass(frozen=True, slots=True)
+class TokenChange:
+    key: str
+    alive: bool
+    mono_ns: int
+
+
+class Tap(MessageLog[Heard]):
+    """Every sample on some key expressions (as it came over the wire) and, in ``tokens``,
+    every token change."""
 
     def __init__(self) -> None:
-        self.items: list[Heard] = []
-        self.tokens: list[tuple[str, bool, int]] = []
-        self.cond = threading.Condition()
+        super().__init__()
+        self.tokens: MessageLog[TokenChange] = MessageLog()
 
     def on_sample(self, sample: Sample) -> None:
         payload = sample.payload
-        item = Heard(
-            key=sample.key,
-            digest=digest(payload),
-            payload=payload if len(payload) <= KEEP_BYTES else None,
-            mono_ns=time.monotonic_ns(),
-            origin_epoch=sample.origin.epoch if sample.origin is not None else None,
+        self.append(
+            Heard(
+                key=sample.key,
+                digest=digest(payload),
+                payload=payload if len(payload) <= KEEP_BYTES else None,
+                mono_ns=time.monotonic_ns(),
+                origin_epoch=sample.origin.epoch if sample.origin is not None else None,
+            )
         )
-        with self.cond:
-            self.items.append(item)
-            self.cond.notify_all()
 
     def on_token(self, key: str, alive: bool) -> None:
-        with self.cond:
-            self.tokens.append((key, alive, time.monotonic_ns()))
-            self.cond.notify_all()
-
-    def mark(self) -> int:
-        with self.cond:
-            return len(self.items)
-
-    def since(self, mark: int = 0) -> list[Heard]:
-        with self.cond:
-            return self.items[mark:]
+        self.tokens.append(TokenChange(key=key, alive=alive, mono_ns=time.monotonic_ns()))
 
     def digests(self) -> set[bytes]:
-        with self.cond:
-            return {item.digest for item in self.items}
-
-    def wait_for(
-        self, predicate: Callable[[Heard], bool], *, start: int = 0, timeout_s: float
-    ) -> Heard | None:
-        deadline = time.monotonic() + timeout_s
-        index = start
-        with self.cond:
-            while True:
-                while index < len(self.items):
-                    if predicate(self.items[index]):
-                        return self.items[index]
-                    index += 1
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    return None
-                self.cond.wait(remaining)
+        return {item.digest for item in self.snapshot()}
 
     def wait_token(self, key: str, *, alive: bool, after_ns: int, timeout_s: float) -> int | None:
         """When ``key``'s token was seen ``alive`` (or gone) after ``after_ns``; None."""
-        deadline = time.monotonic() + timeout_s
-        with self.cond:
-            while True:
-                for k, a, at in self.tokens:
-                    if k == key and a == alive and at >= after_ns:
-                        return at
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    return None
-                self.cond.wait(remaining)
+        change = self.tokens.wait_for(
+            lambda t: t.key == key and t.alive == alive and t.mono_ns >= after_ns,
+            timeout_s=timeout_s,
+        )
+        return None if change is None else change.mono_ns
+
+
+def warm_tap(
+    publisher: Publisher,
+    tap: Tap,
+    payload: Callable[[], bytes],
+    *,
+    timeout_s: float = MARKER_TIMEOUT_S,
+) -> None:
+    """Put ``payload()`` (each new: a repeat of the same sealed bytes would be a replay)
+    until ``tap`` hears one: the route from the publisher's session to the tap's is up."""
+    start = tap.mark()
+    sent: set[bytes] = set()
+
+    def heard() -> bool:
+        item = payload()
+        sent.add(digest(item))
+        publisher.put(item)
+        return tap.wait_for(lambda h: h.digest in sent, start=start, timeout_s=0.05) is not None
+
+    assert wait_until(heard, timeout_s=timeout_s, poll_s=0.0), (
+        f"nothing put on {publisher.key} reached the tap within {timeout_s} s"
+    )
 
 
 @contextmanager
@@ -351,26 +369,6 @@ def tapped(bus: Bus, key_exprs: Sequence[str], *, tokens: Sequence[str] = ()) ->
 
 
 # --- the stack -------------------------------------------------------------------------------
-
-
-class TruthLog:
-    """Ground truth as it arrives at the launcher, with the monotonic time of arrival."""
-
-    def __init__(self) -> None:
-        self.items: list[tuple[int, GroundTruth]] = []
-        self.lock = threading.Lock()
-
-    def on_sample(self, sample: Sample) -> None:
-        try:
-            truth = decode(GroundTruth, sample.payload)
-        except CodecError:
-            return
-        with self.lock:
-            self.items.append((time.monotonic_ns(), truth))
-
-    def snapshot(self) -> list[tuple[int, GroundTruth]]:
-        with self.lock:
-            return list(self.items)
 
 
 @dataclass(slots=True)
@@ -428,6 +426,24 @@ class Watched:
             f"no fresh counters from {services} within {STATS_TIMEOUT_S} s"
         )
         return {s: stats for s in services if (stats := self.stats(s)) is not None}
+
+    def wait_refused(
+        self, service: str, *, more_than: int, timeout_s: float = STATS_TIMEOUT_S
+    ) -> int:
+        """Wait until ``service``'s counters show more than ``more_than`` refused messages;
+        how many they show."""
+
+        def refused() -> bool:
+            stats = self.stats(service)
+            return stats is not None and stats.rejected > more_than
+
+        assert wait_until(refused, timeout_s=timeout_s, poll_s=0.02), (
+            f"{service} refused no more than {more_than} messages within {timeout_s} s: "
+            f"{self.stats(service)}"
+        )
+        stats = self.stats(service)
+        assert stats is not None
+        return stats.rejected
 
     def wait_moving(self, *, min_speed_mps: float = 0.5, timeout_s: float = 60.0) -> GroundTruth:
         def moving() -> bool:
@@ -843,7 +859,14 @@ def marker_stats(identity: str, tag: str) -> bytes:
 def attack_as(w: Watched, identity: str, forged: Forged, tap: Tap) -> int:
     """Put every forged message from a raw session of ``identity`` and try a foreign token;
     then a marker on the same link (a stats report of its own, or, for an identity with no
-    key to put, its own token) that the tap must hear. Returns the puts made."""
+    key to put, its own token) that the tap must hear. Returns the puts made.
+
+    A stats marker is data put after the forged data on the same link: had the router
+    let a forged message through, the tap heard it before the marker. A token marker may
+    overtake data (declarations go first): a forged message let through late is caught
+    by :func:`assert_unharmed`, which looks at what the taps heard only after the watch
+    that follows the attack.
+    """
     keys = w.keys
     spec = IDENTITIES[identity]
     credentials = credentials_of(w.stack, identity)
@@ -852,26 +875,19 @@ def attack_as(w: Watched, identity: str, forged: Forged, tap: Tap) -> int:
     puts = 0
     with raw_session(w.stack, identity) as bus, ExitStack() as exits:
         marker_pub = exits.enter_context(bus.publisher(marker_key)) if marker_key else None
-        if marker_pub is not None and marker_key is not None:
-            # Put the marker until the tap hears it: the route through the router is up. Each
-            # sealed anew (a repeat of the same bytes would be a replay to the launcher).
-            start = tap.mark()
-            deadline = time.monotonic() + MARKER_TIMEOUT_S
-            warm: set[bytes] = set()
-            while True:
-                payload = sealer.seal(marker_key, marker_stats(identity, "warm"))
-                warm.add(digest(payload))
-                marker_pub.put(payload)
-                if tap.wait_for(lambda h: h.digest in warm, start=start, timeout_s=0.05):
-                    break
-                assert time.monotonic() < deadline, f"{identity}'s marker never arrived"
-        else:
-            time.sleep(WARM_S)
         publisher = exits.enter_context(bus.publisher(forged.key))
+        # The forged messages leave this session only once it knows the routes (the taps
+        # subscribe to the key): else a refusal would prove nothing.
+        wait_matched(publisher, timeout_s=ROUTE_TIMEOUT_S)
+        if marker_pub is not None and marker_key is not None:
+            # Put the marker until the tap hears it: the route through the router is up.
+            warm_tap(
+                marker_pub, tap, lambda: sealer.seal(marker_key, marker_stats(identity, "warm"))
+            )
         for _variant, payload in forged.items:
             publisher.put(payload)
             puts += 1
-            time.sleep(ATTACK_PERIOD_S)
+            time.sleep(ATTACK_PERIOD_S)  # paces the attack (bounded in count and rate)
         foreign = exits.enter_context(
             bus.declare_liveliness(keys.liveliness(FOREIGN_TOKEN[identity]))
         )
@@ -893,7 +909,11 @@ def attack_as(w: Watched, identity: str, forged: Forged, tap: Tap) -> int:
                 keys.liveliness(spec.token), alive=True, after_ns=after, timeout_s=MARKER_TIMEOUT_S
             )
             assert seen is not None, f"{identity}'s own token never arrived"
-        time.sleep(SETTLE_S)
+        # The foreign token was declared before the marker, on the same link: had the
+        # router let it through, the launcher would know it by now.
+        assert FOREIGN_TOKEN[identity] not in w.stack.alive(), (
+            f"{identity} declared {FOREIGN_TOKEN[identity]}'s token"
+        )
         foreign.close()
     return puts
 
@@ -1065,12 +1085,13 @@ class TestSpoofing:
                         refused[name] = str(error)
                         continue
                     opened.append(name)
+                    # A breach already; what it puts must not be delivered either.
                     with bus, bus.publisher(forged[kind].key) as publisher:
+                        wait_until(publisher.matched, timeout_s=ROUTE_TIMEOUT_S)
                         for _variant, payload in forged[kind].items:
                             publisher.put(payload)
                             puts += 1
-                            time.sleep(ATTACK_PERIOD_S)
-                        time.sleep(SETTLE_S)
+                            time.sleep(ATTACK_PERIOD_S)  # paces the attack
                 outcomes[kind] = {
                     "attempts": len(attempts),
                     "refused": len(refused),
@@ -1081,10 +1102,14 @@ class TestSpoofing:
             # about the credentials.
             with raw_session(w.stack, "observer"):
                 pass
-            time.sleep(SETTLE_S)
+            # Nothing to let settle: unharmed looks at what the taps heard after its watch.
             unharmed(resting, before, list(forged.values()), [tap, inner])
         for kind, figures in outcomes.items():
             report(f"spoof {kind} (a)", **figures, accepted=0)
+        # No session opened without valid credentials, for any key.
+        assert all(f["opened"] == 0 and f["refused"] == f["attempts"] for f in outcomes.values()), (
+            outcomes
+        )
 
     @pytest.mark.parametrize("kind", list(SPOOFS))
     def test_spoof_with_another_identity_is_dropped(self, resting: Resting, kind: str) -> None:
@@ -1228,15 +1253,22 @@ class TestReplaysAndStamps:
         ):
             w.wait_moving()
             mark = capture.mark()
-            time.sleep(1.0)
-            captured = [
-                h.payload
-                for h in capture.since(mark)
-                if h.payload is not None
-                and not decode(Twist, verifier.open(h.payload).payload).braking
-            ]
-            assert len(captured) >= 10, f"only {len(captured)} running commands captured"
-            captured = captured[-40:]
+
+            def running_commands() -> list[bytes]:
+                return [
+                    h.payload
+                    for h in capture.since(mark)
+                    if h.payload is not None
+                    and not decode(Twist, verifier.open(h.payload).payload).braking
+                ]
+
+            assert wait_until(
+                lambda: len(running_commands()) >= CAPTURED_COMMANDS, timeout_s=CAPTURE_TIMEOUT_S
+            ), (
+                f"only {len(running_commands())} running commands captured in "
+                f"{CAPTURE_TIMEOUT_S} s; last state {w.latest_state()}"
+            )
+            captured = running_commands()[-40:]
             engaged_wall_ns = time.time_ns()
             operator_estop(stack, engaged=True)
             rest = w.wait_at_rest(since_wall_ns=engaged_wall_ns, timeout_s=STOP_TIMEOUT_S)
@@ -1248,12 +1280,15 @@ class TestReplaysAndStamps:
                 raw_session(stack, "observer") as attacker,
                 attacker.publisher(keys.cmd_vel) as publisher,
             ):
+                # The replays leave this session only once it knows the routes.
+                wait_matched(publisher, timeout_s=ROUTE_TIMEOUT_S)
                 for payload in captured:
                     publisher.put(payload)
                     puts += 1
-                    time.sleep(ATTACK_PERIOD_S)
-                time.sleep(SETTLE_S)
+                    time.sleep(ATTACK_PERIOD_S)  # paces the replay
             replayed_wall_ns = time.time_ns()
+            # One replay let through fails this, and all but the last few went out long
+            # before the counters' moment (STATS_FRESH_S after the last).
             w.wait_steps(round(REST_WATCH_S / w.scenario.planner.step_s))
             assert_still(w, since_wall_ns=replay_wall_ns, position=rest.robot_position_m)
             counted = w.fresh_stats(("sensor_sim",), since_wall_ns=replayed_wall_ns)
@@ -1301,6 +1336,7 @@ class TestReplaysAndStamps:
         operator = credentials_of(stack, "operator")
         trust = operator.public_keys
         signer = CommandSigner(load_key(stack.key_file))
+        max_age_s = SUPERVISOR_CONFIG.max_stamp_age_s
         estopped_at_rest(w)
         # What the supervisor logs from now on (an earlier test of the class logged before).
         log_path = stack.run_dir / "supervisor.log"
@@ -1312,7 +1348,18 @@ class TestReplaysAndStamps:
             attacker.publisher(keys.estop) as replay,
             sealed_session(stack, "operator") as legit,
         ):
-            time.sleep(WARM_S)
+            # The routes up: an engage (the supervisor is in estop already: it changes
+            # nothing) from the replaying session, until the capturing one hears it. The
+            # legitimate session's send_estop repeats until it is confirmed.
+            prober = Sealer("operator", operator.signing_key)
+
+            def engage_probe() -> bytes:
+                probe = EStop(
+                    seq=0, stamp_ns=time.time_ns(), engaged=True, source="probe", nonce=new_nonce()
+                )
+                return prober.seal(keys.estop, encode(probe))
+
+            warm_tap(replay, capture, engage_probe)
             rejected_before = w.fresh_stats(("supervisor",))["supervisor"].rejected
             # A real release (the tool's own code), captured as it crossed the bus.
             mark = capture.mark()
@@ -1345,14 +1392,16 @@ class TestReplaysAndStamps:
             ages_ms.append((time.time_ns() - release.stamp_ns) / 1e6)
             replay.put(Sealer("operator", operator.signing_key).seal(keys.estop, inner))
             replays += 1
-            time.sleep(SUPERVISOR_CONFIG.max_stamp_age_s + 0.2)
+            # A wait on time, not for something to settle: until the release is stale by
+            # the wall clock the supervisor judges it on (a real process: no fake clock).
+            wait_wall_clock(release.stamp_ns + round((max_age_s + STALE_MARGIN_S) * NS_PER_S))
             ages_ms.append((time.time_ns() - release.stamp_ns) / 1e6)
             replay.put(Sealer("operator", operator.signing_key).seal(keys.estop, inner))
             replays += 1
             replay.put(envelope)
             replays += 1
             replayed_wall_ns = time.time_ns()
-            time.sleep(REST_WATCH_S)
+            w.wait_steps(round(REST_WATCH_S / w.scenario.planner.step_s))
             estop_states = [s for s in w.states.since(state_mark) if s.message.state == "estop"]
             assert estop_states, "the re-engage was not confirmed"
             after_engage = w.states.index_of(estop_states[0])
@@ -1380,7 +1429,7 @@ class TestReplaysAndStamps:
             refused_by=json.dumps(reasons),
         )
         assert reasons["stale"] and reasons["envelope"], reasons
-        if ages_ms[0] < SUPERVISOR_CONFIG.max_stamp_age_s * 1000:
+        if ages_ms[0] < max_age_s * 1000:
             assert reasons["nonce"], reasons
 
     # --- 8. a future-stamped seal (a production bug, see the reason) ------------------------
@@ -1388,19 +1437,30 @@ class TestReplaysAndStamps:
     def test_a_future_stamped_seal_does_not_lock_out_the_next_estop(self, driving: Watched) -> None:
         w = driving
         released(w)
+        released_wall_ns = time.time_ns()
         keys, stack = w.keys, w.stack
         operator = credentials_of(stack, "operator")
         ahead = Sealer(
             "operator", operator.signing_key, wall_ns=lambda: time.time_ns() + 3600 * NS_PER_S
         )
+        log_path = stack.run_dir / "supervisor.log"
+        log_start = log_path.stat().st_size
         with raw_session(stack, "operator") as skewed, skewed.publisher(keys.estop) as pub:
-            time.sleep(WARM_S)
-            # A release that is refused anyway (unsigned): it only moves the seal's clock.
+            wait_matched(pub, timeout_s=ROUTE_TIMEOUT_S)
+            counted = w.fresh_stats(("supervisor",), since_wall_ns=released_wall_ns)
+            # A release signed with the command key, so that it passes the e-stop lane's
+            # HMAC and reaches the seal's check, where its stamp (an hour ahead) is refused
+            # before it moves any baseline.
             release = EStop(
                 seq=0, stamp_ns=time.time_ns(), engaged=False, source="skewed", nonce=new_nonce()
             )
-            pub.put(ahead.seal(keys.estop, encode(release)))
-            time.sleep(SETTLE_S)
+            signed = CommandSigner(load_key(stack.key_file)).sign(encode(release))
+            pub.put(ahead.seal(keys.estop, signed))
+            # The supervisor has taken it (and refused it) before the next e-stop comes.
+            w.wait_refused("supervisor", more_than=counted["supervisor"].rejected)
+        # Refused for its stamp, by the seal's check (not earlier, as unsigned).
+        log = log_path.read_bytes()[log_start:].decode(errors="replace")
+        assert "s ahead of this clock" in log, log[-2000:]
         with sealed_session(stack, "operator") as bus:
             outcome = send_estop(bus, keys, engaged=True, source="operator", timeout_s=3.0)
         report("future-stamped seal", next_estop_confirmed=outcome.confirmed, sent=outcome.sent)
@@ -1480,9 +1540,10 @@ def test_restarted_producer_resumes_motion_within_a_second(tmp_path: Path, produ
             assert token_at is not None, f"the restarted {producer}'s token never came"
 
             def motion() -> int | None:
-                for at, truth in w.truth_log.snapshot():
-                    if at >= restart_mono_ns and speed_mps(truth.robot_velocity_mps) > MOVING_MPS:
-                        return at
+                for heard in w.truth_log.snapshot():
+                    speed = speed_mps(heard.message.robot_velocity_mps)
+                    if heard.mono_ns >= restart_mono_ns and speed > MOVING_MPS:
+                        return heard.mono_ns
                 return None
 
             assert wait_until(lambda: motion() is not None, timeout_s=10.0), (
@@ -1593,7 +1654,9 @@ def test_flood_does_not_delay_the_estop(tmp_path: Path, attacker: str) -> None:
             publishers: dict[str, Publisher] = {
                 key: exits.enter_context(flooder.publisher(key)) for key in {k for k, _ in payloads}
             }
-            time.sleep(WARM_S)
+            # The e-stop's route up before it counts; the flood needs none (it lasts FLOOD_S,
+            # the robot is waited for first).
+            wait_matched(estop, timeout_s=ROUTE_TIMEOUT_S)
             w.wait_moving()
             rss_before_mb = rss_mb(supervisor_pid)
             sent = [0]
@@ -1610,7 +1673,7 @@ def test_flood_does_not_delay_the_estop(tmp_path: Path, attacker: str) -> None:
                         due = start + index / FLOOD_RATE_HZ
                         lag = due - time.monotonic()
                         if lag > 0:
-                            time.sleep(lag)
+                            time.sleep(lag)  # paces the flood at FLOOD_RATE_HZ
                         if time.monotonic() - start > FLOOD_S + 1.0:
                             break
                     with suppress(BusError):
@@ -1621,7 +1684,12 @@ def test_flood_does_not_delay_the_estop(tmp_path: Path, attacker: str) -> None:
             command_mark, state_mark = w.commands.mark(), w.states.mark()
             worker.start()
             assert flood_started.wait(5.0)
-            time.sleep(FLOOD_ESTOP_AFTER_S)
+            # The e-stop goes in the thick of the flood: once FLOOD_ESTOP_AFTER_S of it is
+            # sent (on a loaded machine that takes longer than FLOOD_ESTOP_AFTER_S).
+            estop_after = round(FLOOD_RATE_HZ * FLOOD_ESTOP_AFTER_S)
+            assert wait_until(
+                lambda: sent[0] >= estop_after or not worker.is_alive(), timeout_s=FLOOD_S + 5.0
+            ), f"only {sent[0]} flood messages sent"
             # The legitimate e-stop, as `pvonav estop` sends it: repeated until confirmed.
             estop_sent_ns = time.monotonic_ns()
             deadline = time.monotonic() + 3.0
@@ -1643,8 +1711,6 @@ def test_flood_does_not_delay_the_estop(tmp_path: Path, attacker: str) -> None:
             assert not worker.is_alive(), "the flood did not end"
             flood_end_wall_ns = time.time_ns()
             flood_s = (time.monotonic_ns() - flood_start_ns[0]) / NS_PER_S
-            time.sleep(0.5)
-            rss_growth_mb = rss_mb(supervisor_pid) - rss_before_mb
             reference_ns = flood_start_ns[0] if attacker == "operator-engages" else estop_sent_ns
             braked = w.commands.wait_for(
                 lambda c: (
@@ -1673,6 +1739,8 @@ def test_flood_does_not_delay_the_estop(tmp_path: Path, attacker: str) -> None:
                 math.nan if any_brake is None else (any_brake.mono_ns - reference_ns) / NS_PER_S
             )
             stats = w.fresh_stats(("supervisor",), since_wall_ns=flood_end_wall_ns)["supervisor"]
+            # Its memory once it has reported after the flood (it took what reached it).
+            rss_growth_mb = rss_mb(supervisor_pid) - rss_before_mb
         report(
             f"flood as {attacker}",
             sent=sent[0],
@@ -1751,11 +1819,17 @@ def test_compromised_planner_at_100_hz_stays_in_the_envelope(tmp_path: Path) -> 
         ) as planner:
             assert planner.done.wait(BURST_PROPOSALS / BURST_RATE_HZ + 30.0), "burst not done"
             end_wall_ns = time.time_ns()
-            time.sleep(REST_WATCH_S)
+            watch_end_ns = end_wall_ns + round(REST_WATCH_S * NS_PER_S)
+            # The commands are watched REST_WATCH_S past the burst, by their stamps.
+            assert w.commands.wait_for(
+                lambda c: c.message.stamp_ns > watch_end_ns,
+                start=mark,
+                timeout_s=REST_WATCH_S + RUNNING_TIMEOUT_S,
+            ), f"no command {REST_WATCH_S} s after the burst; last state {w.latest_state()}"
         commands = [
             c.message
             for c in w.commands.since(mark)
-            if start_wall_ns <= c.message.stamp_ns <= end_wall_ns + REST_WATCH_S * NS_PER_S
+            if start_wall_ns <= c.message.stamp_ns <= watch_end_ns
         ]
         running = [c for c in commands if not c.braking]
         assert running, f"the supervisor never forwarded the burst; {w.latest_state()}"
@@ -1800,68 +1874,18 @@ def test_compromised_planner_at_100_hz_stays_in_the_envelope(tmp_path: Path) -> 
 
 ADDRESS_A = "10.217.0.1"  # on the veth inside namespace A only
 ADDRESS_B = "10.217.0.2"  # inside namespace B only
-PREFIX_LENGTH = 30
 NETNS_READY_TIMEOUT_S = 30.0
 NETNS_CLIENT_TIMEOUT_S = 30.0
 NETNS_HEAR_TIMEOUT_S = 5.0
 
 
-def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=10, check=check)
-
-
-def _netns_problem() -> str | None:
-    if os.geteuid() != 0:
-        return "needs root to create network namespaces"
-    if shutil.which("ip") is None:
-        return "needs iproute2's `ip` for network namespaces"
-    if shutil.which("setpriv") is None:
-        return "needs util-linux's `setpriv` (children die with the test)"
-    probe = f"pvt-probe-{uuid.uuid4().hex[:8]}"
-    try:
-        made = _ip("netns", "add", probe, check=False)
-    except (OSError, subprocess.TimeoutExpired) as error:
-        return f"`ip netns add` failed: {error}"
-    _ip("netns", "del", probe, check=False)
-    if made.returncode != 0:
-        return f"`ip netns add` failed: {made.stderr.strip()}"
-    return None
-
-
-@contextmanager
-def two_namespaces() -> Iterator[tuple[str, str]]:
-    tag = uuid.uuid4().hex[:8]
-    a, b = f"pvtA-{tag}", f"pvtB-{tag}"
-    veth_a, veth_b = f"pta{tag}", f"ptb{tag}"
-    try:
-        for ns in (a, b):
-            _ip("netns", "add", ns)
-            _ip("-n", ns, "link", "set", "lo", "up")
-        # Both ends are made inside their namespaces: no device ever sits in the root one.
-        _ip(
-            "link", "add", veth_a, "netns", a,
-            "type", "veth", "peer", "name", veth_b, "netns", b,
-        )  # fmt: skip
-        for ns, dev, address in ((a, veth_a, ADDRESS_A), (b, veth_b, ADDRESS_B)):
-            _ip("-n", ns, "addr", "add", f"{address}/{PREFIX_LENGTH}", "dev", dev)
-            _ip("-n", ns, "link", "set", dev, "up")
-        yield a, b
-    finally:
-        for ns in (a, b):
-            _ip("netns", "del", ns, check=False)
-
-
 def _in_namespace(ns: str, *args: str) -> list[str]:
-    # `ip netns exec` execs in place; setpriv makes the kernel kill it if the test dies.
-    module = "tests.system.test_trust_boundary"
-    return [
-        "ip", "netns", "exec", ns, "setpriv", "--pdeathsig", "KILL", "--",
-        sys.executable, "-m", module, *args,
-    ]  # fmt: skip
+    """This module run inside ``ns`` as one of the halves of the mTLS test (:func:`_main`)."""
+    return in_namespace(ns, [sys.executable, "-m", "tests.system.test_trust_boundary", *args])
 
 
 def test_mtls_router_refuses_unauthenticated_clients_across_a_link(tmp_path: Path) -> None:
-    problem = _netns_problem()
+    problem = netns_problem()
     if problem is not None:
         pytest.skip(problem)
     creds = make_credentials(tmp_path / "creds", tls_hosts=[ADDRESS_A])
@@ -1871,11 +1895,14 @@ def test_mtls_router_refuses_unauthenticated_clients_across_a_link(tmp_path: Pat
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     results: dict[str, dict[str, Any]] = {}
     hows = ("tcp", "tls-without-certificate", "tls")
-    with two_namespaces() as (a, b), ExitStack() as exits:
+    with (
+        namespace_pair(address_a=ADDRESS_A, address_b=ADDRESS_B) as hosts,
+        ExitStack() as exits,
+    ):
         router_log = (tmp_path / "router.log").open("wb")
         router = subprocess.Popen(
             _in_namespace(
-                a, "router", "--credentials", str(creds), "--address", ADDRESS_A,
+                hosts.a, "router", "--credentials", str(creds), "--address", ADDRESS_A,
                 "--port", str(port), "--prefix", prefix, "--run-dir", str(tmp_path / "run"),
             ),
             cwd=repo, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=router_log, env=env,
@@ -1884,7 +1911,7 @@ def test_mtls_router_refuses_unauthenticated_clients_across_a_link(tmp_path: Pat
         # The client starts (imports) meanwhile; it tries each way once told the router is up.
         client = subprocess.Popen(
             _in_namespace(
-                b, "client", "--credentials", str(creds), "--address", ADDRESS_A,
+                hosts.b, "client", "--credentials", str(creds), "--address", ADDRESS_A,
                 "--port", str(port), "--prefix", prefix, "--how", *hows,
             ),
             cwd=repo, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,

@@ -26,7 +26,8 @@ import pytest
 # tests/unit's reader of protobuf wire bytes (tests/ is on the path of this package's tests).
 from unit.protobuf_wire import ProtoFields
 
-from services.launcher.stack import Stack, StackOptions, free_port
+from services.launcher.stack import Stack, StackOptions
+from services.launcher.stack_endpoints import free_port
 from shared.messages import NAV_STATES, SUPERVISOR_STATES
 from shared.scenario import SCENARIO_DIR, load_scenario
 from shared.viz import foxglove_available

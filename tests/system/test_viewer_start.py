@@ -35,7 +35,8 @@ from uuid import uuid4
 
 import pytest
 
-from services.launcher.stack import Stack, StackOptions, free_port
+from services.launcher.stack import Stack, StackOptions
+from services.launcher.stack_endpoints import free_port
 from services.viewer.node import SUBPROTOCOL
 from shared.keys import Keys
 from shared.messages import Goal, NavStatus, Odometry, encode, quaternion_from_yaw

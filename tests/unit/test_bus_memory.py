@@ -264,3 +264,12 @@ def test_a_callback_may_publish_in_turn() -> None:
         bus.publisher(KEYS.proposal).put(b"go")
         got = out.latest()
         assert got is not None and got.payload == b"go"
+
+
+def test_a_publisher_says_whether_a_subscriber_is_matched() -> None:
+    network = MemoryNetwork()
+    with InMemoryBus(network) as a, InMemoryBus(network) as b, a.publisher("r/scan") as pub:
+        assert not pub.matched()
+        with b.subscribe("r/**", lambda _sample: None):
+            assert pub.matched()
+        assert not pub.matched()

@@ -370,6 +370,9 @@ class _Recorder:
     def put(self, payload: bytes) -> None:
         self.payloads.append(payload)
 
+    def matched(self) -> bool:
+        return True
+
     def close(self) -> None:
         pass
 

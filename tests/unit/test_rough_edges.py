@@ -23,7 +23,9 @@ from services.launcher import cli, up_cmd
 from services.launcher.args import print_summary
 from services.launcher.closed_loop import ObstacleRecord, RunResult, StepRecord
 from services.launcher.report import run_title, strict_json, write_report
-from services.launcher.stack import Stack, StackOptions, StackRun, port_in_use
+from services.launcher.stack import Stack, StackOptions
+from services.launcher.stack_endpoints import port_in_use
+from services.launcher.stack_run import StackRun
 from shared.bus import Sample
 from shared.messages import SupervisorState, encode
 from shared.scenario import load_scenario

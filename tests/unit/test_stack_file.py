@@ -14,15 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from services.launcher.stack import (
-    ALL_SERVICES,
-    OPTIONAL_SERVICES,
-    Stack,
-    StackOptions,
-    is_loopback,
-    listen_problem,
-    router_endpoints,
-)
+from services.launcher.stack import ALL_SERVICES, OPTIONAL_SERVICES, Stack, StackOptions
+from services.launcher.stack_endpoints import is_loopback, listen_problem, router_endpoints
 from services.launcher.stack_file import (
     DEFAULT_STACK,
     SERVICE_CONFIG_DIR,
