@@ -56,6 +56,7 @@ import numpy as np
 import numpy.typing as npt
 
 from shared.static_map import StaticMap
+from shared.toml_check import UNSET
 
 __all__ = [
     "MAP_MODES",
@@ -228,8 +229,8 @@ def _read_map_yaml(path: Path) -> _MapYaml:
         )
     problems: list[str] = []
 
-    def bad(field: str, allowed: str, value: object = _MISSING) -> None:
-        if value is _MISSING:
+    def bad(field: str, allowed: str, value: object = UNSET) -> None:
+        if value is UNSET:
             problems.append(f"{source}: {field}: missing; must be {allowed}")
         else:
             problems.append(f"{source}: {field} = {_show(value)}: must be {allowed}")
@@ -357,14 +358,9 @@ def _yaml_problem(exc: Exception) -> str:
     return " ".join(str(exc).split())
 
 
-class _Missing:
-    pass
-
-
-_MISSING: Final = _Missing()
-
-
 def _show(value: object) -> str:
+    """A YAML value as the file has it (``null``, ``{k: v}``): the TOML formatting of
+    :func:`shared.toml_check.format_value` would show a map file what it does not hold."""
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, str):

@@ -257,17 +257,21 @@ def run_closed_loop(
     max_steps: int | None = None,
     tail_steps: int = 100,
     static_map: StaticMap | None = None,
+    supervised: bool = True,
 ) -> RunResult:
     """Run one scenario to its goal or its step limit and record every step.
 
     After the run the obstacles go on for ``tail_steps`` more steps, recorded
     in ``obstacle_tracks`` only (for :func:`crossings`). ``static_map``: what the
     planner knows of the static world (default the scenario's static obstacles).
+    ``supervised``: through the supervisor, as the stack runs (``pvonav run``);
+    False: the planner's command straight to the robot, the paper's loop (its
+    experiments had no supervisor: the checks of its claims run the method alone).
     """
     world = World(scenario, seed=seed)
     source = GridSource(scenario, input_mode=input_mode, device=device)
     planner = Planner(scenario, static_map=static_map, device=device)
-    supervisor = lockstep_supervisor(scenario)
+    supervisor = lockstep_supervisor(scenario) if supervised else None
     step_s = scenario.planner.step_s
     result = RunResult(scenario=scenario, input_mode=input_mode, seed=seed)
     limit = scenario.max_steps if max_steps is None else max_steps
@@ -280,15 +284,16 @@ def run_closed_loop(
                 result.time_to_goal_s = round(world.time_s, 6)
                 result.end_reason = "goal"
                 break
-            # The supervisor hears what the simulator publishes, in its order.
-            odometry = odometry_message(world, seq=step, stamp_ns=0)
-            supervisor.on_odometry(
-                velocity_mps=odometry.planar_velocity_world_mps(),
-                body_mps=(odometry.linear_mps[0], odometry.linear_mps[1]),
-                angular_radps=odometry.angular_radps[2],
-            )
-            supervisor.on_scan(step)
-            supervisor.on_grid(seq=step, scan_seq=step)
+            if supervisor is not None:
+                # The supervisor hears what the simulator publishes, in its order.
+                odometry = odometry_message(world, seq=step, stamp_ns=0)
+                supervisor.on_odometry(
+                    velocity_mps=odometry.planar_velocity_world_mps(),
+                    body_mps=(odometry.linear_mps[0], odometry.linear_mps[1]),
+                    angular_radps=odometry.angular_radps[2],
+                )
+                supervisor.on_scan(step)
+                supervisor.on_grid(seq=step, scan_seq=step)
             # The planner reads the robot's velocity as odometry reports it, as the
             # distributed planner does, not the velocity it asked for.
             grid = source.grid(world)
@@ -316,38 +321,16 @@ def run_closed_loop(
                 for o in world.obstacle_states()
                 if o.moving
             )
-            taken = supervisor.on_proposal(
-                _Proposed(
-                    seq=step,
-                    stamp_ns=0,
-                    scan_stamp_ns=0,
-                    velocity_mps=order.linear_mps,
-                    braking=decision.braked,
-                    frame_id=order.frame_id,
-                    angular_radps=order.angular_radps,
-                ),
-                scan_seq=step,
+            proposed = _Proposed(
+                seq=step,
+                stamp_ns=0,
+                scan_stamp_ns=0,
+                velocity_mps=order.linear_mps,
+                braking=decision.braked,
+                frame_id=order.frame_id,
+                angular_radps=order.angular_radps,
             )
-            answer = None if taken is None else taken.answer
-            if answer is None or answer.scan_seq != step:
-                # Nothing answers the step: the simulator's dead-man (a hung stack).
-                world.apply_command((0.0, 0.0))
-                command: tuple[float, float] = (0.0, 0.0)
-            else:
-                out = answer.command
-                apply_twist(
-                    world,
-                    frame_id=out.frame_id,
-                    linear_mps=out.velocity_mps,
-                    angular_radps=out.angular_radps,
-                )
-                # What the robot was told, in the odometry frame (a unicycle's along
-                # its heading).
-                command = (
-                    _along(out.velocity_mps[0], world.robot_yaw_rad)
-                    if out.frame_id == "base_link"
-                    else out.velocity_mps
-                )
+            command = _drive(world, proposed, supervisor=supervisor, step=step)
             world.advance()
             result.steps.append(
                 StepRecord(
@@ -381,6 +364,26 @@ def run_closed_loop(
                 result.end_reason = "goal"
     record_obstacle_tracks(result, world, tail_steps=tail_steps)
     return result
+
+
+def _drive(
+    world: World, proposed: _Proposed, *, supervisor: LockstepSupervisor | None, step: int
+) -> tuple[float, float]:
+    """Apply the step's command (the supervisor's answer, or the planner's own without
+    one); what the robot was told, in the odometry frame (a unicycle's along its heading)."""
+    if supervisor is None:
+        frame, linear, turn = proposed.frame_id, proposed.velocity_mps, proposed.angular_radps
+    else:
+        taken = supervisor.on_proposal(proposed, scan_seq=step)
+        answer = None if taken is None else taken.answer
+        if answer is None or answer.scan_seq != step:
+            # Nothing answers the step: the simulator's dead-man (a hung stack).
+            world.apply_command((0.0, 0.0))
+            return (0.0, 0.0)
+        out = answer.command
+        frame, linear, turn = out.frame_id, out.velocity_mps, out.angular_radps
+    apply_twist(world, frame_id=frame, linear_mps=linear, angular_radps=turn)
+    return _along(linear[0], world.robot_yaw_rad) if frame == "base_link" else linear
 
 
 def _along(speed_mps: float, yaw_rad: float) -> tuple[float, float]:

@@ -279,7 +279,7 @@ class Stack:
         if name == "pvo_planner" and o.map_path is not None:
             argv += ["--map", str(o.map_path)]
         if name == "pvo_planner":
-            argv += ["--clock", o.clock]
+            argv += ["--clock", self.service_clock]
         if name == "bof_estimator":
             argv += ["--grid-congestion", "block" if o.clock == "lockstep" else "drop"]
         if name == "sensor_sim":
@@ -301,9 +301,15 @@ class Stack:
             required += [s for s in ("sensor_sim", "bof_estimator", "ros2_bridge") if s in stack]
             for service in required:
                 argv += ["--require", service]
-            argv += ["--step-s", repr(o.scenario.planner.step_s), "--clock", o.clock]
+            argv += ["--step-s", repr(o.scenario.planner.step_s), "--clock", self.service_clock]
         argv += list(o.extra_args.get(name, ()))
         return argv
+
+    @property
+    def service_clock(self) -> str:
+        """The planner's and supervisor's clock: lockstep is the simulator's time, so a stack
+        without the simulator (on any host: a real robot) runs on the wall clock."""
+        return self.options.clock if "sensor_sim" in self.options.all_services else "realtime"
 
     def start(self, name: str) -> ServiceProcess:
         argv = self.service_argv(name)

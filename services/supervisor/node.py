@@ -93,11 +93,13 @@ class _Outbox:
         self._command_seq = 0
         self._state_seq = 0
         self._last_state_ns: int | None = None
+        self._last_command: Command | None = None
         self._state: str | None = None
         self._since_wall_ns = 0  # when the state was entered
         self.stalled = False  # the latest accepted proposal's stall flag
 
     def send(self, command: Command, *, answers: int, counters: SupervisorCounters) -> None:
+        self._last_command = command
         clock = self._clock
         wall_ns = clock.wall_ns()
         twist = Twist(
@@ -122,6 +124,16 @@ class _Outbox:
         due = self._last_state_ns is None or now_ns - self._last_state_ns >= STATE_PERIOD_NS
         if command.changed or due:
             self._publish_state(command, counters, wall_ns=wall_ns)
+            self._last_state_ns = now_ns
+
+    def state_due(self, counters: SupervisorCounters) -> None:
+        """Publish the state again if a period has passed since the last (lockstep, where
+        commands go only when the world steps: tools waiting on the state still hear it)."""
+        now_ns = self._clock.now_ns()
+        if self._last_command is None or self._last_state_ns is None:
+            return
+        if now_ns - self._last_state_ns >= STATE_PERIOD_NS:
+            self._publish_state(self._last_command, counters, wall_ns=self._clock.wall_ns())
             self._last_state_ns = now_ns
 
     def _log(self, command: Command, *, wall_ns: int, now_ns: int) -> None:
@@ -350,6 +362,7 @@ def supervise(
                 if event is not None:
                     stepped.handle(event)
                     _report_faults(ctx, stepped.lockstep.core.counters)
+                outbox.state_due(stepped.lockstep.core.counters)
         else:
             timed = _Realtime(ctx, outbox, config=config)
             pacer = Pacer(config.command_period_s, clock=ctx.clock)

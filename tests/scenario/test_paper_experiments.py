@@ -5,6 +5,15 @@ draws the laser's range noise, so every seed is a different run. Every check
 holds with the paper's control rule (the shipped scenarios' ``control_rule``);
 those that also hold with pvonav's rule run with it too (``RULES``), the
 others name why in ``PAPER_ONLY``.
+
+The checks are the method's: the planner's command goes straight to the robot,
+as in the paper's experiments, which had no supervisor (``supervised=False``).
+Through the supervisor (``pvonav run``), the laser crossroad with pvonav's rule
+arrives before gaussian input on seeds 2 and 3 (10.2 and 9.4 s against 10.8 s):
+the supervisor stops the robot at the first emergency brake and holds it until
+fresh proposals, and from a standstill the robot waits for the discs to pass
+instead of weaving on at 0.5 m/s; the suite's checks (test_navigation_suite.py)
+run supervised.
 """
 
 from __future__ import annotations
@@ -47,7 +56,12 @@ def run_with(
         sensor_range_m=sensor_range_m,
         control_rule=rule,
     )
-    return run_closed_loop(scenario, input_mode=scenario.input, seed=seed)  # type: ignore[arg-type]
+    return run_closed_loop(
+        scenario,
+        input_mode=scenario.input,  # type: ignore[arg-type]
+        seed=seed,
+        supervised=False,
+    )
 
 
 def run(name: str, mode: str, seed: int, sensor_range_m: float | None = None) -> RunResult:

@@ -291,12 +291,15 @@ def expect_resumes_after_fresh_proposals(
     assert accepted >= RESUME_AFTER_VALID, (
         f"resumed after {accepted} accepted proposals, needs {RESUME_AFTER_VALID}"
     )
-    forwarded = [
-        p.message
-        for p in obs.proposals.snapshot()
-        if p.message.seq == resumed.message.source_seq and p.message.stamp_ns >= since_wall_ns
-    ]
-    assert forwarded, (
+    # The proposal may reach this session after the command it caused (two links, two
+    # receive threads): wait for it rather than read the log at once.
+    forwarded = obs.proposals.wait_for(
+        lambda p: (
+            p.message.seq == resumed.message.source_seq and p.message.stamp_ns >= since_wall_ns
+        ),
+        timeout_s=2.0,
+    )
+    assert forwarded is not None, (
         f"the first command after the event forwards proposal {resumed.message.source_seq}, "
         "which was not made after the event"
     )

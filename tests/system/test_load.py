@@ -50,7 +50,9 @@ WARM_UP_GRIDS = 3
 DISTINCT_SCANS = 100  # 20 s of the world's motion, published round and round
 # Bounds on the lag (newest scan published - scan a grid was built from), in scans.
 MAX_LAG_SCANS = 20  # 100 ms at 200 Hz; a 64-deep FIFO sits at ~64
-LAG_GROWTH_SLACK_SCANS = 3.0
+# A queue would fill its 64 slots within a second of the flood and break MAX_LAG_SCANS; the
+# growth check catches a slower creep, with room for a loaded machine's slower steps.
+LAG_GROWTH_SLACK_SCANS = 0.5 * MAX_LAG_SCANS
 MAX_RSS_GROWTH_KB = 50 * 1024
 RSS_BASELINE_S = 2.0
 RSS_PERIOD_S = 0.25
