@@ -41,6 +41,11 @@ Choices the schema leaves open, made here:
 * Polygons are stored counter-clockwise whatever order the file gives.
 * ``load_scenario("suite/head_on_corridor")``: a name with ``/`` but no
   ``.toml`` that is not an existing path resolves under ``deploy/scenarios/``.
+
+Over 500 lines, knowingly: the scenario's tables, its reader and its writer change
+together with every field. The reader (most of the lines) is the hand-written schema that
+a declarative schema (one for messages, configs and scenarios) is to replace; the
+tables and the writer split from it then.
 """
 
 from __future__ import annotations
