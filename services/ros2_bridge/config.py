@@ -89,8 +89,9 @@ class BridgeConfig:
     laser_frame_id: a scan whose frame differs is refused (``""``: any).
     max_command_age_s: a stack command stamped earlier (or later) than this
         is stale: refused, not forwarded.
-    max_odometry_lag_s: a scan stamped more than this after the latest
-        odometry is not forwarded (the pair would lie about the pose).
+    max_odometry_lag_s: a scan and an odometry further apart than this in
+        stamp are not paired (the pair would lie about the pose); a scan with
+        no odometry this close waits for the next one.
     ros_mode: the ROS-side Zenoh session's mode: ``client`` (of the router at
         ``ros_connect``) or ``peer`` (connects there and listens at ``ros_listen``).
     ros_connect: the ROS side's Zenoh router: rmw_zenohd, or zenoh-bridge-ros2dds

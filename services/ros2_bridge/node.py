@@ -30,9 +30,12 @@ supervisor starts driving) only once both sides are open.
 In: each CDR ``LaserScan`` is numbered ``seq`` = 0, 1, 2, ... in arrival
 order; when it arrives, the latest CDR ``Odometry`` is published on the
 stack's odometry key with that same ``seq`` (the estimator pairs scan and
-odometry by ``seq``), then the scan. A scan with no odometry yet, or whose
-odometry is older than ``max_odometry_lag_s``, is not forwarded (a fault is
-counted). Out: the supervisor's sealed ``cmd_vel`` (refused unless correctly
+odometry by ``seq``), then the scan. Scan and odometry come on two topics
+with no order between them, so a scan with no odometry yet, or none within
+``max_odometry_lag_s`` of its stamp, waits (the newest one only) for the next
+odometry, which forwards it if it is within ``max_odometry_lag_s`` of it; a
+scan that waits in vain (a newer scan, or an odometry too far from it) is
+dropped and a fault counted. Out: the supervisor's sealed ``cmd_vel`` (refused unless correctly
 sealed for this robot, fresh and in order: :class:`shared.command_gate.CommandGate`)
 is rotated from the odometry frame into the body frame by the latest odometry
 yaw and sent as a CDR ``geometry_msgs/msg/Twist``. Goals: a CDR ``geometry_msgs/msg/PoseStamped``
@@ -66,7 +69,7 @@ from shared.bus import Bus, BusError, Publisher, Sample, ZenohBus
 from shared.clock import NS_PER_S
 from shared.command_gate import CommandGate
 from shared.config import load_config_file
-from shared.messages import CodecError, Odometry, encode
+from shared.messages import CodecError, LaserScan, Odometry, encode
 from shared.service import ServiceContext, common_parser, run_service
 from shared.zenoh_config import build_zenoh_config
 
@@ -118,6 +121,7 @@ class Bridge:
         self._last_goal_seq = -1
         self._lock = threading.Lock()
         self._odometry: Odometry | None = None
+        self._waiting_scan: LaserScan | None = None  # for an odometry to pair it with
         self._next_scan_seq = 0
         self._last_scan_stamp_ns: int | None = None
         self._max_odometry_lag_ns = round(config.max_odometry_lag_s * NS_PER_S)
@@ -147,6 +151,18 @@ class Bridge:
             return
         self._ctx.counters.count_in()
         with self._lock:
+            waiting = self._waiting_scan
+            if waiting is not None and self._pairs(waiting, odometry):
+                self._waiting_scan = None
+                self._odometry = odometry
+                self._forward(waiting, odometry)
+                return
+            if (
+                waiting is not None
+                and odometry.stamp_ns - waiting.stamp_ns > self._max_odometry_lag_ns
+            ):
+                # Odometry has moved past it: none to come can pair it any more.
+                self._drop_waiting("the odometry since is too far after it")
             self._odometry = odometry
 
     def on_scan(self, sample: Sample) -> None:
@@ -166,19 +182,37 @@ class Bridge:
                 self._ctx.counters.reject(sample.key, error)
                 return
             self._ctx.counters.count_in()
-            odometry = self._odometry
-            if odometry is None:
-                self._ctx.counters.fault("no_odometry", "a scan arrived before any odometry")
-                return
-            if scan.stamp_ns - odometry.stamp_ns > self._max_odometry_lag_ns:
-                lag_ms = (scan.stamp_ns - odometry.stamp_ns) / 1e6
-                self._ctx.counters.fault("stale_odometry", f"latest odometry {lag_ms:.0f} ms old")
-                return
             self._last_scan_stamp_ns = scan.stamp_ns
-            self._next_scan_seq += 1
-            paired = dataclasses.replace(odometry, seq=scan.seq)
-            self._ctx.publish(self._odometry_out, encode(paired))
-            self._ctx.publish(self._scan_out, encode(scan))
+            odometry = self._odometry
+            if odometry is not None and self._pairs(scan, odometry):
+                self._drop_waiting("a newer scan was paired first")
+                self._forward(scan, odometry)
+                return
+            self._drop_waiting("a newer scan came first")
+            self._waiting_scan = scan  # the next odometry may pair it
+
+    def _pairs(self, scan: LaserScan, odometry: Odometry) -> bool:
+        return abs(scan.stamp_ns - odometry.stamp_ns) <= self._max_odometry_lag_ns
+
+    def _drop_waiting(self, why: str) -> None:
+        waiting = self._waiting_scan
+        if waiting is None:
+            return
+        self._waiting_scan = None
+        if self._odometry is None:
+            self._ctx.counters.fault("no_odometry", f"a scan with no odometry before it: {why}")
+        else:
+            lag_ms = (waiting.stamp_ns - self._odometry.stamp_ns) / 1e6
+            self._ctx.counters.fault(
+                "stale_odometry", f"a scan {lag_ms:.0f} ms from the latest odometry: {why}"
+            )
+
+    def _forward(self, scan: LaserScan, odometry: Odometry) -> None:
+        """Scan and odometry out, both with the scan's seq (lock held)."""
+        self._next_scan_seq += 1
+        paired = dataclasses.replace(odometry, seq=scan.seq)
+        self._ctx.publish(self._odometry_out, encode(paired))
+        self._ctx.publish(self._scan_out, encode(scan))
 
     def on_goal(self, sample: Sample) -> None:
         with self._lock:

@@ -414,22 +414,34 @@ def test_bridge_pairs_odometry_with_each_scan_and_checks_the_hash() -> None:
     scan_key = keys.scan.replace("*", CODEC.type_hash(LASER_SCAN))
     odom_key = keys.odometry.replace("*", CODEC.type_hash(ODOMETRY))
     t0 = 1_700_000_000_000_000_000
+    # Two topics, no order between them: a scan before any odometry waits for one...
+    bridge.on_scan(Sample(key=scan_key, payload=ros_scan([1.0] * 10, stamp_ns=t0 - 1)))
+    # ... and a newer scan replaces it (the one waiting is dropped and counted).
     bridge.on_scan(Sample(key=scan_key, payload=ros_scan([1.0] * 10, stamp_ns=t0)))
-    assert out["scan"].payloads == []  # no odometry yet: not forwarded
+    assert out["scan"].payloads == []
     assert ctx.counters.faults == 1
+    # The odometry that comes next pairs the waiting scan and forwards it.
     bridge.on_odometry(Sample(key=odom_key, payload=ros_odometry(stamp_ns=t0)))
+    assert len(out["scan"].payloads) == 1
     for i in range(3):
         bridge.on_scan(Sample(key=scan_key, payload=ros_scan([1.0] * 10, stamp_ns=t0 + i + 1)))
     scans = [decode(LaserScan, p) for p in out["scan"].payloads]
     odoms = [decode(Odometry, p) for p in out["odometry"].payloads]
-    assert [s.seq for s in scans] == [0, 1, 2]
-    assert [o.seq for o in odoms] == [0, 1, 2]
+    assert [s.seq for s in scans] == [0, 1, 2, 3]
+    assert [o.seq for o in odoms] == [0, 1, 2, 3]
+    assert [s.stamp_ns for s in scans] == [t0, t0 + 1, t0 + 2, t0 + 3]
+    # A scan far from the latest odometry waits; an odometry that moved on past it drops it.
+    late = t0 + 10 * round(config.max_odometry_lag_s * 1e9)
+    bridge.on_scan(Sample(key=scan_key, payload=ros_scan([1.0] * 10, stamp_ns=late)))
+    assert len(out["scan"].payloads) == 4 and ctx.counters.faults == 1
+    bridge.on_odometry(Sample(key=odom_key, payload=ros_odometry(stamp_ns=late + late - t0)))
+    assert len(out["scan"].payloads) == 4 and ctx.counters.faults == 2
     # A sample whose key carries another type hash is refused and counted.
     wrong = scan_key.rsplit("/", 1)[0] + "/RIHS01_" + "0" * 64
-    bridge.on_scan(Sample(key=wrong, payload=ros_scan([1.0] * 10, stamp_ns=t0 + 10)))
+    bridge.on_scan(Sample(key=wrong, payload=ros_scan([1.0] * 10, stamp_ns=late + 1)))
     bridge.on_odometry(Sample(key=wrong, payload=ros_odometry()))
     bridge.on_scan(Sample(key=scan_key, payload=b"\x00\x01\x00\x00garbage"))
-    assert len(out["scan"].payloads) == 3
+    assert len(out["scan"].payloads) == 4
     assert ctx.counters.rejected == 3
     # An Odometry in an unexpected frame is refused too.
     bridge.on_odometry(Sample(key=odom_key, payload=ros_odometry(frame="map")))
