@@ -100,6 +100,7 @@ class _Outbox:
 
     def send(self, command: Command, *, answers: int, counters: SupervisorCounters) -> None:
         self._last_command = command
+        self.report_faults(counters)
         clock = self._clock
         wall_ns = clock.wall_ns()
         twist = Twist(
@@ -126,13 +127,21 @@ class _Outbox:
             self._publish_state(command, counters, wall_ns=wall_ns)
             self._last_state_ns = now_ns
 
-    def state_due(self, counters: SupervisorCounters) -> None:
-        """Publish the state again if a period has passed since the last (lockstep, where
-        commands go only when the world steps: tools waiting on the state still hear it)."""
+    def report_faults(self, counters: SupervisorCounters) -> None:
+        """The service's fault count is the core's (a stop it learns was a shutdown is none):
+        synced with each command, and when a stop is relabelled."""
+        self._ctx.counters.set_faults(sum(counters.faults.values()), counters.last_fault)
+
+    def state_due(self, core: Supervisor) -> None:
+        """Publish the state (and sync the fault count) again if a period has passed since
+        the last (lockstep, where commands go only when the world steps: tools waiting on
+        the state still hear it). Cheap when not due: the counters are read only then."""
         now_ns = self._clock.now_ns()
         if self._last_command is None or self._last_state_ns is None:
             return
         if now_ns - self._last_state_ns >= STATE_PERIOD_NS:
+            counters = core.counters
+            self.report_faults(counters)
             self._publish_state(self._last_command, counters, wall_ns=self._clock.wall_ns())
             self._last_state_ns = now_ns
 
@@ -268,6 +277,7 @@ class _Realtime(_Loop):
         elif event.kind == "leaving":
             logger.info("%s is stopping", event.service)
             core.on_leaving(event.service, now_ns=now_ns)
+            self.outbox.report_faults(core.counters)  # a stop relabelled
 
 
 class _Lockstep(_Loop):
@@ -317,16 +327,12 @@ class _Lockstep(_Loop):
         elif event.kind == "leaving":
             logger.info("%s is stopping", event.service)
             lockstep.on_leaving(event.service)
+            self.outbox.report_faults(lockstep.core.counters)  # a stop relabelled
 
     def _judged_and_sent(self, taken: Taken) -> None:
         assert isinstance(taken.proposal, Proposal)
         self.judged(taken.verdict, taken.proposal)
         self._send(taken.answer)
-
-
-def _report_faults(ctx: ServiceContext, counters: SupervisorCounters) -> None:
-    """The core keeps the fault count (a stop it learns was a shutdown is none)."""
-    ctx.counters.set_faults(sum(counters.faults.values()), counters.last_fault)
 
 
 def supervise(
@@ -361,8 +367,7 @@ def supervise(
                 event = events.get(timeout_s=0.1)
                 if event is not None:
                     stepped.handle(event)
-                    _report_faults(ctx, stepped.lockstep.core.counters)
-                outbox.state_due(stepped.lockstep.core.counters)
+                outbox.state_due(stepped.lockstep.core)
         else:
             timed = _Realtime(ctx, outbox, config=config)
             pacer = Pacer(config.command_period_s, clock=ctx.clock)
@@ -371,7 +376,6 @@ def supervise(
                 event = events.get(timeout_s=max(0.0, wait_ns / NS_PER_S))
                 if event is not None:
                     timed.handle(event)
-                    _report_faults(ctx, timed.core.counters)
                 # Due ticks go out between events too: a flood cannot starve the commands.
                 if pacer.poll():
                     if pacer.last_overrun is not None and pacer.last_overrun.missed_ticks:

@@ -23,6 +23,7 @@ from services.supervisor.supervisor import (
 from shared.clock import NS_PER_S, FakeClock
 from shared.command_gate import CommandSealer
 from shared.messages import SupervisorState, decode
+from shared.service import Counters
 
 STEP_S = 0.2
 STEP_NS = 200_000_000
@@ -229,10 +230,11 @@ def test_proposals_that_arrived_before_a_release_do_not_count_towards_recovery()
 
 
 class _Ctx:
-    """What the supervisor's outbox uses of a service context: a clock and publish."""
+    """What the supervisor's outbox uses of a service context: a clock, counters, publish."""
 
     def __init__(self, clock: FakeClock) -> None:
         self.clock = clock
+        self.counters = Counters(service="supervisor", clock=clock)
         self.sent: list[tuple[object, bytes]] = []
 
     def publish(self, publisher: object, payload: bytes) -> None:
@@ -264,3 +266,5 @@ def test_the_state_says_when_it_was_entered_and_how_many_brakes() -> None:
     assert states[1].stamp_ns > entered_wall
     assert states[2].since_ns == braked_wall
     assert [s.num_brakes for s in states] == [0, 0, 1]
+    # The service's own fault count is the core's, synced with the command.
+    assert ctx.counters.faults == 1 and ctx.counters.last_fault == "estop"
