@@ -17,12 +17,12 @@ import logging
 import os
 import struct
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from shared.auth import load_key
-from shared.bus import Sample
+from shared.bus import Sample, Subscriber
 from shared.clock import Pacer
 from shared.codec import CodecError
 from shared.command_gate import CommandSealer, CommandVerifier
@@ -105,22 +105,34 @@ def _relay(ctx: ServiceContext, config: _EchoConfig, *, heard: str, put: str) ->
         ctx.bus.publisher(put) as publisher,
     ):
         ctx.ready()
-        seq = 0
-        while not ctx.stop.is_set():
-            sample = inbox.recv(timeout_s=0.1)
-            if sample is None:
-                continue
-            try:
-                _, _, scan_seq = read_echo(sample.payload)
-            except CodecError as error:
-                ctx.counters.reject(sample.key, error)
-                continue
-            ctx.counters.count_in()
-            payload = echo_payload(
+        _echo(ctx, config, inbox=inbox, send=lambda payload: ctx.publish(publisher, payload))
+
+
+def _echo(
+    ctx: ServiceContext,
+    config: _EchoConfig,
+    *,
+    inbox: Subscriber,
+    send: Callable[[bytes], None],
+) -> None:
+    """Until stopped: each message taken from ``inbox`` answered by an echo naming its scan."""
+    seq = 0
+    while not ctx.stop.is_set():
+        sample = inbox.recv(timeout_s=0.1)
+        if sample is None:
+            continue
+        try:
+            _, _, scan_seq = read_echo(sample.payload)
+        except CodecError as error:
+            ctx.counters.reject(sample.key, error)
+            continue
+        ctx.counters.count_in()
+        send(
+            echo_payload(
                 seq=seq, stamp_ns=ctx.clock.wall_ns(), scan_seq=scan_seq, padding=config.padding
             )
-            ctx.publish(publisher, payload)
-            seq += 1
+        )
+        seq += 1
 
 
 def _supervisor(ctx: ServiceContext, config: _EchoConfig) -> None:
@@ -137,22 +149,12 @@ def _supervisor(ctx: ServiceContext, config: _EchoConfig) -> None:
         ctx.bus.publisher(ctx.keys.cmd_vel, urgent=True) as cmd_pub,
     ):
         ctx.ready()
-        seq = 0
-        while not ctx.stop.is_set():
-            sample = proposals.recv(timeout_s=0.1)
-            if sample is None:
-                continue
-            try:
-                _, _, scan_seq = read_echo(sample.payload)
-            except CodecError as error:
-                ctx.counters.reject(sample.key, error)
-                continue
-            ctx.counters.count_in()
-            payload = echo_payload(
-                seq=seq, stamp_ns=ctx.clock.wall_ns(), scan_seq=scan_seq, padding=config.padding
-            )
-            ctx.publish(cmd_pub, sealer.seal(payload))
-            seq += 1
+        _echo(
+            ctx,
+            config,
+            inbox=proposals,
+            send=lambda payload: ctx.publish(cmd_pub, sealer.seal(payload)),
+        )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
