@@ -27,7 +27,7 @@ from services.sensor_sim.oracle import oracle_grid
 from services.sensor_sim.robot_io import apply_twist, odometry_message
 from services.sensor_sim.world import World
 from services.supervisor.config import SupervisorConfig
-from services.supervisor.lockstep import LockstepSupervisor
+from services.supervisor.lockstep import LockstepSupervisor, StepProposal
 from shared.config import load_config_file
 from shared.geometry import GridGeometry
 from shared.grid import DynamicGrid
@@ -234,20 +234,6 @@ def lockstep_supervisor(scenario: Scenario) -> LockstepSupervisor:
     return LockstepSupervisor(config, step_s=scenario.planner.step_s)
 
 
-@dataclass(frozen=True, slots=True)
-class _Proposed:
-    """What the planner service would put in its :class:`Proposal` (the supervisor's
-    :class:`~services.supervisor.supervisor.ProposalLike`); the stamps are the step's."""
-
-    seq: int
-    stamp_ns: int
-    scan_stamp_ns: int
-    velocity_mps: tuple[float, float]
-    braking: bool
-    frame_id: str
-    angular_radps: float
-
-
 def run_closed_loop(
     scenario: Scenario,
     *,
@@ -321,10 +307,11 @@ def run_closed_loop(
                 for o in world.obstacle_states()
                 if o.moving
             )
-            proposed = _Proposed(
+            at_ns = round(world.time_s * 1e9)  # the step it answers (simulated time)
+            proposed = StepProposal(
                 seq=step,
-                stamp_ns=0,
-                scan_stamp_ns=0,
+                stamp_ns=at_ns,
+                scan_stamp_ns=at_ns,
                 velocity_mps=order.linear_mps,
                 braking=decision.braked,
                 frame_id=order.frame_id,
@@ -367,7 +354,7 @@ def run_closed_loop(
 
 
 def _drive(
-    world: World, proposed: _Proposed, *, supervisor: LockstepSupervisor | None, step: int
+    world: World, proposed: StepProposal, *, supervisor: LockstepSupervisor | None, step: int
 ) -> tuple[float, float]:
     """Apply the step's command (the supervisor's answer, or the planner's own without
     one); what the robot was told, in the odometry frame (a unicycle's along its heading)."""

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 from services.supervisor.config import SupervisorConfig
 from services.supervisor.supervisor import Command, ProposalLike, State, Supervisor, Verdict
 
-__all__ = ["Answer", "LockstepSupervisor", "Taken"]
+__all__ = ["Answer", "LockstepSupervisor", "StepProposal", "Taken"]
 
 NS_PER_S = 1_000_000_000
 _PENDING_KEPT = 4
@@ -64,8 +64,10 @@ class Taken:
 
 
 @dataclass(frozen=True, slots=True)
-class _AtStep:
-    """A proposal whose stamps are the step it answers (simulated time)."""
+class StepProposal:
+    """A :class:`~services.supervisor.supervisor.ProposalLike` whose stamps are the step it
+    answers (simulated time): what the supervisor judges in lockstep, and what the
+    one-process loop proposes."""
 
     seq: int
     stamp_ns: int
@@ -174,7 +176,7 @@ class LockstepSupervisor:
         stamped = self._at(scan_seq)
         vx, vy = proposal.velocity_mps
         verdict = self.core.on_proposal(
-            _AtStep(
+            StepProposal(
                 seq=proposal.seq,
                 stamp_ns=stamped,
                 scan_stamp_ns=stamped,
