@@ -198,6 +198,50 @@ def estimator_grid(size: int = 48, *, steps: int = 12) -> DynamicGrid:
     return grid
 
 
+def sends_histogram_reference(grid: DynamicGrid, threshold: float) -> np.ndarray:
+    """``[X, Y]``: the cells whose histogram :meth:`GridMsg.from_grid` sends, cell by cell.
+
+    A cell's histogram travels when its rounded occupancy ``o'`` is at least the
+    threshold and, for a threshold above 0, some bin's mass ``o * p_n`` is more
+    than the threshold from the uniform histogram's ``o / N``.
+    """
+    occupancy = grid.occupancy.numpy().astype(np.float64)
+    rounded = quantise_occupancy(grid.occupancy.numpy())
+    pdf = grid.velocity_pdf.numpy().astype(np.float64)
+    n, x, y = pdf.shape
+    out = np.zeros((x, y), dtype=bool)
+    for ix in range(x):
+        for iy in range(y):
+            if rounded[ix, iy] < threshold:
+                continue
+            p = pdf[:, ix, iy] / pdf[:, ix, iy].sum()
+            spread = max(abs(float(p_n) - 1.0 / n) for p_n in p)
+            out[ix, iy] = threshold == 0.0 or occupancy[ix, iy] * spread > threshold
+    return out
+
+
+def _near_the_rule(grid: DynamicGrid, threshold: float) -> np.ndarray:
+    """``[X, Y]``: cells within float32 round-off of the rule's boundary (either side may win)."""
+    occupancy = grid.occupancy.numpy().astype(np.float64)
+    pdf = grid.velocity_pdf.numpy().astype(np.float64)
+    pdf = pdf / pdf.sum(axis=0)
+    spread = np.abs(pdf - 1.0 / pdf.shape[0]).max(axis=0)
+    near: np.ndarray = np.abs(occupancy * spread - threshold) <= 1e-6
+    return near
+
+
+def with_one_hot_histograms(grid: DynamicGrid, rng: np.random.Generator) -> DynamicGrid:
+    """The same grid with every histogram one-hot: each departs from uniform as far as any can."""
+    n, x, y = grid.velocity_pdf.shape
+    pdf = np.zeros((n, x * y), dtype=np.float32)
+    pdf[rng.integers(0, n, size=x * y), np.arange(x * y)] = 1.0
+    return DynamicGrid(
+        geometry=grid.geometry, origin_cell=grid.origin_cell, occupancy=grid.occupancy,
+        velocity_pdf=torch.from_numpy(pdf.reshape(n, x, y)), labels=grid.labels,
+        num_objects=grid.num_objects,
+    )  # fmt: skip
+
+
 def _v2_masses(grid: DynamicGrid) -> tuple[np.ndarray, np.ndarray]:
     """``(occupancy [X, Y], pdf [N, X, Y])`` as v2 delivered them, float64."""
     pdf = dequantise_velocity_pdf(quantise_velocity_pdf(grid.velocity_pdf.numpy()))
@@ -271,8 +315,9 @@ def test_labels_widen_to_int16_when_they_do_not_fit_int8() -> None:
 def test_cell_indices_widen_to_uint32_beyond_65536_cells() -> None:
     rng = np.random.default_rng(3)
     for (x, y), dtype in (((256, 256), "<u2"), ((257, 256), "<u4")):
-        grid = random_grid(rng, _geometry(x, y, v=1), num_objects=1)
-        msg = _message(grid, pdf_min_occupancy=0.9)  # a tenth of the cells kept: sparse
+        grid = with_one_hot_histograms(random_grid(rng, _geometry(x, y, v=1), num_objects=1), rng)
+        # one-hot: sent where o * (1 - 1/9) > 0.7, about a sixth of the cells: sparse
+        msg = _message(grid, pdf_min_occupancy=0.7)
         sparse = _body(msg)["velocity_pdf_code"]
         assert sparse["cells"]["dtype"] == dtype
         cells = np.frombuffer(sparse["cells"]["data"], dtype=dtype)
@@ -365,23 +410,72 @@ def test_both_forms_decode_to_the_same_message(
         assert encode(back) == payload
 
 
-def test_the_estimators_grid_travels_dense_and_decodes_without_a_copy() -> None:
-    """Two thirds of its cells carry a histogram (the unknown ones at 0.5): sparse would save
-    too little to repay the scatter, so the codes travel as v2's did."""
-    msg = _message(estimator_grid(64))
+def test_the_estimators_grid_sends_only_the_histograms_that_depart_from_uniform() -> None:
+    """Its unknown cells (0.5) hold histograms the prediction spread to near uniform: they
+    travel as uniform, the objects' peaked ones as they are; the codes travel sparse."""
+    grid = estimator_grid(64)
+    msg = _message(grid)
     body = _body(msg)
-    assert _form(body) == "dense" and _sparse_share(msg) > PDF_FIELD.max_sparse_share
+    assert _form(body) == "sparse"
+    sent = (msg.velocity_pdf_code != PDF_CODE_PEAK).any(axis=0)  # [X, Y]
+    labels = msg.labels
+    np.testing.assert_array_equal(
+        sent & ~_near_the_rule(grid, DEFAULT_PDF_MIN_OCCUPANCY),
+        sends_histogram_reference(grid, DEFAULT_PDF_MIN_OCCUPANCY)
+        & ~_near_the_rule(grid, DEFAULT_PDF_MIN_OCCUPANCY),
+    )
+    assert (labels == 0).sum() > 1000 and not sent[labels == 0].any()
+    assert sent[labels > 0].sum() >= 0.5 * (labels > 0).sum()
+    dense_bytes = 49 * 64 * 64
+    assert len(encode(msg)) < 0.15 * dense_bytes
+    # Every bin's mass within the derived bound of what v2 sent.
+    o2, p2 = _v2_masses(grid)
+    back = decode(GridMsg, encode(msg)).to_grid()
+    m3 = back.occupancy.numpy().astype(np.float64) * back.velocity_pdf.numpy().astype(np.float64)
+    rtol, atol = grid_mass_error_bound(49, pdf_min_occupancy=DEFAULT_PDF_MIN_OCCUPANCY)
+    assert (np.abs(m3 - o2 * p2) <= atol + rtol * o2 * p2 + SLACK).all()
+
+
+def test_a_dense_grid_decodes_without_a_copy() -> None:
+    msg = _message(estimator_grid(64), pdf_min_occupancy=0.0)
+    body = _body(msg)
+    assert _form(body) == "dense"
     dense = body["velocity_pdf_code"]
     assert dense["dtype"] == "|u1" and dense["shape"] == [49, 64, 64]
-    dropped = msg.occupancy < msg.pdf_min_occupancy
-    assert dropped.any()
-    codes = np.frombuffer(dense["data"], np.uint8).reshape(49, 64, 64)
-    assert (codes[:, dropped] == PDF_CODE_PEAK).all()  # the dropped cells hold the uniform code
-    payload = encode(msg)
-    back = decode(GridMsg, payload)
+    back = decode(GridMsg, encode(msg))
     assert back == msg
     assert not back.velocity_pdf_code.flags.owndata  # a view of the payload's bytes
     assert not back.velocity_pdf_code.flags.writeable
+
+
+@pytest.mark.reference
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    threshold=st.sampled_from([0.0, 1e-3, 0.01, 0.02, 0.1, 0.5]),
+    scale=st.sampled_from([1.0, 1e-3, 7.0]),
+)
+def test_sent_cells_match_a_loop(seed: int, threshold: float, scale: float) -> None:
+    """The cells whose histograms travel, against a per-cell loop, histograms at any scale."""
+    rng = np.random.default_rng(seed)
+    grid = random_grid(rng, _geometry(9, 7, v=1))
+    mix = rng.uniform(0.0, 1.0, size=(1, 9, 7)).astype(np.float32)  # towards uniform
+    pdf = (mix * grid.velocity_pdf.numpy() + (1 - mix) / 9).astype(np.float32) * np.float32(scale)
+    grid = DynamicGrid(
+        geometry=grid.geometry, origin_cell=grid.origin_cell, occupancy=grid.occupancy,
+        velocity_pdf=torch.from_numpy(pdf), labels=grid.labels, num_objects=grid.num_objects,
+    )  # fmt: skip
+    msg = _message(grid, pdf_min_occupancy=threshold)
+    uniform = quantise_velocity_pdf(np.ones((9, 1, 1), np.float32))[:, 0, 0]
+    sent = (msg.velocity_pdf_code != uniform[:, None, None]).any(axis=0)
+    want = sends_histogram_reference(grid, threshold)
+    near = _near_the_rule(grid, threshold)
+    # a histogram that is sent may itself quantise to uniform; none that is dropped is anything else
+    assert not (sent & ~want & ~near).any()
+    kept_codes = quantise_velocity_pdf(pdf)
+    np.testing.assert_array_equal(
+        msg.velocity_pdf_code[:, want & ~near], kept_codes[:, want & ~near]
+    )
 
 
 @st.composite
@@ -543,18 +637,29 @@ def test_dropped_cells_against_v2(seed: int, v: int, threshold: float) -> None:
     back = decode(GridMsg, encode(_message(grid, pdf_min_occupancy=threshold))).to_grid()
     o2, p2 = _v2_masses(grid)
     o3, p3 = back.occupancy.numpy().astype(np.float64), back.velocity_pdf.numpy().astype(np.float64)
-    kept = o3 >= threshold  # [X, Y]
+    near = _near_the_rule(grid, threshold)
+    kept = sends_histogram_reference(grid, threshold) & ~near  # [X, Y]
+    dropped = ~sends_histogram_reference(grid, threshold) & ~near
+    below = dropped & (o3 < threshold)  # dropped for their occupancy
     e = OCCUPANCY_ERROR_BOUND
     assert (np.abs(o3 - o2) <= e).all()
     np.testing.assert_array_equal(p3[:, kept], p2[:, kept])
-    assert (p3[:, ~kept] == np.float32(1) / np.float32(n)).all()
+    assert (p3[:, dropped] == np.float32(1) / np.float32(n)).all()
     delta = np.abs(o3 * p3 - o2 * p2)  # [N, X, Y]
     assert (delta[:, kept] <= e * p2[:, kept] + SLACK).all()
     fine = (threshold + e) * np.abs(p2 - 1.0 / n) + e / n  # [N, X, Y]
-    assert (delta[:, ~kept] <= fine[:, ~kept] + SLACK).all()
-    assert (delta[:, ~kept] <= threshold + e).all()
-    if threshold in (0.02, 0.1):  # random occupancy: some cells each side
-        assert kept.any() and (~kept).any()
+    assert (delta[:, below] <= fine[:, below] + SLACK).all()
+    # Dropped near uniform, against the producer's own masses: o |p - 1/N| <= t before
+    # rounding, and e / N from rounding the occupancy.
+    o1 = grid.occupancy.numpy().astype(np.float64)
+    p1 = grid.velocity_pdf.numpy().astype(np.float64)
+    p1 = p1 / p1.sum(axis=0)
+    raw_delta = np.abs(o3 * p3 - o1 * p1)  # [N, X, Y]
+    near_uniform = o1 * np.abs(p1 - 1.0 / n) + e / n  # [N, X, Y]
+    assert (raw_delta[:, dropped] <= near_uniform[:, dropped] + SLACK).all()
+    assert (raw_delta[:, dropped] <= threshold + e + SLACK).all()
+    if threshold in (0.02, 0.1) and n > 1:  # random occupancy and histograms: some of each
+        assert kept.any() and below.any()
 
 
 def test_nothing_or_everything_dropped() -> None:
@@ -593,8 +698,11 @@ def test_both_quantising_paths_agree(threshold: float) -> None:
     grid = random_grid(np.random.default_rng(13), _geometry(20, 18))
     msg = _message(grid, pdf_min_occupancy=threshold)
     want = quantise_velocity_pdf(grid.velocity_pdf.numpy())
-    want[:, msg.occupancy < threshold] = PDF_CODE_PEAK
-    np.testing.assert_array_equal(msg.velocity_pdf_code, want)
+    want[:, ~sends_histogram_reference(grid, threshold)] = PDF_CODE_PEAK
+    near = _near_the_rule(grid, threshold)
+    np.testing.assert_array_equal(msg.velocity_pdf_code[:, ~near], want[:, ~near])
+    if threshold == 0.05:  # most cells kept: the quantise-all path
+        assert sends_histogram_reference(grid, threshold).mean() > 0.5
 
 
 @pytest.mark.reference

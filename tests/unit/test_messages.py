@@ -1241,8 +1241,8 @@ def test_from_grid_to_grid_error_is_bounded() -> None:
     back = decode(GridMsg, encode(msg)).to_grid()
     rtol, atol = velocity_pdf_error_bound(geometry.num_velocity_bins)
     assert rtol < 0.05
-    # The histograms kept (the default threshold drops the rest: test_grid_wire.py)
-    kept = torch.from_numpy(msg.occupancy >= msg.pdf_min_occupancy)
+    # The histograms sent (the default threshold drops the rest: test_grid_wire.py)
+    kept = torch.from_numpy((msg.velocity_pdf_code != PDF_CODE_PEAK).any(axis=0))
     assert 0 < int(kept.sum()) < 24 * 20
     torch.testing.assert_close(
         back.velocity_pdf[:, kept], grid.velocity_pdf[:, kept], rtol=rtol, atol=atol
