@@ -13,7 +13,6 @@ scenes, three inputs and more seeds is ``pvonav eval --planner pvonav,pvonav-dif
 from __future__ import annotations
 
 import pytest
-import torch
 
 from services.launcher.closed_loop import RunResult, run_closed_loop
 from shared.scenario import load_scenario, with_overrides
@@ -25,7 +24,6 @@ SUITE_SEEDS = (1,)
 
 
 def run(name: str, mode: str, seed: int) -> RunResult:
-    torch.set_num_threads(2)
     scenario = with_overrides(load_scenario(name), input=mode, seed=seed, robot_kind="diff_drive")
     assert scenario.robot.kind == "diff_drive"
     return run_closed_loop(scenario, input_mode=scenario.input, seed=seed)  # type: ignore[arg-type]

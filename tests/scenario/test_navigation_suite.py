@@ -15,7 +15,6 @@ from __future__ import annotations
 import math
 
 import pytest
-import torch
 
 from services.launcher.closed_loop import RunResult, run_closed_loop
 from shared.scenario import load_scenario, with_overrides
@@ -26,7 +25,6 @@ SEEDS = (1, 2)
 
 
 def run(name: str, mode: str, seed: int, *, rule: str = "pvonav") -> RunResult:
-    torch.set_num_threads(2)
     scenario = with_overrides(load_scenario(name), input=mode, seed=seed, control_rule=rule)
     return run_closed_loop(scenario, input_mode=scenario.input, seed=seed)  # type: ignore[arg-type]
 

@@ -22,7 +22,6 @@ import functools
 import math
 
 import pytest
-import torch
 
 from services.launcher.closed_loop import RunResult, crossings, run_closed_loop
 from shared.scenario import BoxObstacle, load_scenario, with_overrides
@@ -48,7 +47,6 @@ RULES = ("paper", "pvonav")
 def run_with(
     name: str, mode: str, seed: int, rule: str, sensor_range_m: float | None = None
 ) -> RunResult:
-    torch.set_num_threads(2)
     scenario = with_overrides(
         load_scenario(name),
         input=mode,
