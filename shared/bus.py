@@ -308,28 +308,43 @@ def _undeclare(entity: zenoh.Publisher | zenoh.LivelinessToken | zenoh.Subscribe
 
 
 class _ZenohPublisher(Handle):
+    """One Zenoh publisher that any thread may put on, and any thread close.
+
+    zenoh's Python publisher is a Rust object borrowed for each call: undeclaring
+    it while another thread's ``put`` holds it raises ``RuntimeError: Already
+    borrowed``. So every use and the undeclare take ``_using`` in turn: a ``put``
+    racing ``close`` either finishes first or finds the publisher closed.
+    """
+
     def __init__(self, publisher: zenoh.Publisher, key: str) -> None:
-        super().__init__(lambda: _undeclare(publisher))
+        super().__init__(self._undeclare_when_unused)
         self._publisher = publisher
         self._key = key
+        self._using = threading.Lock()
+
+    def _undeclare_when_unused(self) -> None:
+        with self._using:
+            _undeclare(self._publisher)
 
     @property
     def key(self) -> str:
         return self._key
 
     def put(self, payload: bytes) -> None:
-        if self.closed:
-            raise BusError(f"publisher on {self._key!r} is closed")
-        try:
-            self._publisher.put(payload)
-        except zenoh.ZError as exc:
-            raise BusError(f"put on {self._key!r} failed: {exc}") from None
+        with self._using:
+            if self.closed:
+                raise BusError(f"publisher on {self._key!r} is closed")
+            try:
+                self._publisher.put(payload)
+            except zenoh.ZError as exc:
+                raise BusError(f"put on {self._key!r} failed: {exc}") from None
 
     def matched(self) -> bool:
-        if self.closed:
-            return False
-        # A MatchingStatus at run time (its .matching), a bool in zenoh's type stubs.
-        status: object = self._publisher.matching_status
+        with self._using:
+            if self.closed:
+                return False
+            # A MatchingStatus at run time (its .matching), a bool in zenoh's type stubs.
+            status: object = self._publisher.matching_status
         return bool(getattr(status, "matching", status))
 
 

@@ -192,6 +192,40 @@ def test_a_publisher_is_matched_once_the_other_session_subscribes(
     assert not pub.matched()  # closed
 
 
+def test_a_publisher_closed_while_another_thread_puts_refuses_cleanly(
+    peer_pair: tuple[ZenohBus, ZenohBus], keys: Keys
+) -> None:
+    """A relay's callback may be putting when its owner closes the publisher: the put
+    either goes out or raises BusError, and close undeclares (never zenoh's "Already
+    borrowed" from the Rust object held by the other thread's put)."""
+    a, b = peer_pair
+    payload = bytes(256 * 1024)  # several batches: each put holds the publisher a while
+
+    def keep_putting(pub: Publisher, started: threading.Event, errors: list[Exception]) -> None:
+        started.set()
+        while True:
+            try:
+                pub.put(payload)
+            except BusError:
+                return  # closed: what a put after close must say
+            except Exception as exc:  # the failure to report
+                errors.append(exc)
+                return
+
+    with b.subscriber(keys.grid, capacity=64):
+        for _ in range(20):
+            pub = a.publisher(keys.grid)
+            errors: list[Exception] = []
+            started = threading.Event()
+            putter = threading.Thread(target=keep_putting, args=(pub, started, errors))
+            putter.start()
+            assert started.wait(DEADLINE_S)
+            pub.close()
+            putter.join(timeout=DEADLINE_S)
+            assert not putter.is_alive() and errors == []
+            assert pub.closed and not pub.matched()
+
+
 def test_grid_sized_payload_crosses(peer_pair: tuple[ZenohBus, ZenohBus], keys: Keys) -> None:
     a, b = peer_pair
     grid = _grid_128x128x81()
