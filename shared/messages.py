@@ -598,17 +598,19 @@ def _departs_from_uniform(
         pdf: ``(Tensor[N, C], float32)`` histograms, any positive scale per cell.
         occupancy: ``(Tensor[C], float32)`` ``P(Occ)`` before rounding.
 
-    A cell whose histogram is no histogram (no positive bin, NaN) counts as
-    departing, so that quantising it refuses it as before.
+    A cell whose histogram is no histogram (no positive bin, a negative bin, NaN
+    or inf) counts as departing, so that quantising it refuses it as before.
     """
     import torch  # noqa: PLC0415  # the grid's own tensors: imported already
 
     total = pdf.sum(dim=0)  # [C]
     mean = total / pdf.shape[0]
-    spread = torch.maximum(pdf.amax(dim=0) - mean, mean - pdf.amin(dim=0))  # [C]
-    # not (<=): NaN (a zero or broken histogram) departs
-    close: npt.NDArray[np.bool_] = (occupancy * spread <= threshold * total).to("cpu").numpy()
-    return ~close
+    lowest = pdf.amin(dim=0)  # [C]
+    spread = torch.maximum(pdf.amax(dim=0) - mean, mean - lowest)  # [C]
+    # Comparisons with NaN (from NaN or inf bins) are false: such a cell departs.
+    close = (occupancy * spread <= threshold * total) & (total > 0.0) & (lowest >= 0.0)
+    departs: npt.NDArray[np.bool_] = (~close).to("cpu").numpy()
+    return departs
 
 
 def grid_mass_error_bound(num_bins: int, *, pdf_min_occupancy: float) -> tuple[float, float]:

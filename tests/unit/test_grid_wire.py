@@ -466,8 +466,7 @@ def test_sent_cells_match_a_loop(seed: int, threshold: float, scale: float) -> N
         velocity_pdf=torch.from_numpy(pdf), labels=grid.labels, num_objects=grid.num_objects,
     )  # fmt: skip
     msg = _message(grid, pdf_min_occupancy=threshold)
-    uniform = quantise_velocity_pdf(np.ones((9, 1, 1), np.float32))[:, 0, 0]
-    sent = (msg.velocity_pdf_code != uniform[:, None, None]).any(axis=0)
+    sent = (msg.velocity_pdf_code != PDF_CODE_PEAK).any(axis=0)  # not the uniform codes
     want = sends_histogram_reference(grid, threshold)
     near = _near_the_rule(grid, threshold)
     # a histogram that is sent may itself quantise to uniform; none that is dropped is anything else
@@ -690,6 +689,29 @@ def test_few_kept_cells_need_no_valid_histogram_elsewhere() -> None:
     assert (msg.velocity_pdf_code[:, ~keep.numpy()] == PDF_CODE_PEAK).all()
     with pytest.raises(ValueError, match="positive peak"):
         _message(bad, pdf_min_occupancy=0.0)
+
+
+@pytest.mark.parametrize("bad", ["zero", "negative", "nan", "inf"])
+def test_a_kept_cell_with_no_histogram_is_refused_when_few_are_kept(bad: str) -> None:
+    """The near-uniform rule drops no broken histogram as uniform: a cell above the
+    threshold whose histogram is not one is refused, on the gather path (few kept) too."""
+    rng = np.random.default_rng(16)
+    grid = with_one_hot_histograms(random_grid(rng, _geometry(6, 6, v=1)), rng)
+    keep = grid.occupancy >= 0.6
+    assert 0 < int(keep.sum()) <= 18  # at most half kept: only they are quantised
+    ix, iy = (int(i) for i in torch.nonzero(keep)[0])
+    pdf = grid.velocity_pdf.clone()
+    pdf[:, ix, iy] = 1.0 / 9  # uniform, then broken
+    if bad == "zero":
+        pdf[:, ix, iy] = 0.0
+    else:
+        pdf[0, ix, iy] = {"negative": -1e-3, "nan": math.nan, "inf": math.inf}[bad]
+    broken = DynamicGrid(
+        geometry=grid.geometry, origin_cell=grid.origin_cell, occupancy=grid.occupancy,
+        velocity_pdf=pdf, labels=grid.labels, num_objects=grid.num_objects,
+    )  # fmt: skip
+    with pytest.raises(ValueError, match="velocity_pdf"):
+        _message(broken, pdf_min_occupancy=0.5)
 
 
 @pytest.mark.parametrize("threshold", [0.05, 0.5, 0.95])
